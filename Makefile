@@ -1,0 +1,30 @@
+# Two commands: `make demo` (the main job) and `make test` (lint + test suite).
+# Both create or refresh a git-ignored .venv from the project's own files first.
+PYTHON ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed
+
+.PHONY: demo test lint venv clean
+
+venv: $(STAMP)
+
+# Reinstalled whenever the project's dependency files change.
+$(STAMP): pyproject.toml constraints.txt
+	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
+	$(BIN)/pip install --quiet --upgrade pip
+	$(BIN)/pip install --quiet -c constraints.txt -e '.[test]'
+	touch $(STAMP)
+
+demo: $(STAMP)
+	MPLBACKEND=Agg $(BIN)/python recipes/retiming_demo.py --out-dir out/demo
+
+lint: $(STAMP)
+	$(BIN)/ruff check autospeed_rl tests benchmarks recipes
+	$(BIN)/ruff format --check autospeed_rl tests benchmarks recipes
+
+test: lint
+	MPLBACKEND=Agg $(BIN)/python -m pytest
+
+clean:
+	rm -rf $(VENV) out .pytest_cache .ruff_cache

@@ -1,0 +1,22 @@
+"""TensorDict keys of AutoSpeed's entries.
+
+Everything AutoSpeed adds lives under ``"autospeed"``: torchrl's ``VLAAction``
+tensorclass (``"vla_action"``) has fixed fields, so the chunk itself stays at
+torchrl's ``("vla_action", "chunk")`` and the rest goes here.
+"""
+
+from tensordict.utils import NestedKey
+
+AUTOSPEED_KEY: NestedKey = "autospeed"
+#: ``[*B, M, H, D]`` retimed supervision targets.
+CANDIDATES_KEY: NestedKey = (AUTOSPEED_KEY, "candidates")
+#: ``[*B, M, H]`` True where a candidate step lies past the demonstration's end.
+CANDIDATES_IS_PAD_KEY: NestedKey = (AUTOSPEED_KEY, "candidates_is_pad")
+#: ``[*B, M]`` False where a candidate leaves the action bounds or the step limit.
+FEASIBLE_KEY: NestedKey = (AUTOSPEED_KEY, "feasible")
+#: ``[*B, M]`` the ratio head's logits over the ratio set.
+RATIO_LOGITS_KEY: NestedKey = (AUTOSPEED_KEY, "ratio_logits")
+#: ``[*B, 1]`` the speed ratio a policy asks for.
+RATIO_KEY: NestedKey = (AUTOSPEED_KEY, "ratio")
+#: ``[*B, 1]`` NTA's progress clock (demonstration time) of the step about to be taken.
+PROGRESS_KEY: NestedKey = (AUTOSPEED_KEY, "progress")
