@@ -20,3 +20,7 @@ RATIO_LOGITS_KEY: NestedKey = (AUTOSPEED_KEY, "ratio_logits")
 RATIO_KEY: NestedKey = (AUTOSPEED_KEY, "ratio")
 #: ``[*B, 1]`` NTA's progress clock (demonstration time) of the step about to be taken.
 PROGRESS_KEY: NestedKey = (AUTOSPEED_KEY, "progress")
+#: ``[*B, F]`` a chunk policy's latent features (what the ratio head reads).
+FEATURES_KEY: NestedKey = "features"
+#: ``[*B]`` or ``[*B, 1]`` integer task id of multi-task policies.
+TASK_KEY: NestedKey = "task"

@@ -1,0 +1,243 @@
+"""A chunk policy for state observations: encoder, trunk, decoupled action head (BAKU's shape)."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+import torch.nn.functional as F
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from tensordict.utils import NestedKey
+from torch import nn
+from torchrl.data.vla import ACTION_CHUNK_KEY, OBSERVATION_KEY
+from torchrl.modules import MLP
+
+from autospeed_rl.keys import FEATURES_KEY, TASK_KEY
+
+__all__ = ["ChunkPolicy", "RegressionHead", "StateEncoder", "observation_stats"]
+
+
+def observation_stats(
+    observations: torch.Tensor, *, min_scale: float = 1e-6
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per-dimension ``(loc, scale)`` of a dataset's observations ``[N, obs_dim]``.
+
+    ``scale`` is the standard deviation, or 1 where it is below ``min_scale``: constant
+    dims (Meta-World pads its observation with zeros) normalise to 0 instead of dividing
+    by zero.
+    """
+    flat = observations.reshape(-1, observations.shape[-1]).to(torch.float64)
+    loc, scale = flat.mean(0), flat.std(0, correction=0)
+    scale = torch.where(scale < min_scale, torch.ones_like(scale), scale)
+    return loc.float(), scale.float()
+
+
+class StateEncoder(nn.Module):
+    """Normalises a state ``[*B, obs_dim]``, appends the task encoding, and embeds it.
+
+    Args:
+        obs_dim: the state size.
+        hidden: the output size.
+
+    Keyword Args:
+        task_count: number of tasks (0: single task, no task input).
+        task_encoding: ``"learned"`` (an ``nn.Embedding`` of ``task_dim``) or ``"onehot"``.
+        task_dim: size of a learned task embedding.
+        obs_loc, obs_scale: ``[obs_dim]`` normalisation statistics (buffers; see
+            :func:`observation_stats`). Defaults: 0 and 1.
+    """
+
+    def __init__(
+        self,
+        obs_dim: int,
+        hidden: int,
+        *,
+        task_count: int = 0,
+        task_encoding: str = "learned",
+        task_dim: int = 32,
+        obs_loc: torch.Tensor | None = None,
+        obs_scale: torch.Tensor | None = None,
+    ) -> None:
+        super().__init__()
+        if task_encoding not in ("learned", "onehot"):
+            raise ValueError(f"task_encoding must be 'learned' or 'onehot', got {task_encoding!r}.")
+        self.obs_dim = int(obs_dim)
+        self.task_count = int(task_count)
+        self.task_encoding = task_encoding
+        loc = torch.zeros(obs_dim) if obs_loc is None else torch.as_tensor(obs_loc).float()
+        scale = torch.ones(obs_dim) if obs_scale is None else torch.as_tensor(obs_scale).float()
+        for name, value in (("obs_loc", loc), ("obs_scale", scale)):
+            if value.shape != (obs_dim,):
+                raise ValueError(f"{name} must be shaped ({obs_dim},), got {tuple(value.shape)}.")
+        if (scale <= 0).any():
+            raise ValueError("obs_scale must be > 0 everywhere.")
+        self.register_buffer("obs_loc", loc)
+        self.register_buffer("obs_scale", scale)
+        task_features = 0
+        if self.task_count and task_encoding == "learned":
+            self.task_embedding = nn.Embedding(self.task_count, task_dim)
+            task_features = task_dim
+        elif self.task_count:
+            task_features = self.task_count
+        self.mlp = MLP(
+            in_features=obs_dim + task_features,
+            out_features=hidden,
+            num_cells=[hidden],
+            activation_class=nn.ReLU,
+            activate_last_layer=True,
+        )
+
+    def forward(self, observation: torch.Tensor, task: torch.Tensor | None = None) -> torch.Tensor:
+        x = (observation - self.obs_loc) / self.obs_scale
+        if self.task_count:
+            if task.shape[-1:] == (1,) and task.dim() == observation.dim():
+                task = task.squeeze(-1)
+            task = task.long()
+            if task.shape != observation.shape[:-1]:
+                raise ValueError(
+                    f"the task id must be shaped {tuple(observation.shape[:-1])} (or with a "
+                    f"trailing 1), got {tuple(task.shape)}."
+                )
+            if task.numel() and (task.min() < 0 or task.max() >= self.task_count):
+                raise ValueError(
+                    f"task ids must lie in [0, {self.task_count}), got range "
+                    f"[{int(task.min())}, {int(task.max())}]."
+                )
+            if self.task_encoding == "learned":
+                encoding = self.task_embedding(task)
+            else:
+                encoding = F.one_hot(task, self.task_count).to(x.dtype)
+            x = torch.cat([x, encoding], dim=-1)
+        return self.mlp(x)
+
+
+class RegressionHead(nn.Module):
+    """An MLP from features ``[*B, F]`` to a chunk ``[*B, H, D]``."""
+
+    def __init__(
+        self, in_features: int, horizon: int, action_dim: int, *, num_cells: Sequence[int] = (256,)
+    ) -> None:
+        super().__init__()
+        self.horizon, self.action_dim = int(horizon), int(action_dim)
+        self.mlp = MLP(
+            in_features=in_features,
+            out_features=self.horizon * self.action_dim,
+            num_cells=list(num_cells),
+            activation_class=nn.ReLU,
+        )
+
+    def forward(self, features: torch.Tensor) -> torch.Tensor:
+        return self.mlp(features).unflatten(-1, (self.horizon, self.action_dim))
+
+
+class ChunkPolicy(TensorDictModuleBase):
+    r"""A chunk policy for state observations, shaped like BAKU: encoder, trunk, action head.
+
+    ``features = trunk(encoder(normalise(observation), task))`` and
+    ``chunk = head(features)``. The features are written beside the chunk so that a
+    :class:`~autospeed_rl.modules.RatioHead` can read them; the head is decoupled from
+    the trunk so that a generative head can take the regression head's place.
+
+    Reads ``observation_key`` ``[*B, obs_dim]`` (and ``task_key`` ``[*B]`` or ``[*B, 1]``
+    when ``task_count > 0``); writes ``chunk_key`` ``[*B, H, D]`` and ``features_key``
+    ``[*B, feature_dim]``.
+
+    Args:
+        obs_dim, action_dim, horizon: sizes of the state, the action and the chunk.
+
+    Keyword Args:
+        head: the action head, a module from features to ``[*B, H, D]``. Defaults to a
+            :class:`RegressionHead`.
+        hidden: encoder width. Defaults to 256.
+        feature_dim: trunk output size. Defaults to 256.
+        trunk_cells: trunk hidden sizes. Defaults to ``(256,)``.
+        task_count, task_encoding, task_dim, obs_loc, obs_scale: see :class:`StateEncoder`.
+        observation_key, task_key, chunk_key, features_key: the keys.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> policy = ChunkPolicy(obs_dim=39, action_dim=4, horizon=16, task_count=10)
+        >>> td = TensorDict({"observation": torch.randn(8, 39), "task": torch.arange(8)}, [8])
+        >>> td = policy(td)
+        >>> td["vla_action", "chunk"].shape, td["features"].shape
+        (torch.Size([8, 16, 4]), torch.Size([8, 256]))
+    """
+
+    def __init__(
+        self,
+        obs_dim: int,
+        action_dim: int,
+        horizon: int,
+        *,
+        head: nn.Module | None = None,
+        hidden: int = 256,
+        feature_dim: int = 256,
+        trunk_cells: Sequence[int] = (256,),
+        task_count: int = 0,
+        task_encoding: str = "learned",
+        task_dim: int = 32,
+        obs_loc: torch.Tensor | None = None,
+        obs_scale: torch.Tensor | None = None,
+        observation_key: NestedKey = OBSERVATION_KEY,
+        task_key: NestedKey = TASK_KEY,
+        chunk_key: NestedKey = ACTION_CHUNK_KEY,
+        features_key: NestedKey = FEATURES_KEY,
+    ) -> None:
+        super().__init__()
+        self.obs_dim, self.action_dim, self.horizon = int(obs_dim), int(action_dim), int(horizon)
+        self.feature_dim = int(feature_dim)
+        self.observation_key, self.task_key = observation_key, task_key
+        self.chunk_key, self.features_key = chunk_key, features_key
+        self.encoder = StateEncoder(
+            obs_dim,
+            hidden,
+            task_count=task_count,
+            task_encoding=task_encoding,
+            task_dim=task_dim,
+            obs_loc=obs_loc,
+            obs_scale=obs_scale,
+        )
+        self.trunk = MLP(
+            in_features=hidden,
+            out_features=self.feature_dim,
+            num_cells=list(trunk_cells),
+            activation_class=nn.ReLU,
+            activate_last_layer=True,
+        )
+        self.head = RegressionHead(self.feature_dim, horizon, action_dim) if head is None else head
+        self.in_keys = [observation_key] + ([task_key] if task_count else [])
+        self.out_keys = [chunk_key, features_key]
+
+    @property
+    def task_count(self) -> int:
+        return self.encoder.task_count
+
+    def features(self, tensordict: TensorDictBase) -> torch.Tensor:
+        """The latent features ``[*B, feature_dim]`` of the observations in ``tensordict``."""
+        observation = tensordict.get(self.observation_key, default=None)
+        if observation is None:
+            raise KeyError(
+                f"{type(self).__name__}: the observation {self.observation_key!r} is missing."
+            )
+        if observation.shape[-1:] != (self.obs_dim,):
+            raise ValueError(
+                f"{type(self).__name__}: {self.observation_key!r} must be shaped "
+                f"[*B, {self.obs_dim}], got {tuple(observation.shape)}."
+            )
+        task = None
+        if self.task_count:
+            task = tensordict.get(self.task_key, default=None)
+            if task is None:
+                raise KeyError(
+                    f"{type(self).__name__}: the task id {self.task_key!r} is missing "
+                    f"(the policy was built with task_count={self.task_count})."
+                )
+        return self.trunk(self.encoder(observation, task))
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        features = self.features(tensordict)
+        tensordict.set(self.chunk_key, self.head(features))
+        tensordict.set(self.features_key, features)
+        return tensordict

@@ -1,0 +1,328 @@
+"""AutoSpeedLoss: train a chunk policy on the cheapest of M retimed targets, and its ratio head."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from tensordict import TensorDict, TensorDictBase, TensorDictParams
+from tensordict.nn import TensorDictModuleBase
+from tensordict.utils import NestedKey
+from torchrl.data.vla import ACTION_CHUNK_KEY
+from torchrl.objectives.common import LossModule
+
+from autospeed_rl.keys import (
+    CANDIDATES_IS_PAD_KEY,
+    CANDIDATES_KEY,
+    FEASIBLE_KEY,
+    RATIO_LOGITS_KEY,
+)
+from autospeed_rl.objectives.selection import (
+    ERROR_SPACES,
+    check_cost_denominator,
+    chunk_errors,
+    composite_cost,
+    select_candidates,
+)
+from autospeed_rl.retiming import check_finite, check_ratios
+
+__all__ = ["AutoSpeedLoss"]
+
+_REDUCTIONS = ("none", "mean", "sum")
+
+
+class AutoSpeedLoss(LossModule):
+    r"""AutoSpeed's multi-target selective loss for a chunk policy, with its ratio head.
+
+    The replay buffer supplies ``M`` candidate targets per sample (the demonstrated
+    future retimed at ratios ``r_1..r_M`` by :class:`~autospeed_rl.transforms.SpeedCandidates`).
+    The policy runs once; each candidate gets its error ``E_m``
+    (:func:`~autospeed_rl.objectives.chunk_errors`, over valid steps only) and the
+    composite cost
+
+    .. math::
+
+        J_m = \frac{E_m}{w + \log(H r_m)}, \qquad
+        m^\star = \arg\min_{m \text{ feasible}} J_m,
+
+    and the policy trains on candidate ``m*`` alone: ``loss_policy = E_{m*}``. The choice
+    carries no gradient. The ratio head, when given, learns to predict ``m*`` from the
+    policy's features: ``loss_ratio = ratio_coef * CE(logits, m*)``. With ``ratios=[1.0]``
+    this is exactly MSE behaviour cloning on the demonstration: the vanilla baseline
+    runs the same code path.
+
+    Candidates with no valid step (only possible for delta dims at the very end of an
+    episode) are treated as infeasible; a row with no feasible candidate trains on the
+    ratio closest to 1.
+
+    Reads: the policy's ``in_keys`` (``"observation"``, ...), ``candidates``
+    ``[*B, M, H, D]``, and optionally ``candidates_is_pad`` ``[*B, M, H]`` and
+    ``feasible`` ``[*B, M]`` (absent: all valid / all feasible). The input tensordict is
+    left unchanged.
+
+    Writes (``reduction="mean"`` or ``"sum"``: scalars; ``"none"``: ``[*B]``):
+    ``loss_policy`` and, with a ratio head, ``loss_ratio``. Diagnostics, detached and
+    without the ``loss_`` prefix (trainers sum every ``loss_*`` entry):
+    ``selected_index`` ``[*B]`` long, ``selected_ratio`` ``[*B]``, ``candidate_errors``
+    ``[*B, M]``, ``cost`` ``[*B, M]``, ``selected_ratio_mean`` scalar,
+    ``selection_histogram`` ``[M]`` (the fraction of samples that selected each ratio)
+    and, with a ratio head, ``ratio_accuracy`` (how often its arg-max is ``m*``).
+
+    Args:
+        policy: a TensorDictModule writing the predicted chunk ``[*B, H, D]`` at
+            ``action_chunk`` (and the features its ratio head reads), e.g.
+            :class:`~autospeed_rl.modules.ChunkPolicy`.
+        ratio_head: a TensorDictModule reading the policy's output and writing
+            ``ratio_logits`` ``[*B, M]``, e.g. :class:`~autospeed_rl.modules.RatioHead`.
+
+    Keyword Args:
+        ratios: the ``M`` ratios, in the candidates' order.
+        horizon: ``H``.
+        w: the style constant of the cost (smaller: more aggressive). ``w + log(H r_min)``
+            must be > 0.
+        ratio_coef: weight of ``loss_ratio``.
+        error_space: ``"action"`` (the paper's raw MSE), ``"unit"`` or ``"path"``: how delta
+            dims are compared, see :func:`~autospeed_rl.objectives.chunk_errors`.
+        delta_dims: indices of the delta action dims.
+        reduction: ``"none"`` | ``"mean"`` | ``"sum"`` over the batch.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from autospeed_rl.modules import ChunkPolicy, RatioHead
+        >>> ratios = [0.8, 1.0, 1.5]
+        >>> policy = ChunkPolicy(obs_dim=6, action_dim=2, horizon=4)
+        >>> loss_fn = AutoSpeedLoss(
+        ...     policy, RatioHead(policy.feature_dim, ratios), ratios=ratios, horizon=4
+        ... )
+        >>> candidates = torch.randn(5, 3, 4, 2)  # [B, M, H, D], e.g. from SpeedCandidates
+        >>> td = TensorDict(
+        ...     {"observation": torch.randn(5, 6), ("autospeed", "candidates"): candidates}, [5]
+        ... )
+        >>> losses = loss_fn(td)
+        >>> (losses["loss_policy"] + losses["loss_ratio"]).backward()
+        >>> losses["selected_index"].shape, losses["selection_histogram"].shape
+        (torch.Size([5]), torch.Size([3]))
+    """
+
+    @dataclass
+    class _AcceptedKeys:
+        """Configurable tensordict keys of :class:`AutoSpeedLoss`.
+
+        Attributes:
+            candidates (NestedKey): the M targets ``[*B, M, H, D]``.
+                Default ``("autospeed", "candidates")``.
+            candidates_is_pad (NestedKey): their pad mask ``[*B, M, H]``.
+                Default ``("autospeed", "candidates_is_pad")``.
+            feasible (NestedKey): their feasibility ``[*B, M]``.
+                Default ``("autospeed", "feasible")``.
+            action_chunk (NestedKey): the chunk the policy predicts ``[*B, H, D]``.
+                Default ``("vla_action", "chunk")``.
+            ratio_logits (NestedKey): what the ratio head writes ``[*B, M]``.
+                Default ``("autospeed", "ratio_logits")``.
+        """
+
+        candidates: NestedKey = CANDIDATES_KEY
+        candidates_is_pad: NestedKey = CANDIDATES_IS_PAD_KEY
+        feasible: NestedKey = FEASIBLE_KEY
+        action_chunk: NestedKey = ACTION_CHUNK_KEY
+        ratio_logits: NestedKey = RATIO_LOGITS_KEY
+
+    default_keys = _AcceptedKeys()
+
+    policy: TensorDictModuleBase
+    policy_params: TensorDictParams
+    target_policy_params: TensorDictParams
+    ratio_head: TensorDictModuleBase | None
+    ratio_head_params: TensorDictParams | None
+    target_ratio_head_params: TensorDictParams | None
+
+    def __init__(
+        self,
+        policy: TensorDictModuleBase,
+        ratio_head: TensorDictModuleBase | None = None,
+        *,
+        ratios: Sequence[float] | torch.Tensor,
+        horizon: int,
+        w: float = 0.0,
+        ratio_coef: float = 1.0,
+        error_space: str = "action",
+        delta_dims: Sequence[int] | None = None,
+        reduction: str = "mean",
+    ) -> None:
+        self._in_keys = None
+        self._out_keys = None
+        super().__init__()
+        ratio_values = check_ratios(ratios)
+        if int(horizon) != horizon or horizon < 1:
+            raise ValueError(f"horizon must be an integer >= 1, got {horizon}.")
+        check_cost_denominator(ratio_values, horizon, w)
+        if error_space not in ERROR_SPACES:
+            raise ValueError(f"error_space must be one of {ERROR_SPACES}, got {error_space!r}.")
+        if reduction not in _REDUCTIONS:
+            raise ValueError(f"reduction must be one of {_REDUCTIONS}, got {reduction!r}.")
+        self._ratio_values = ratio_values
+        self.register_buffer("ratios", torch.tensor(ratio_values))
+        self.horizon = int(horizon)
+        self.w = float(w)
+        self.ratio_coef = float(ratio_coef)
+        self.error_space = error_space
+        self.delta_dims = None if delta_dims is None else [int(d) for d in delta_dims]
+        self.reduction = reduction
+        self.convert_to_functional(policy, "policy")
+        if ratio_head is not None:
+            self.convert_to_functional(ratio_head, "ratio_head")
+        else:
+            self.ratio_head = None
+
+    def _forward_value_estimator_keys(self, **kwargs) -> None:
+        self._in_keys = None  # rebuilt from the renamed keys on next access
+
+    @property
+    def in_keys(self) -> list[NestedKey]:
+        if self._in_keys is None:
+            keys = self.tensor_keys
+            self._in_keys = [
+                *self.policy.in_keys,
+                keys.candidates,
+                keys.candidates_is_pad,
+                keys.feasible,
+            ]
+        return self._in_keys
+
+    @in_keys.setter
+    def in_keys(self, value) -> None:
+        self._in_keys = value
+
+    @property
+    def out_keys(self) -> list[str]:
+        if self._out_keys is None:
+            ratio = ["loss_ratio", "ratio_accuracy"] if self.ratio_head is not None else []
+            self._out_keys = [
+                "loss_policy",
+                *ratio,
+                "selected_index",
+                "selected_ratio",
+                "candidate_errors",
+                "cost",
+                "selected_ratio_mean",
+                "selection_histogram",
+            ]
+        return self._out_keys
+
+    @out_keys.setter
+    def out_keys(self, value) -> None:
+        self._out_keys = value
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDict:
+        keys = self.tensor_keys
+        candidates, pad, feasible = self._candidates(tensordict)
+        policy_input = tensordict.select(*self.policy.in_keys, strict=False).copy()
+        missing = [k for k in self.policy.in_keys if k not in policy_input.keys(True)]
+        if missing:
+            raise KeyError(f"{type(self).__name__}: the policy's input {missing} is missing.")
+        with self.policy_params.to_module(self.policy):
+            policy_output = self.policy(policy_input)
+        prediction = policy_output.get(keys.action_chunk)
+        if prediction.shape != candidates.shape[:-3] + candidates.shape[-2:]:
+            raise ValueError(
+                f"{type(self).__name__}: the policy's chunk {keys.action_chunk!r} is shaped "
+                f"{tuple(prediction.shape)} but the candidates {keys.candidates!r} are "
+                f"{tuple(candidates.shape)}: expected [*B, H, D] = "
+                f"{tuple(candidates.shape[:-3] + candidates.shape[-2:])}."
+            )
+
+        errors = chunk_errors(
+            prediction,
+            candidates,
+            pad,
+            ratios=self._ratio_values,
+            delta_dims=self.delta_dims,
+            error_space=self.error_space,
+        )
+        cost = composite_cost(errors.detach(), self._ratio_values, self.horizon, self.w)
+        if pad is not None:
+            feasible = feasible & ~pad.all(dim=-1)
+        index = select_candidates(cost, feasible, ratios=self._ratio_values)
+        loss_policy = errors.gather(-1, index.unsqueeze(-1)).squeeze(-1)
+
+        num = len(self._ratio_values)
+        selected_ratio = self.ratios[index]
+        out = {
+            "loss_policy": self._reduce(loss_policy),
+            "selected_index": index,
+            "selected_ratio": selected_ratio,
+            "candidate_errors": errors.detach(),
+            "cost": cost,
+            "selected_ratio_mean": selected_ratio.mean(),
+            "selection_histogram": torch.bincount(index.flatten(), minlength=num).to(
+                selected_ratio.dtype
+            )
+            / max(index.numel(), 1),
+        }
+        if self.ratio_head is not None:
+            with self.ratio_head_params.to_module(self.ratio_head):
+                logits = self.ratio_head(policy_output).get(keys.ratio_logits)
+            if logits.shape != index.shape + (num,):
+                raise ValueError(
+                    f"{type(self).__name__}: the ratio head's {keys.ratio_logits!r} must be "
+                    f"shaped {tuple(index.shape + (num,))}, got {tuple(logits.shape)}."
+                )
+            cross_entropy = F.cross_entropy(
+                logits.flatten(0, -2), index.flatten(), reduction="none"
+            ).view(index.shape)
+            out["loss_ratio"] = self.ratio_coef * self._reduce(cross_entropy)
+            out["ratio_accuracy"] = (logits.detach().argmax(-1) == index).float().mean()
+        return TensorDict(out, batch_size=[])
+
+    def _candidates(
+        self, tensordict: TensorDictBase
+    ) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor]:
+        """Reads and checks the candidates, their pad mask and their feasibility."""
+        keys = self.tensor_keys
+        candidates = tensordict.get(keys.candidates, default=None)
+        if candidates is None:
+            raise KeyError(
+                f"{type(self).__name__}: the candidates {keys.candidates!r} are missing "
+                "(build them with SpeedCandidates)."
+            )
+        num = len(self._ratio_values)
+        if candidates.dim() < 3 or candidates.shape[-3] != num:
+            raise ValueError(
+                f"{type(self).__name__}: {keys.candidates!r} must be shaped [*B, M={num}, H, D] "
+                f"for the {num} ratios {list(self._ratio_values)}, got {tuple(candidates.shape)}."
+            )
+        if candidates.shape[-2] != self.horizon:
+            raise ValueError(
+                f"{type(self).__name__}: {keys.candidates!r} has horizon {candidates.shape[-2]} "
+                f"(shape {tuple(candidates.shape)}) but the loss was built with horizon "
+                f"{self.horizon}."
+            )
+        pad = tensordict.get(keys.candidates_is_pad, default=None)
+        if pad is not None and pad.shape != candidates.shape[:-1]:
+            raise ValueError(
+                f"{type(self).__name__}: {keys.candidates_is_pad!r} must be shaped "
+                f"{tuple(candidates.shape[:-1])}, got {tuple(pad.shape)}."
+            )
+        check_finite(
+            candidates if pad is None else candidates.masked_fill(pad.unsqueeze(-1), 0.0),
+            repr(keys.candidates),
+        )
+        feasible = tensordict.get(keys.feasible, default=None)
+        if feasible is None:
+            feasible = torch.ones(candidates.shape[:-2], dtype=torch.bool, device=candidates.device)
+        elif feasible.shape != candidates.shape[:-2]:
+            raise ValueError(
+                f"{type(self).__name__}: {keys.feasible!r} must be shaped "
+                f"{tuple(candidates.shape[:-2])}, got {tuple(feasible.shape)}."
+            )
+        return candidates, pad, feasible
+
+    def _reduce(self, value: torch.Tensor) -> torch.Tensor:
+        if self.reduction == "mean":
+            return value.mean()
+        if self.reduction == "sum":
+            return value.sum()
+        return value

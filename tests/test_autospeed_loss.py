@@ -1,0 +1,212 @@
+"""AutoSpeedLoss: selection, masking, vanilla equivalence, reductions, gradients, errors."""
+
+import pytest
+import torch
+import torch.nn.functional as F
+from tensordict import TensorDict
+from tensordict.nn import TensorDictModuleBase
+from torch import nn
+
+from autospeed_rl.modules import ChunkPolicy, RatioHead
+from autospeed_rl.objectives import AutoSpeedLoss
+from autospeed_rl.transforms import SpeedCandidates
+
+RATIOS = [0.8, 1.0, 1.5, 2.0]
+H, D = 6, 3
+
+
+class StubPolicy(TensorDictModuleBase):
+    """Predicts a fixed chunk (plus a trainable offset, so gradients have somewhere to go)."""
+
+    def __init__(self, chunk: torch.Tensor) -> None:
+        super().__init__()
+        self.register_buffer("chunk", chunk)
+        self.offset = nn.Parameter(torch.zeros(()))
+        self.in_keys = ["observation"]
+        self.out_keys = [("vla_action", "chunk"), "features"]
+
+    def forward(self, tensordict):
+        tensordict.set(("vla_action", "chunk"), self.chunk + self.offset)
+        tensordict.set("features", tensordict.get("observation"))
+        return tensordict
+
+
+def data(batch=(5,), seed=0):
+    gen = torch.Generator().manual_seed(seed)
+    return TensorDict(
+        {
+            "observation": torch.randn(*batch, 4, generator=gen),
+            ("autospeed", "candidates"): torch.randn(*batch, len(RATIOS), H, D, generator=gen),
+        },
+        list(batch),
+    )
+
+
+def test_a_policy_that_outputs_one_candidate_selects_it_unless_infeasible():
+    td = data()
+    for target in range(len(RATIOS)):
+        policy = StubPolicy(td["autospeed", "candidates"][:, target].clone())
+        loss_fn = AutoSpeedLoss(policy, ratios=RATIOS, horizon=H)
+        out = loss_fn(td)
+        assert out["selected_index"].tolist() == [target] * 5
+        assert out["loss_policy"].item() == 0.0
+        feasible = torch.ones(5, len(RATIOS), dtype=torch.bool)
+        feasible[:, target] = False
+        out = loss_fn(td.clone().set(("autospeed", "feasible"), feasible))
+        assert (out["selected_index"] != target).all()
+        # among the others it is the cheapest by brute force
+        cost = out["cost"].clone()
+        cost[:, target] = float("inf")
+        assert out["selected_index"].tolist() == cost.argmin(-1).tolist()
+
+
+def test_a_huge_value_on_a_padded_step_changes_nothing():
+    td = data()
+    pad = torch.zeros(5, len(RATIOS), H, dtype=torch.bool)
+    pad[:, 2:, 4:] = True
+    td["autospeed", "candidates_is_pad"] = pad
+    loud = td.clone()
+    loud["autospeed", "candidates"][pad] = 1e30
+    policy = ChunkPolicy(4, D, H, hidden=16, feature_dim=16, trunk_cells=(16,))
+    loss_fn = AutoSpeedLoss(policy, RatioHead(16, RATIOS), ratios=RATIOS, horizon=H)
+    quiet, noisy = loss_fn(td), loss_fn(loud)
+    for key in ("loss_policy", "loss_ratio", "candidate_errors", "cost", "selected_index"):
+        torch.testing.assert_close(quiet[key], noisy[key])
+
+
+def test_vanilla_is_plain_mse_behaviour_cloning():
+    td = data()
+    target = td["autospeed", "candidates"][:, 1:2]  # one candidate: the demonstration
+    vanilla_td = td.clone().set(("autospeed", "candidates"), target)
+    policy = ChunkPolicy(4, D, H, hidden=16, feature_dim=16, trunk_cells=(16,))
+    loss = AutoSpeedLoss(policy, ratios=[1.0], horizon=H)(vanilla_td)["loss_policy"]
+    reference = F.mse_loss(policy(td.clone())["vla_action", "chunk"], target[:, 0])
+    torch.testing.assert_close(loss, reference)
+    (grad_ours,) = torch.autograd.grad(loss, policy.head.mlp[-1].weight)
+    (grad_ref,) = torch.autograd.grad(reference, policy.head.mlp[-1].weight)
+    torch.testing.assert_close(grad_ours, grad_ref)
+
+
+def test_reductions_and_multi_dim_batches():
+    td = data(batch=(3, 4))
+    policy = ChunkPolicy(4, D, H, hidden=16, feature_dim=16, trunk_cells=(16,))
+    head = RatioHead(16, RATIOS)
+    outs = {
+        r: AutoSpeedLoss(policy, head, ratios=RATIOS, horizon=H, reduction=r)(td)
+        for r in ("none", "mean", "sum")
+    }
+    none = outs["none"]
+    assert none["loss_policy"].shape == (3, 4) and none["loss_ratio"].shape == (3, 4)
+    assert none["selected_index"].shape == (3, 4) and none["selected_index"].dtype == torch.long
+    assert none["candidate_errors"].shape == (3, 4, len(RATIOS))
+    for key in ("loss_policy", "loss_ratio"):
+        torch.testing.assert_close(outs["mean"][key], none[key].mean())
+        torch.testing.assert_close(outs["sum"][key], none[key].sum())
+    # the selected loss is the selected candidate's error, element by element
+    picked = none["candidate_errors"].gather(-1, none["selected_index"][..., None])[..., 0]
+    torch.testing.assert_close(none["loss_policy"].detach(), picked)
+    expected_ratio = torch.tensor(RATIOS)[none["selected_index"]]
+    torch.testing.assert_close(none["selected_ratio"], expected_ratio)
+    histogram = torch.bincount(none["selected_index"].flatten(), minlength=len(RATIOS)) / 12
+    torch.testing.assert_close(outs["mean"]["selection_histogram"], histogram)
+    torch.testing.assert_close(outs["mean"]["selected_ratio_mean"], expected_ratio.mean())
+    # cross-entropy by hand
+    logits = head(policy(td.clone()))["autospeed", "ratio_logits"]
+    ce = -logits.log_softmax(-1).gather(-1, none["selected_index"][..., None])[..., 0]
+    torch.testing.assert_close(none["loss_ratio"], ce)
+
+
+def test_gradients_reach_policy_and_ratio_head_and_input_is_unchanged():
+    td = data()
+    before = td.clone()
+    policy = ChunkPolicy(4, D, H, hidden=16, feature_dim=16, trunk_cells=(16,))
+    head = RatioHead(16, RATIOS)
+    loss_fn = AutoSpeedLoss(policy, head, ratios=RATIOS, horizon=H, ratio_coef=0.5)
+    out = loss_fn(td)
+    (out["loss_policy"] + out["loss_ratio"]).backward()
+    for name, param in [*policy.named_parameters(), *head.named_parameters()]:
+        assert param.grad is not None and param.grad.abs().sum() > 0, name
+    assert not out["candidate_errors"].requires_grad and not out["cost"].requires_grad
+    assert set(td.keys(True)) == set(before.keys(True))
+    assert (td == before).all()
+    assert [k for k in out.keys() if k.startswith("loss_")] == ["loss_policy", "loss_ratio"]
+
+
+def test_set_keys_renames_what_the_loss_reads():
+    td = data()
+    td.rename_key_(("autospeed", "candidates"), "targets")
+    policy = ChunkPolicy(4, D, H, hidden=16, feature_dim=16, trunk_cells=(16,))
+    loss_fn = AutoSpeedLoss(policy, ratios=RATIOS, horizon=H)
+    with pytest.raises(KeyError, match="candidates"):
+        loss_fn(td)
+    loss_fn.set_keys(candidates="targets")
+    assert "targets" in loss_fn.in_keys
+    assert loss_fn(td)["loss_policy"].shape == ()
+
+
+def test_bad_inputs_are_named():
+    policy = ChunkPolicy(4, D, H, hidden=16, feature_dim=16, trunk_cells=(16,))
+    loss_fn = AutoSpeedLoss(policy, ratios=RATIOS, horizon=H)
+    td = data()
+    with pytest.raises(ValueError, match=r"M=4.*got \(5, 3, 6, 3\)"):
+        loss_fn(td.clone().set(("autospeed", "candidates"), torch.randn(5, 3, H, D)))
+    with pytest.raises(ValueError, match="horizon 5"):
+        loss_fn(td.clone().set(("autospeed", "candidates"), torch.randn(5, 4, 5, D)))
+    with pytest.raises(ValueError, match=r"\(5, 6, 3\) but the candidates .* \(5, 4, 6, 2\)"):
+        loss_fn(td.clone().set(("autospeed", "candidates"), torch.randn(5, 4, H, 2)))
+    with pytest.raises(KeyError, match="observation"):
+        loss_fn(td.clone().exclude("observation"))
+    with pytest.raises(ValueError, match="candidates_is_pad"):
+        loss_fn(td.clone().set(("autospeed", "candidates_is_pad"), torch.zeros(5, 4)))
+    with pytest.raises(ValueError, match="feasible"):
+        loss_fn(td.clone().set(("autospeed", "feasible"), torch.ones(5, 3, dtype=torch.bool)))
+    bad = td.clone()
+    bad["autospeed", "candidates"][2, 1, 3, 0] = float("nan")
+    with pytest.raises(ValueError, match=r"candidates.*nan at index \(2, 1, 3, 0\)"):
+        loss_fn(bad)
+    with pytest.raises(ValueError, match="must be > 0"):
+        AutoSpeedLoss(policy, ratios=[0.5, 1.0], horizon=1)
+    with pytest.raises(ValueError, match="error_space"):
+        AutoSpeedLoss(policy, ratios=RATIOS, horizon=H, error_space="speed")
+    with pytest.raises(ValueError, match="reduction"):
+        AutoSpeedLoss(policy, ratios=RATIOS, horizon=H, reduction="avg")
+
+
+def region_batch(transform: SpeedCandidates, n: int, region: str | None = None) -> TensorDict:
+    """Region A (x < 0): a smooth future, predictable from the observation far ahead.
+    Region B (x > 0): the same, but from step 3 on it is buried in fresh noise."""
+    obs = torch.rand(n, 2) * 2 - 1
+    if region is not None:
+        obs[:, 0] = obs[:, 0].abs() * (1.0 if region == "B" else -1.0)
+    t = torch.arange(transform.window_length).float()
+    window = torch.stack(
+        [torch.sin(2 * obs[:, :1] + 0.15 * t), torch.cos(2 * obs[:, 1:] + 0.1 * t)], dim=-1
+    )
+    noisy = (obs[:, 0] > 0)[:, None, None] & (t >= 3)[None, :, None]
+    window = window + noisy * torch.randn_like(window)
+    return transform(TensorDict({"observation": obs, ("vla_action", "chunk"): window}, [n]))
+
+
+@pytest.mark.slow
+def test_ratio_head_learns_fast_where_the_future_is_predictable_and_slow_where_not():
+    torch.manual_seed(0)
+    ratios, horizon = [0.5, 1.0, 2.0], 8
+    transform = SpeedCandidates(ratios, horizon)
+    policy = ChunkPolicy(2, 2, horizon, hidden=64, feature_dim=64, trunk_cells=(64,))
+    head = RatioHead(64, ratios, num_cells=(64,))
+    loss_fn = AutoSpeedLoss(policy, head, ratios=ratios, horizon=horizon)
+    optimizer = torch.optim.Adam(loss_fn.parameters(), lr=1e-3)
+    for _ in range(800):
+        losses = loss_fn(region_batch(transform, 256))
+        (losses["loss_policy"] + losses["loss_ratio"]).backward()
+        optimizer.step()
+        optimizer.zero_grad()
+    with torch.no_grad():
+        picked = {
+            region: head(policy(region_batch(transform, 1000, region)))["autospeed", "ratio"]
+            for region in "AB"
+        }
+    fast_in_a = (picked["A"] == 2.0).float().mean().item()
+    slow_in_b = (picked["B"] == 0.5).float().mean().item()
+    print(f"ratio head: r=2.0 in A {fast_in_a:.3f}, r=0.5 in B {slow_in_b:.3f}")
+    assert fast_in_a > 0.8 and slow_in_b > 0.8

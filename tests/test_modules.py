@@ -1,0 +1,67 @@
+"""RatioHead and ChunkPolicy: shapes, normalisation, task conditioning, bad input."""
+
+import numpy as np
+import pytest
+import torch
+from tensordict import TensorDict
+
+from autospeed_rl.modules import ChunkPolicy, RatioHead, observation_stats
+
+
+def test_ratio_head_writes_the_ratio_of_the_argmax_class():
+    ratios = [0.8, 1.0, 1.6]
+    head = RatioHead(5, ratios)
+    td = head(TensorDict({"features": torch.randn(2, 7, 5)}, [2, 7]))
+    logits = td["autospeed", "ratio_logits"]
+    assert logits.shape == (2, 7, 3) and td["autospeed", "ratio"].shape == (2, 7, 1)
+    for b in range(2):
+        for t in range(7):
+            best = max(range(3), key=lambda m: logits[b, t, m].item())
+            assert td["autospeed", "ratio"][b, t, 0].item() == pytest.approx(ratios[best])
+
+
+def test_observation_stats_match_numpy_and_guard_constant_dims():
+    obs = torch.randn(500, 4) * torch.tensor([1.0, 3.0, 0.0, 0.5]) + 2.0
+    loc, scale = observation_stats(obs)
+    np.testing.assert_allclose(loc.numpy(), obs.numpy().mean(0), rtol=1e-5, atol=1e-5)
+    expected = obs.numpy().astype(np.float64).std(0)
+    expected[2] = 1.0  # a constant dim is not divided by zero
+    np.testing.assert_allclose(scale.numpy(), expected, rtol=1e-5)
+
+
+def test_policy_normalises_with_the_given_statistics():
+    loc, scale = torch.tensor([1.0, -2.0, 0.5]), torch.tensor([2.0, 0.5, 4.0])
+    policy = ChunkPolicy(3, 2, 4, obs_loc=loc, obs_scale=scale)
+    plain = ChunkPolicy(3, 2, 4)
+    plain.load_state_dict(
+        {k: v for k, v in policy.state_dict().items() if "obs_" not in k}, strict=False
+    )
+    obs = torch.randn(6, 3)
+    ours = policy(TensorDict({"observation": obs}, [6]))["vla_action", "chunk"]
+    ref = plain(TensorDict({"observation": (obs - loc) / scale}, [6]))["vla_action", "chunk"]
+    torch.testing.assert_close(ours, ref)
+
+
+@pytest.mark.parametrize("encoding", ["learned", "onehot"])
+def test_task_conditioning(encoding):
+    policy = ChunkPolicy(5, 2, 4, task_count=3, task_encoding=encoding)
+    assert policy.in_keys == ["observation", "task"]
+    obs = torch.randn(1, 5).expand(3, 5)
+    td = policy(TensorDict({"observation": obs, "task": torch.arange(3).view(3, 1)}, [3]))
+    chunks = td["vla_action", "chunk"]
+    assert chunks.shape == (3, 4, 2)
+    assert not torch.allclose(chunks[0], chunks[1])  # the same state, another task
+    with pytest.raises(KeyError, match="task"):
+        policy(TensorDict({"observation": obs}, [3]))
+    with pytest.raises(ValueError, match=r"\[0, 3\)"):
+        policy(TensorDict({"observation": obs, "task": torch.tensor([0, 1, 3])}, [3]))
+
+
+def test_policy_bad_observation():
+    policy = ChunkPolicy(5, 2, 4)
+    with pytest.raises(KeyError, match="observation"):
+        policy(TensorDict({"state": torch.randn(2, 5)}, [2]))
+    with pytest.raises(ValueError, match=r"\[\*B, 5\], got \(2, 4\)"):
+        policy(TensorDict({"observation": torch.randn(2, 4)}, [2]))
+    with pytest.raises(ValueError, match="obs_scale"):
+        ChunkPolicy(3, 2, 4, obs_scale=torch.tensor([1.0, 0.0, 1.0]))
