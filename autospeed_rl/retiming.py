@@ -342,13 +342,19 @@ def _check_horizon(horizon: int) -> None:
         raise ValueError(f"horizon must be an integer >= 1, got {horizon}.")
 
 
-def check_finite(tensor: torch.Tensor, name: str) -> None:
-    """Raises ValueError naming ``name``, the count and the first index of any NaN or inf."""
+def check_finite(tensor: torch.Tensor, name: str, *, ignore: torch.Tensor | None = None) -> None:
+    """Raises ValueError naming ``name``, the count and the first index of any NaN or inf.
+
+    ``ignore``: a bool mask broadcastable to ``tensor`` of entries that may hold anything
+    (padding).
+    """
     # A finite sum proves every element finite and costs a twentieth of isfinite() on CPU;
     # only a non-finite sum (a bad value, or an overflow of huge ones) pays for the full scan.
     if math.isfinite(float(tensor.detach().sum())):
         return
     bad = ~torch.isfinite(tensor)
+    if ignore is not None:
+        bad &= ~ignore
     if bad.any():
         where = tuple(int(i) for i in bad.nonzero()[0])
         raise ValueError(

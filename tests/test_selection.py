@@ -98,10 +98,13 @@ def test_chunk_errors_ignore_what_padded_steps_hold():
     pad = torch.zeros(2, 3, 5, dtype=torch.bool)
     pad[:, :, 3:] = True
     loud = candidates.clone()
-    loud[:, :, 3:] = float("inf")
+    loud[:, :, 3:] = 1e30  # its square overflows float32: masked all the same
     for space in ("action", "unit", "path"):
         kwargs = dict(ratios=[0.8, 1.0, 1.5], delta_dims=[1], error_space=space)
         torch.testing.assert_close(
             chunk_errors(prediction, loud, pad, **kwargs),
             chunk_errors(prediction, candidates, pad, **kwargs),
         )
+        leaf = prediction.clone().requires_grad_()
+        chunk_errors(leaf, loud, pad, **kwargs).sum().backward()
+        assert torch.isfinite(leaf.grad).all()

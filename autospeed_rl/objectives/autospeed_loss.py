@@ -59,8 +59,9 @@ class AutoSpeedLoss(LossModule):
 
     Reads: the policy's ``in_keys`` (``"observation"``, ...), ``candidates``
     ``[*B, M, H, D]``, and optionally ``candidates_is_pad`` ``[*B, M, H]`` and
-    ``feasible`` ``[*B, M]`` (absent: all valid / all feasible). The input tensordict is
-    left unchanged.
+    ``feasible`` ``[*B, M]`` (absent: all valid / all feasible). The candidates must be
+    finite everywhere, padding included (SpeedCandidates fills it); what finite values
+    padded steps hold never matters. The input tensordict is left unchanged.
 
     Writes (``reduction="mean"`` or ``"sum"``: scalars; ``"none"``: ``[*B]``):
     ``loss_policy`` and, with a ratio head, ``loss_ratio``. Diagnostics, detached and
@@ -234,19 +235,23 @@ class AutoSpeedLoss(LossModule):
                 f"{tuple(candidates.shape[:-3] + candidates.shape[-2:])}."
             )
 
-        errors = chunk_errors(
-            prediction,
-            candidates,
-            pad,
-            ratios=self._ratio_values,
-            delta_dims=self.delta_dims,
-            error_space=self.error_space,
-        )
-        cost = composite_cost(errors.detach(), self._ratio_values, self.horizon, self.w)
+        errors_kwargs = dict(delta_dims=self.delta_dims, error_space=self.error_space)
+        # Selection needs every candidate's error but the gradient only the selected one's:
+        # scoring all M without autograd and re-scoring m* with it keeps the backward pass
+        # as cheap as vanilla behaviour cloning's.
+        with torch.no_grad():
+            errors = chunk_errors(prediction, candidates, pad, ratios=self.ratios, **errors_kwargs)
+        cost = composite_cost(errors, self._ratio_values, self.horizon, self.w)
         if pad is not None:
             feasible = feasible & ~pad.all(dim=-1)
         index = select_candidates(cost, feasible, ratios=self._ratio_values)
-        loss_policy = errors.gather(-1, index.unsqueeze(-1)).squeeze(-1)
+        loss_policy = chunk_errors(
+            prediction,
+            _pick(candidates, index),
+            None if pad is None else _pick(pad, index),
+            ratios=self.ratios[index].unsqueeze(-1),
+            **errors_kwargs,
+        ).squeeze(-1)
 
         num = len(self._ratio_values)
         selected_ratio = self.ratios[index]
@@ -254,7 +259,7 @@ class AutoSpeedLoss(LossModule):
             "loss_policy": self._reduce(loss_policy),
             "selected_index": index,
             "selected_ratio": selected_ratio,
-            "candidate_errors": errors.detach(),
+            "candidate_errors": errors,
             "cost": cost,
             "selected_ratio_mean": selected_ratio.mean(),
             "selection_histogram": torch.bincount(index.flatten(), minlength=num).to(
@@ -306,10 +311,8 @@ class AutoSpeedLoss(LossModule):
                 f"{type(self).__name__}: {keys.candidates_is_pad!r} must be shaped "
                 f"{tuple(candidates.shape[:-1])}, got {tuple(pad.shape)}."
             )
-        check_finite(
-            candidates if pad is None else candidates.masked_fill(pad.unsqueeze(-1), 0.0),
-            repr(keys.candidates),
-        )
+        # Padding included: the fused error pass would turn an inf there into nan gradients.
+        check_finite(candidates, repr(keys.candidates))
         feasible = tensordict.get(keys.feasible, default=None)
         if feasible is None:
             feasible = torch.ones(candidates.shape[:-2], dtype=torch.bool, device=candidates.device)
@@ -326,3 +329,13 @@ class AutoSpeedLoss(LossModule):
         if self.reduction == "sum":
             return value.sum()
         return value
+
+
+def _pick(values: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+    """``values[..., index, :, ...]`` per sample, keeping a singleton candidate dim.
+
+    ``values``: ``[*B, M, ...]``; ``index``: ``[*B]``; returns ``[*B, 1, ...]``.
+    """
+    lead = index.dim()
+    gather_index = index.view(*index.shape, 1, *([1] * (values.dim() - lead - 1)))
+    return values.gather(lead, gather_index.expand(*index.shape, 1, *values.shape[lead + 1 :]))

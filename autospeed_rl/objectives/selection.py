@@ -12,6 +12,7 @@ import math
 from collections.abc import Sequence
 
 import torch
+import torch.nn.functional as F
 
 from autospeed_rl.retiming import check_ratios, dims_mask
 
@@ -35,7 +36,9 @@ def chunk_errors(
     ``E_m = sum_{i valid, d} e_{m,i,d}^2 / (n_m D)`` with ``n_m`` the number of valid
     (non-padded) steps of candidate ``m`` (at least 1, so a candidate with no valid step
     has ``E_m = 0``: callers should treat it as infeasible). Padded steps never count,
-    whatever they hold. ``e`` depends on ``error_space`` for the delta dims:
+    whatever finite values they hold; they must be a suffix of each candidate (as
+    :class:`~autospeed_rl.transforms.SpeedCandidates` makes them) for ``"path"``.
+    ``e`` depends on ``error_space`` for the delta dims:
 
     - ``"action"``: ``e = prediction - candidate`` (the paper's raw MSE);
     - ``"unit"``: ``e / r_m`` on delta dims, the error at unit speed: a candidate at
@@ -49,7 +52,9 @@ def chunk_errors(
         pad: ``[*B, M, H]`` bool, True = padded; None = all valid.
 
     Keyword Args:
-        ratios: the ``M`` ratios (needed by ``"unit"``).
+        ratios: the ratio of each candidate (needed by ``"unit"``): ``M`` values, or a
+            tensor ``[*B, M]`` when each sample's candidates have their own (the selected
+            candidate of each sample, say).
         delta_dims: indices of the delta dims (``"unit"`` and ``"path"`` act on them).
         error_space: one of :data:`ERROR_SPACES`.
 
@@ -63,27 +68,39 @@ def chunk_errors(
             f"the prediction {tuple(prediction.shape)} must be [*B, H, D] for candidates "
             f"[*B, M, H, D] = {tuple(candidates.shape)}."
         )
-    error = prediction.unsqueeze(-3) - candidates
-    is_delta = dims_mask(delta_dims, error.shape[-1], device=error.device)
-    if is_delta.any() and error_space == "unit":
+    # The error spaces are linear maps applied to both sides, so that one fused mse_loss
+    # pass computes every candidate's squared error: the loss runs it on [*B, M, H, D].
+    prediction = prediction.unsqueeze(-3)
+    if error_space == "action" or not delta_dims:
+        error_space = "action"  # absolute dims are compared as they are in every space
+    else:
+        is_delta = dims_mask(delta_dims, prediction.shape[-1], device=prediction.device)
+    if error_space == "unit":
         if ratios is None:
             raise ValueError('error_space="unit" needs the ratios.')
-        r = torch.tensor(check_ratios(ratios), dtype=error.dtype, device=error.device)
-        error = torch.where(is_delta, error / r[:, None, None], error)
-    elif is_delta.any() and error_space == "path":
-        error = torch.where(is_delta, error.cumsum(dim=-2), error)
-    squared = error.square()
+        r = torch.as_tensor(ratios, dtype=prediction.dtype, device=prediction.device)
+        if r.shape[-1:] != candidates.shape[-3:-2] or not (r > 0).all():
+            raise ValueError(
+                f"the ratios must be {candidates.shape[-3]} positive values per sample, got "
+                f"{r.tolist()}."
+            )
+        scale = torch.where(is_delta, 1.0 / r[..., None, None], 1.0)
+        prediction, candidates = prediction * scale, candidates * scale
+    elif error_space == "path":
+        prediction = torch.where(is_delta, prediction.cumsum(dim=-2), prediction)
+        candidates = torch.where(is_delta, candidates.cumsum(dim=-2), candidates)
+    squared = F.mse_loss(prediction.expand_as(candidates), candidates, reduction="none").sum(dim=-1)
+    dims = candidates.shape[-1]
     if pad is None:
-        return squared.mean(dim=(-2, -1))
+        return squared.mean(dim=-1) / dims
     if pad.shape != candidates.shape[:-1]:
         raise ValueError(
             f"the candidates' pad mask must be shaped {tuple(candidates.shape[:-1])}, got "
             f"{tuple(pad.shape)}."
         )
-    valid = ~pad.unsqueeze(-1)
-    # where, not a product: a padded step holding inf must not turn the sum into nan.
-    total = torch.where(valid, squared, torch.zeros((), dtype=squared.dtype)).sum(dim=(-2, -1))
-    return total / (valid.sum(dim=(-2, -1)).clamp_min(1) * squared.shape[-1])
+    valid_steps = pad.shape[-1] - pad.sum(dim=-1, dtype=squared.dtype)
+    masked = torch.where(pad, torch.zeros((), dtype=squared.dtype), squared)
+    return masked.sum(dim=-1) / (valid_steps.clamp_min(1) * dims)
 
 
 def composite_cost(

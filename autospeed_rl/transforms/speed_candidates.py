@@ -189,7 +189,7 @@ class SpeedCandidates(Transform):
                 "(the steps past the episode end) and never its first step."
             )
         is_delta = dims_mask(self.delta_dims, window.shape[-1], device=window.device)
-        check_finite(window.masked_fill(pad.unsqueeze(-1), 0.0), repr(self.in_key))
+        check_finite(window, repr(self.in_key), ignore=pad.unsqueeze(-1))
 
         # Fill padded steps so the interpolant never sees what the padding held.
         valid_len = (~pad).sum(-1)
