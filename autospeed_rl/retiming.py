@@ -120,15 +120,21 @@ def _window_length(horizon: int, ratios: tuple[float, ...], delta: bool) -> int:
 def dct_matrix(
     n: int, *, dtype: torch.dtype = torch.float64, device: torch.device | str | None = None
 ) -> torch.Tensor:
-    r"""The orthonormal DCT-II matrix ``[n, n]``.
+    r"""The orthonormal DCT-II matrix ``[n, n]`` (cached: treat it as read-only).
 
     ``D[k, j] = sqrt(2 / n) a_k cos(pi k (j + 0.5) / n)``, so ``D @ x`` equals
     ``scipy.fft.dct(x, type=2, norm="ortho", axis=0)`` and ``D.T`` is its inverse.
     """
     if n < 1:
         raise ValueError(f"the DCT length must be >= 1, got {n}.")
-    samples = torch.arange(n, dtype=torch.float64, device=device)
-    return cosine_basis(samples, n).T.contiguous().to(dtype)
+    return _cached_dct_matrix(int(n), dtype, torch.device(device or "cpu"))
+
+
+@functools.lru_cache(maxsize=64)
+def _cached_dct_matrix(n: int, dtype: torch.dtype, device: torch.device) -> torch.Tensor:
+    with torch.inference_mode(False), torch.no_grad():
+        samples = torch.arange(n, dtype=torch.float64)
+        return cosine_basis(samples, n).T.contiguous().to(dtype=dtype, device=device)
 
 
 def cosine_basis(times: torch.Tensor, n: int) -> torch.Tensor:

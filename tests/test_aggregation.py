@@ -1,0 +1,282 @@
+"""TemporalEnsemble and NTA against ACT's loop and against smooth paths, in real torchrl envs."""
+
+import functools
+
+import numpy as np
+import pytest
+import torch
+from reference import act_temporal_ensemble
+from torchrl.envs import ParallelEnv, SerialEnv, TransformedEnv
+from torchrl.envs.utils import check_env_specs
+
+from autospeed_rl.envs import PointMassEnv
+from autospeed_rl.transforms import NonlinearTemporalAggregation, TemporalEnsemble
+
+H, D = 8, 3
+CHUNK, RATIO, PROGRESS = ("vla_action", "chunk"), ("autospeed", "ratio"), ("autospeed", "progress")
+
+
+def make_env(transform, *, control="absolute", batch_size=(), max_steps=1000):
+    base = PointMassEnv(
+        D, control=control, batch_size=batch_size, max_steps=max_steps, end_on_success=False
+    )
+    return TransformedEnv(base, transform)
+
+
+def path(t: torch.Tensor) -> torch.Tensor:
+    """A smooth demonstration path [..., D] at (fractional) demonstration times t."""
+    t = t.to(torch.float64).unsqueeze(-1)
+    d = torch.arange(D, dtype=torch.float64)
+    return 0.4 * torch.sin(0.05 * t + d) + 0.1 * torch.cos(0.021 * t * (d + 1))
+
+
+class RandomChunks:
+    """A policy emitting random chunks every `every` steps, remembering what it emitted."""
+
+    def __init__(self, batch=(), every=1, ratio=None, seed=0):
+        self.batch, self.every, self.ratio = tuple(batch), every, ratio
+        self.gen = torch.Generator().manual_seed(seed)
+        self.issued, self.step = {}, 0
+
+    def __call__(self, td):
+        if self.step % self.every == 0:
+            chunk = 0.5 * torch.randn(*self.batch, H, D, generator=self.gen)
+            td.set(CHUNK, chunk)
+            if self.ratio is not None:
+                td.set(RATIO, torch.full((*self.batch, 1), self.ratio))
+            self.issued[self.step] = chunk
+        self.step += 1
+        return td
+
+
+@pytest.mark.parametrize("every", [1, 3, 11])
+@pytest.mark.parametrize("decay", [0.0, 0.01, 0.5])
+def test_temporal_ensemble_matches_act_loop(every, decay):
+    env = make_env(TemporalEnsemble(H, decay=decay), batch_size=[2])
+    policy = RandomChunks(batch=[2], every=every)
+    rollout = env.rollout(40, policy, break_when_any_done=False)
+    executed = rollout["next", "executed_action"]
+    for b in range(2):
+        issued = {t: c[b].numpy() for t, c in policy.issued.items()}
+        expected = act_temporal_ensemble(issued, 40, decay)
+        np.testing.assert_allclose(executed[b].numpy(), expected, atol=1e-6)
+
+
+@pytest.mark.parametrize("decay", [0.0, 0.01, 0.5])
+def test_nta_at_unit_ratio_is_act_temporal_ensembling(decay):
+    env = make_env(NonlinearTemporalAggregation(H, decay=decay), batch_size=[2])
+    policy = RandomChunks(batch=[2], ratio=1.0)
+    rollout = env.rollout(30, policy, break_when_any_done=False)
+    for b in range(2):
+        issued = {t: c[b].numpy() for t, c in policy.issued.items()}
+        np.testing.assert_allclose(
+            rollout["next", "executed_action"][b].numpy(),
+            act_temporal_ensemble(issued, 30, decay),
+            atol=1e-6,
+        )
+    np.testing.assert_allclose(rollout[PROGRESS][0, :, 0].numpy(), np.arange(30), atol=1e-9)
+
+
+def path_policy(ratio_at, *, delta=False):
+    """Reads the progress clock and emits the path from there on at the step's own ratio."""
+    step = [0]
+
+    def policy(td):
+        tau = td.get(PROGRESS)[..., 0].to(torch.float64)
+        r = ratio_at(step[0])
+        k = torch.arange(H + 1, dtype=torch.float64)
+        points = path(tau.unsqueeze(-1) + k * r)  # [..., H + 1, D]
+        chunk = points[..., 1:, :] - points[..., :-1, :] if delta else points[..., :H, :]
+        td.set(CHUNK, chunk.float())
+        td.set(RATIO, torch.full((*tau.shape, 1), float(r)))
+        step[0] += 1
+        return td
+
+    return policy
+
+
+@pytest.mark.parametrize("ratio", [0.6, 1.0, 1.7])
+def test_nta_at_constant_ratio_executes_the_path_at_that_speed(ratio):
+    env = make_env(NonlinearTemporalAggregation(H))
+    rollout = env.rollout(60, path_policy(lambda s: ratio), break_when_any_done=False)
+    s = torch.arange(60, dtype=torch.float64)
+    np.testing.assert_allclose(rollout[PROGRESS][:, 0].numpy(), (s * ratio).numpy(), atol=1e-4)
+    np.testing.assert_allclose(
+        rollout["next", "executed_action"].numpy(), path(s * ratio).numpy(), atol=1e-5
+    )
+
+
+def varying_ratio(s):
+    return 1.0 + 0.6 * np.sin(0.15 * s)
+
+
+def test_nta_with_a_varying_ratio_follows_the_path_within_interpolation_error():
+    env = make_env(NonlinearTemporalAggregation(H))
+    rollout = env.rollout(80, path_policy(varying_ratio), break_when_any_done=False)
+    tau = rollout[PROGRESS][:, 0].to(torch.float64)
+    error = (rollout["next", "executed_action"].double() - path(tau)).abs().max().item()
+    assert error < 1e-3, error  # the path spans +-0.5: the chunks disagree by interpolation only
+    speed = tau.diff()
+    ratios = torch.tensor([varying_ratio(s) for s in range(80)])
+    assert ((speed >= ratios.min() - 1e-6) & (speed <= ratios.max() + 1e-6)).all()
+    # a mixture of stale and fresh ratios, not the newest alone
+    assert not torch.allclose(speed, ratios[:-1].to(speed), atol=1e-3)
+
+
+@pytest.mark.parametrize("ratio_at", [lambda s: 1.5, varying_ratio], ids=["constant", "varying"])
+def test_nta_delta_dims_follow_the_path_increments(ratio_at):
+    transform = NonlinearTemporalAggregation(H, delta_dims=list(range(D)))
+    env = make_env(transform, control="delta")
+    rollout = env.rollout(60, path_policy(ratio_at, delta=True), break_when_any_done=False)
+    tau = torch.cat([rollout[PROGRESS][:, 0], rollout["next", *PROGRESS][-1:, 0]]).double()
+    increments = path(tau[1:]) - path(tau[:-1])
+    error = (rollout["next", "executed_action"].double() - increments).abs().max().item()
+    assert error < (1e-5 if ratio_at(0) == 1.5 else 1e-3), error
+    # the position integrates the increments: it lands on the path. With a varying ratio the
+    # DCT interpolant flattens near a chunk's end, so increments run a little short: the
+    # drift stays within 1% of the distance covered.
+    start = rollout["observation"][0, :D].double()
+    moved = rollout["next", "observation"][-1, :D].double() - start
+    expected = path(tau[-1]) - path(tau[0])
+    drift = (moved - expected).abs().max().item()
+    assert drift < (1e-5 if ratio_at(0) == 1.5 else 0.01 * expected.abs().max().item()), drift
+
+
+def test_skipped_steps_keep_aggregating_and_uncovered_steps_hold():
+    env = make_env(NonlinearTemporalAggregation(H, decay=0.0), control="absolute")
+    policy = RandomChunks(every=12, ratio=2.0)  # a chunk covers (H - 1) * 2 / 2 + 1 = 8 steps
+    rollout = env.rollout(24, policy, break_when_any_done=False)
+    executed, progress = rollout["next", "executed_action"], rollout[PROGRESS][:, 0]
+    first = policy.issued[0]
+    for s in range(8):  # k = 2 s / 2 = s: the chunk's own steps
+        torch.testing.assert_close(executed[s], first[s], atol=1e-6, rtol=0)
+    for s in range(8, 12):  # nothing covers: hold the last action, the clock stops
+        torch.testing.assert_close(executed[s], first[H - 1], atol=1e-6, rtol=0)
+        assert progress[s].item() == pytest.approx(16.0)
+    torch.testing.assert_close(executed[12], policy.issued[12][0], atol=1e-6, rtol=0)
+
+
+def test_delta_dims_hold_means_no_motion():
+    env = make_env(NonlinearTemporalAggregation(H, delta_dims=[0, 1, 2]), control="delta")
+    policy = RandomChunks(every=20, ratio=1.0)
+    rollout = env.rollout(12, policy, break_when_any_done=False)
+    assert (rollout["next", "executed_action"][H:] == 0).all()
+
+
+def test_partial_reset_clears_only_the_envs_being_reset():
+    env = make_env(NonlinearTemporalAggregation(H, decay=0.1), batch_size=[3])
+    policy = RandomChunks(batch=[3], ratio=1.0, seed=3)
+    td = env.reset()
+    executed = []
+    for s in range(10):
+        if s == 5:
+            reset = torch.tensor([False, True, False]).view(3, 1)
+            td = env.reset(td.set("_reset", reset))
+            assert td[PROGRESS][:, 0].tolist() == [5.0, 0.0, 5.0]
+        td = env.step(policy(td))
+        executed.append(td["next", "executed_action"])
+        td = env._step_mdp(td)
+    executed = torch.stack(executed, dim=1)
+    for b in (0, 2):  # untouched: the whole history aggregates
+        issued = {t: c[b].numpy() for t, c in policy.issued.items()}
+        np.testing.assert_allclose(
+            executed[b].numpy(), act_temporal_ensemble(issued, 10, 0.1), atol=1e-6
+        )
+    after_reset = {t - 5: c[1].numpy() for t, c in policy.issued.items() if t >= 5}
+    np.testing.assert_allclose(
+        executed[1, 5:].numpy(), act_temporal_ensemble(after_reset, 5, 0.1), atol=1e-6
+    )
+
+
+@pytest.mark.parametrize(
+    "transform",
+    [
+        lambda: TemporalEnsemble(H),
+        lambda: NonlinearTemporalAggregation(H),
+        lambda: NonlinearTemporalAggregation(H, delta_dims=[1], window=5),
+    ],
+    ids=["ensemble", "nta", "nta-delta"],
+)
+@pytest.mark.parametrize("batch_size", [(), (4,), (2, 3)])
+def test_env_specs(transform, batch_size):
+    env = make_env(transform(), batch_size=batch_size)
+    check_env_specs(env)
+    assert CHUNK in env.full_action_spec.keys(True, True)
+    assert "action" not in env.full_action_spec.keys(True, True)
+    assert env.full_action_spec[CHUNK].shape == (*batch_size, H, D)
+    if isinstance(env.transform, TemporalEnsemble):
+        assert RATIO not in env.full_action_spec.keys(True, True)
+        assert PROGRESS not in env.observation_spec.keys(True, True)
+    else:
+        assert env.full_action_spec[RATIO].shape == (*batch_size, 1)
+        assert env.observation_spec[PROGRESS].shape == (*batch_size, 1)
+
+
+def transformed_point_mass():
+    return make_env(NonlinearTemporalAggregation(H))
+
+
+def test_inside_and_outside_serial_env():
+    inside = SerialEnv(2, transformed_point_mass)
+    check_env_specs(inside)
+    outside = TransformedEnv(
+        SerialEnv(2, functools.partial(PointMassEnv, D, end_on_success=False)),
+        NonlinearTemporalAggregation(H),
+    )
+    check_env_specs(outside)
+    policy = RandomChunks(batch=[2], ratio=1.0, seed=5)
+    rollout = outside.rollout(12, policy, break_when_any_done=False)
+    for b in range(2):
+        issued = {t: c[b].numpy() for t, c in policy.issued.items()}
+        np.testing.assert_allclose(
+            rollout["next", "executed_action"][b].numpy(),
+            act_temporal_ensemble(issued, 12, 0.01),
+            atol=1e-6,
+        )
+
+
+@pytest.mark.slow
+def test_inside_parallel_env():
+    env = ParallelEnv(2, transformed_point_mass, mp_start_method="spawn")
+    try:
+        check_env_specs(env)
+        policy = RandomChunks(batch=[2], ratio=1.3, seed=7)
+        rollout = env.rollout(10, policy, break_when_any_done=False)
+        progress = rollout[PROGRESS][..., 0]
+        torch.testing.assert_close(progress, 1.3 * torch.arange(10.0).expand(2, 10))
+    finally:
+        env.close()
+
+
+def bad_step(env, **entries):
+    td = env.reset()
+    for key, value in entries.items():
+        td.set(tuple(key.split("/")), value)
+    return env.step(td)
+
+
+def test_bad_inputs_are_named_and_nothing_is_executed():
+    env = make_env(NonlinearTemporalAggregation(H))
+    good = {"vla_action/chunk": torch.zeros(H, D), "autospeed/ratio": torch.ones(1)}
+    with pytest.raises(KeyError, match="chunk"):
+        bad_step(env)
+    with pytest.raises(ValueError, match=r"\(8, 3\), got \(7, 3\)"):
+        bad_step(env, **{**good, "vla_action/chunk": torch.zeros(H - 1, D)})
+    with pytest.raises(ValueError, match=r"\(8, 3\), got \(8, 2\)"):
+        bad_step(env, **{**good, "vla_action/chunk": torch.zeros(H, 2)})
+    for ratio in (float("nan"), float("inf"), 0.0, -1.0):
+        with pytest.raises(ValueError, match="ratio.*finite and > 0"):
+            bad_step(env, **{**good, "autospeed/ratio": torch.tensor([ratio])})
+    with pytest.raises(KeyError, match="ratio"):
+        bad_step(env, **{"vla_action/chunk": torch.zeros(H, D)})
+    chunk = torch.zeros(H, D)
+    chunk[2, 1] = float("nan")
+    with pytest.raises(ValueError, match=r"chunk.*nan at index \(2, 1\)"):
+        bad_step(env, **{**good, "vla_action/chunk": chunk})
+
+    # a rejected step changes nothing: the next good step runs as the first one
+    env.reset()
+    td = env.reset().set(CHUNK, torch.full((H, D), 0.3)).set(RATIO, torch.ones(1))
+    td = env.step(td)
+    torch.testing.assert_close(td["next", "executed_action"], torch.full((D,), 0.3))
+    assert td["next", *PROGRESS].item() == 1.0
