@@ -128,7 +128,9 @@ def test_nta_delta_dims_follow_the_path_increments(ratio_at):
     transform = NonlinearTemporalAggregation(H, delta_dims=list(range(D)))
     env = make_env(transform, control="delta")
     rollout = env.rollout(60, path_policy(ratio_at, delta=True), break_when_any_done=False)
-    tau = torch.cat([rollout[PROGRESS][:, 0], rollout["next", *PROGRESS][-1:, 0]]).double()
+    tau = torch.cat(
+        [rollout[PROGRESS][:, 0], rollout["next", "autospeed", "progress"][-1:, 0]]
+    ).double()
     increments = path(tau[1:]) - path(tau[:-1])
     error = (rollout["next", "executed_action"].double() - increments).abs().max().item()
     assert error < (1e-5 if ratio_at(0) == 1.5 else 1e-3), error
@@ -279,4 +281,4 @@ def test_bad_inputs_are_named_and_nothing_is_executed():
     td = env.reset().set(CHUNK, torch.full((H, D), 0.3)).set(RATIO, torch.ones(1))
     td = env.step(td)
     torch.testing.assert_close(td["next", "executed_action"], torch.full((D,), 0.3))
-    assert td["next", *PROGRESS].item() == 1.0
+    assert td["next", "autospeed", "progress"].item() == 1.0

@@ -131,10 +131,11 @@ class NonlinearTemporalAggregation(Transform):
     A policy may skip steps (query every ``q`` steps): a step whose input has no chunk, or
     still holds the chunk (and ratio) stored last, value for value (torchrl's rollouts carry
     action entries over into the next step), stores nothing new and keeps aggregating the
-    stored ones. A step that no stored chunk covers holds: absolute dims repeat the last executed action, delta dims command no
-    motion, and the clock stops. A chunk of the wrong shape, a non-finite chunk, a ratio
-    that is NaN, inf or ``<= 0``, a missing ratio, or a missing chunk when nothing is stored
-    raise an error naming the key; nothing is executed then.
+    stored ones. A step that no stored chunk covers holds: absolute dims repeat the last
+    executed action, delta dims command no motion, and the clock stops. A chunk of the wrong
+    shape, a non-finite chunk, a ratio that is NaN, inf or ``<= 0``, a missing ratio, or no
+    new chunk for an env with nothing stored raise an error naming the key; nothing is
+    executed then.
 
     Args:
         horizon: the chunk length ``H``.
@@ -163,8 +164,10 @@ class NonlinearTemporalAggregation(Transform):
         >>> td["vla_action", "chunk"] = torch.linspace(0, 0.7, 8).unsqueeze(-1).expand(8, 2)
         >>> td["autospeed", "ratio"] = torch.tensor([2.0])
         >>> td = env.step(td)
-        >>> td["next", "executed_action"].abs().round(decimals=4), td["next", "autospeed", "progress"]
-        (tensor([0., 0.]), tensor([2.]))
+        >>> td["next", "executed_action"].abs().round(decimals=4)  # k = 0
+        tensor([0., 0.])
+        >>> td["next", "autospeed", "progress"]  # the clock ran at the chunk's speed
+        tensor([2.])
         >>> td = env.step(td.exclude("vla_action", "autospeed"))  # no new chunk: k = 2 / 2 = 1
         >>> td["next", "executed_action"]
         tensor([0.1000, 0.1000])
