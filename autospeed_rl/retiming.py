@@ -152,10 +152,25 @@ def cosine_basis(times: torch.Tensor, n: int) -> torch.Tensor:
     """
     if not times.is_floating_point():
         raise TypeError(f"times must be floating point, got dtype {times.dtype}.")
-    k = torch.arange(n, dtype=times.dtype, device=times.device)
-    scale = torch.full((n,), math.sqrt(2.0 / n), dtype=times.dtype, device=times.device)
-    scale[0] = math.sqrt(1.0 / n)
-    return scale * torch.cos(math.pi * k * (times.unsqueeze(-1) + 0.5) / n)
+    frequency, phase, scale = _basis_constants(int(n), times.dtype, times.device)
+    return scale * torch.cos(torch.addcmul(phase, times.unsqueeze(-1), frequency))
+
+
+@functools.lru_cache(maxsize=64)
+def _basis_constants(
+    n: int, dtype: torch.dtype, device: torch.device
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """``pi k / n``, ``0.5 pi k / n`` and ``sqrt(2 / n) a_k`` for ``k < n``.
+
+    Cached because NTA evaluates the basis at every control step.
+    """
+    with torch.inference_mode(False), torch.no_grad():
+        k = torch.arange(n, dtype=torch.float64)
+        scale = torch.full((n,), math.sqrt(2.0 / n), dtype=torch.float64)
+        scale[0] = math.sqrt(1.0 / n)
+        frequency = math.pi * k / n
+        constants = (frequency, 0.5 * frequency, scale)
+        return tuple(x.to(dtype=dtype, device=device) for x in constants)
 
 
 def interpolation_matrix(times: torch.Tensor, n: int) -> torch.Tensor:

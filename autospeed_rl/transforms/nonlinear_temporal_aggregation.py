@@ -26,71 +26,84 @@ def aggregate_step(
     coefficients: torch.Tensor,
     ratios: torch.Tensor,
     elapsed: torch.Tensor,
-    order: torch.Tensor,
-    stored: torch.Tensor,
     *,
     decay: float,
+    order: torch.Tensor | tuple[torch.Tensor, torch.Tensor] | None = None,
     path_coefficients: torch.Tensor | None = None,
     is_delta: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     r"""One control step of NTA over ``K`` stored chunks of ``N`` independent envs.
 
-    Chunk ``c`` was issued at progress ``tau_c`` with ratio ``r_c``; ``elapsed = tau_s - tau_c``.
-    It contributes at the fractional index ``k_c = elapsed / r_c`` when
-    ``0 <= k_c <= H - 1``, with weight ``exp(-decay * i_c)``, ``i_c`` its rank among the
-    contributing chunks, oldest first (ACT's weighting). Absolute dims execute the
-    weighted mean of ``C_c(k_c)``, the DCT interpolant of the chunk at ``k_c``; the
-    executed speed is the weighted mean ratio ``rho``; delta dims execute the weighted
-    mean of the path increments ``X_c(k_c + rho / r_c) - X_c(k_c)`` of the chunks whose
-    increment stays on their path (``k_c + rho / r_c <= H``), ``X_c`` being the DCT
-    interpolant of ``[0, cumsum(C_c)]``.
+    Chunk ``c`` was issued at progress ``tau_c`` with ratio
+    ``r_c``; ``elapsed = tau_s - tau_c`` (``-inf`` for an empty slot). It contributes at the
+    fractional index ``k_c = elapsed / r_c`` when ``0 <= k_c <= H - 1``, with weight
+    ``exp(-decay * i_c)``, ``i_c`` its rank among the contributing chunks, oldest first
+    (ACT's weighting). Absolute dims execute the weighted mean of ``C_c(k_c)``, the DCT
+    interpolant of the chunk at ``k_c``; the executed speed is the weighted mean ratio
+    ``rho``; delta dims execute the weighted mean of the path increments
+    ``X_c(k_c + rho / r_c) - X_c(k_c)`` of the chunks whose increment stays on their path
+    (``k_c + rho / r_c <= H``), ``X_c`` being the DCT interpolant of ``[0, cumsum(C_c)]``.
 
     Args:
         coefficients: ``[N, K, H, D]`` DCT-II coefficients of each chunk along time
             (``dct_matrix(H) @ chunk``).
         ratios: ``[N, K]`` each chunk's ratio.
-        elapsed: ``[N, K]`` progress since each chunk was issued.
-        order: ``[N, K]`` issue order (larger is newer).
-        stored: ``[N, K]`` bool, which slots hold a chunk.
+        elapsed: ``[N, K]`` progress since each chunk was issued; ``-inf``: no chunk.
 
     Keyword Args:
         decay: ACT's ``m`` in ``exp(-m i)``.
+        order: ``[K]`` the slots oldest first, the same for every env (a ring with one
+            cursor), or ``(order, order.argsort())``. Defaults to ``0..K-1``: the slots
+            are in issue order.
         path_coefficients: ``[N, K, H + 1, D]`` DCT-II coefficients of each chunk's path
             ``[0, cumsum(chunk)]`` (needed with delta dims).
         is_delta: ``[D]`` bool, the delta dims.
+
+    All floating inputs share one dtype (NTA uses float64).
 
     Returns:
         ``action`` ``[N, D]``, ``speed`` ``[N]`` (the executed ratio ``rho``) and ``covered``
         ``[N]`` (False where no chunk covers the step: ``action`` and ``speed`` are 0 there).
     """
-    horizon = coefficients.shape[-2]
+    # Written for few tensor ops: at one env this runs every control step, and each op's
+    # dispatch costs more than its arithmetic.
+    num, slots, horizon, dims = coefficients.shape
+    half = (horizon - 1) / 2
     index = elapsed / ratios
-    covers = stored & (index >= -_INDEX_SLACK) & (index <= horizon - 1 + _INDEX_SLACK)
-    older = covers.unsqueeze(-2) & (order.unsqueeze(-2) < order.unsqueeze(-1))  # [N, K, K]
-    weights = torch.where(covers, torch.exp(-decay * older.sum(-1, dtype=elapsed.dtype)), 0.0)
+    covers = (index - half).abs() <= half + _INDEX_SLACK
+    # rank = how many covering chunks are older, for the covering ones (the others get
+    # weight 0 whatever their rank)
+    if order is None:
+        rank = covers.cumsum(-1, dtype=elapsed.dtype) - 1
+    else:
+        order, inverse = order if isinstance(order, tuple) else (order, order.argsort())
+        rank = covers.index_select(-1, order).cumsum(-1, dtype=elapsed.dtype) - 1
+        rank = rank.index_select(-1, inverse)
+    weights = covers * torch.exp(-decay * rank)
     total = weights.sum(-1, keepdim=True)
-    covered = total.squeeze(-1) > 0
+    covered = total[..., 0] > 0
     weights = weights / total.clamp_min(torch.finfo(weights.dtype).tiny)
     speed = (weights * ratios).sum(-1)
 
     index = index.clamp(0, horizon - 1)  # uncovered slots have zero weight: keep them in range
-    basis = cosine_basis(index.unsqueeze(-1), horizon).to(coefficients.dtype)  # [N, K, 1, H]
-    values = (basis @ coefficients).squeeze(-2)  # [N, K, D]
-    action = (weights.unsqueeze(-1).to(values.dtype) * values).sum(-2)
+    # sum_c w_c B(k_c) C_c as one [N, 1, K H] x [N, K H, D] product
+    basis = cosine_basis(index.unsqueeze(-1), horizon) * weights[..., None, None]
+    action = (
+        basis.view(num, 1, slots * horizon) @ coefficients.reshape(num, slots * horizon, dims)
+    ).squeeze(-2)
     if is_delta is None or not is_delta.any():
         return action, speed, covered
 
     step = speed.unsqueeze(-1) / ratios
-    on_path = covers & (index + step <= horizon + _INDEX_SLACK)
-    path_weights = torch.where(on_path, weights, 0.0)
+    on_path = covers * (index + step <= horizon + _INDEX_SLACK)
+    path_weights = on_path * weights
     path_weights = path_weights / path_weights.sum(-1, keepdim=True).clamp_min(
         torch.finfo(weights.dtype).tiny
     )
     ends = torch.stack([index, (index + step).clamp(max=horizon)], dim=-1)  # [N, K, 2]
-    path_basis = cosine_basis(ends, horizon + 1).to(path_coefficients.dtype)
-    points = path_basis @ path_coefficients  # [N, K, 2, D]
+    points = cosine_basis(ends, horizon + 1) @ path_coefficients  # [N, K, 2, D]
     increments = points[..., 1, :] - points[..., 0, :]
-    moved = (path_weights.unsqueeze(-1).to(increments.dtype) * increments).sum(-2)
+    moved = (path_weights.unsqueeze(-1) * increments).sum(-2)
     return torch.where(is_delta, moved, action), speed, covered
 
 
@@ -123,8 +136,9 @@ class NonlinearTemporalAggregation(Transform):
       the inverse pass writes ``action_key`` for the base env;
     - the observation gains ``progress_key`` ``[*B, 1]``: the progress clock of the step
       about to be taken (0 after a reset), for a policy or a plot to read;
-    - the history is a ring of ``window`` chunks per env, cleared on reset for the envs
-      being reset only (partial resets of batched envs); it works on any batch shape, under
+    - the history is a ring holding the chunks of the last ``window`` control steps (at
+      most ``window`` chunks per env), cleared on reset for the envs being reset only
+      (partial resets of batched envs); it works on any batch shape, under
       :class:`~torchrl.envs.SerialEnv` and :class:`~torchrl.envs.ParallelEnv` (outside or
       inside them).
 
@@ -142,9 +156,10 @@ class NonlinearTemporalAggregation(Transform):
 
     Keyword Args:
         decay: ACT's ``m`` in ``exp(-m i)``. Defaults to 0.01.
-        window: the most stored chunks per env (the ring size). Defaults to ``4 H``: every
-            chunk that still covers the step is kept unless ratios differ from the executed
-            speed by more than a factor 4.
+        window: how many control steps of chunks are kept (the ring size, so at most
+            ``window`` chunks per env). Defaults to ``4 H``: a chunk covers about
+            ``H r_c / rho`` steps, so every chunk that still covers the step is kept unless
+            ratios differ from the executed speed by more than a factor 4.
         delta_dims: indices of the action dims that command displacements.
         chunk_key: defaults to ``("vla_action", "chunk")``.
         ratio_key: defaults to ``("autospeed", "ratio")``; None: every chunk at ratio 1.
@@ -204,7 +219,7 @@ class NonlinearTemporalAggregation(Transform):
         self.chunk_key, self.ratio_key = chunk_key, ratio_key
         self.progress_key, self.action_key = progress_key, action_key
         self.ratio_range = (float(ratio_range[0]), float(ratio_range[1]))
-        self._state: dict[str, torch.Tensor] | None = None
+        self._history: _History | None = None
 
     # ---- specs -------------------------------------------------------------------------
     def transform_input_spec(self, input_spec: Composite) -> Composite:
@@ -237,15 +252,12 @@ class NonlinearTemporalAggregation(Transform):
     def _reset(
         self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase
     ) -> TensorDictBase:
-        if self._state is not None:
+        if self._history is not None:
             if tensordict is None or self.parent is None:
-                reset = torch.ones(self._state["batch_shape"], dtype=torch.bool)
+                reset = torch.ones(self._history.batch_shape, dtype=torch.bool)
             else:
                 reset = _get_reset(self.parent.reset_keys[0], tensordict)
-            rows = reset.reshape(-1).to(self._state["progress"].device)
-            self._state["stored"][rows] = False
-            self._state["progress"][rows] = 0.0
-            self._state["has_last"][rows] = False
+            self._history.clear(reset.reshape(-1).to(self._history.progress.device))
         if self.progress_key is not None:
             tensordict_reset.set(self.progress_key, self._progress(tensordict_reset.batch_size))
         return tensordict_reset
@@ -267,40 +279,38 @@ class NonlinearTemporalAggregation(Transform):
     def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
         batch_shape = tensordict.batch_size
         chunk = tensordict.get(self.chunk_key, default=None)
-        ratio = None if chunk is None else self._read_ratio(tensordict, batch_shape)
+        ratio = None
         if chunk is not None:
+            ratio = self._read_ratio(tensordict, batch_shape)
             self._check_chunk(chunk, batch_shape)
-        state = self._state_for(batch_shape, chunk)
+        history = self._history_for(batch_shape, chunk)
         if chunk is None:
-            fresh = torch.zeros_like(state["has_newest"])
+            fresh = torch.zeros_like(history.has_last)
         else:
             chunk = chunk.reshape(-1, self.horizon, chunk.shape[-1]).to(torch.float64)
-            ratio = torch.ones_like(state["progress"]) if ratio is None else ratio
-            fresh = self._fresh(state, chunk, ratio)
-        if (~fresh & ~state["stored"].any(-1) & ~state["has_last"]).any():
+            ratio = torch.ones_like(history.progress) if ratio is None else ratio
+            fresh = history.fresh(chunk, ratio)
+        all_fresh = bool(fresh.all())
+        if not all_fresh and (~fresh & ~history.any_stored() & ~history.has_last).any():
             raise KeyError(
                 f"{type(self).__name__}: no new chunk {self.chunk_key!r} came for an env that "
                 "has nothing stored to execute (every episode starts with a chunk)."
             )
-        if fresh.any():
-            self._store(state, chunk, ratio, fresh)
+        history.store(chunk, ratio, fresh, all_fresh=all_fresh)
 
         action, speed, covered = aggregate_step(
-            state["coefficients"],
-            state["ratios"],
-            state["progress"].unsqueeze(-1) - state["starts"],
-            state["order"],
-            state["stored"],
+            history.coefficients,
+            history.ratios,
+            history.progress.unsqueeze(-1) - history.starts,
             decay=self.decay,
-            path_coefficients=state.get("path_coefficients"),
-            is_delta=state["is_delta"],
+            order=history.order(),
+            path_coefficients=history.path_coefficients,
+            is_delta=history.is_delta if history.path_coefficients is not None else None,
         )
-        held = torch.where(state["is_delta"], 0.0, state["last"])
-        action = torch.where(covered.unsqueeze(-1), action, held)
-        state["progress"] += torch.where(covered, speed, 0.0)
-        state["last"], state["has_last"] = action, torch.ones_like(state["has_last"])
-        spec_dtype = state["dtype"]
-        tensordict.set(self.action_key, action.to(spec_dtype).reshape(*batch_shape, -1))
+        history.advance(action, speed, covered)
+        tensordict.set(
+            self.action_key, history.last.to(history.action_dtype).reshape(*batch_shape, -1)
+        )
         return tensordict
 
     # ---- internals ---------------------------------------------------------------------
@@ -316,18 +326,25 @@ class NonlinearTemporalAggregation(Transform):
             )
         if ratio.shape not in (batch_shape, (*batch_shape, 1)):
             raise ValueError(
-                f"{type(self).__name__}: {self.ratio_key!r} must be shaped {(*batch_shape, 1)}, "
-                f"got {tuple(ratio.shape)}."
+                f"{type(self).__name__}: {self.ratio_key!r} must be shaped "
+                f"{(*batch_shape, 1)}, got {tuple(ratio.shape)}."
             )
-        if not (torch.isfinite(ratio).all() and (ratio > 0).all()):
+        ratio = ratio.reshape(-1).to(torch.float64)
+        low, high = (float(x) for x in ratio.aminmax())
+        if not (low > 0 and high < math.inf):  # NaN fails both
             raise ValueError(
                 f"{type(self).__name__}: {self.ratio_key!r} must be finite and > 0, got "
-                f"{ratio.flatten().tolist()}."
+                f"{ratio.tolist()}."
             )
-        return ratio.reshape(-1).to(torch.float64)
+        return ratio
 
     def _check_chunk(self, chunk: torch.Tensor, batch_shape: torch.Size) -> None:
-        dims = self._action_dims(chunk)
+        if self._history is not None:
+            dims = self._history.last.shape[-1]
+        elif self.parent is not None:
+            dims = self.parent.full_action_spec[self.action_key].shape[-1]
+        else:
+            dims = chunk.shape[-1]
         expected = (*batch_shape, self.horizon, dims)
         if chunk.shape != expected:
             raise ValueError(
@@ -336,102 +353,152 @@ class NonlinearTemporalAggregation(Transform):
             )
         check_finite(chunk, repr(self.chunk_key))
 
-    def _action_dims(self, chunk: torch.Tensor) -> int:
-        if self._state is not None:
-            return self._state["last"].shape[-1]
-        if self.parent is not None:
-            return self.parent.full_action_spec[self.action_key].shape[-1]
-        return chunk.shape[-1]
-
-    def _state_for(self, batch_shape: torch.Size, chunk: torch.Tensor | None) -> dict:
-        if self._state is not None:
-            if self._state["batch_shape"] != batch_shape:
+    def _history_for(self, batch_shape: torch.Size, chunk: torch.Tensor | None) -> _History:
+        if self._history is not None:
+            if self._history.batch_shape != batch_shape:
                 raise ValueError(
                     f"{type(self).__name__}: the batch shape changed from "
-                    f"{tuple(self._state['batch_shape'])} to {tuple(batch_shape)}."
+                    f"{tuple(self._history.batch_shape)} to {tuple(batch_shape)}."
                 )
-            return self._state
+            return self._history
         if chunk is None:
             raise KeyError(
                 f"{type(self).__name__}: the chunk {self.chunk_key!r} is missing and nothing is "
                 "stored to execute (every episode starts with a chunk)."
             )
-        num, dims, device = batch_shape.numel(), chunk.shape[-1], chunk.device
-        # The history is kept in float64 (it is small): with every ratio 1 the interpolant
-        # then returns the chunks' own float32 actions to the last bit, as ACT's loop does.
-        dtype = torch.float64
-        spec_dtype = (
+        action_dtype = (
             self.parent.full_action_spec[self.action_key].dtype
             if self.parent is not None
             else chunk.dtype
         )
-        shape = (num, self.window)
-        is_delta = dims_mask(self.delta_dims, dims, device=device)
-        self._state = {
-            "batch_shape": batch_shape,
-            "dtype": spec_dtype,
-            "is_delta": is_delta,
-            "coefficients": torch.zeros(*shape, self.horizon, dims, dtype=dtype, device=device),
-            "ratios": torch.ones(shape, dtype=torch.float64, device=device),
-            "starts": torch.zeros(shape, dtype=torch.float64, device=device),
-            "order": torch.zeros(shape, dtype=torch.int64, device=device),
-            "stored": torch.zeros(shape, dtype=torch.bool, device=device),
-            "cursor": torch.zeros(num, dtype=torch.int64, device=device),
-            "issued": torch.zeros(num, dtype=torch.int64, device=device),
-            "progress": torch.zeros(num, dtype=torch.float64, device=device),
-            "last": torch.zeros(num, dims, dtype=dtype, device=device),
-            "has_last": torch.zeros(num, dtype=torch.bool, device=device),
-            # the newest chunk of each env, to recognise it when a rollout carries it over;
-            # kept across resets so a pre-reset chunk never opens the next episode
-            "newest": torch.zeros(num, self.horizon, dims, dtype=dtype, device=device),
-            "newest_ratio": torch.zeros(num, dtype=torch.float64, device=device),
-            "has_newest": torch.zeros(num, dtype=torch.bool, device=device),
-        }
-        if is_delta.any():
-            self._state["path_coefficients"] = torch.zeros(
-                *shape, self.horizon + 1, dims, dtype=dtype, device=device
-            )
-        return self._state
-
-    @staticmethod
-    def _fresh(state: dict, chunk: torch.Tensor, ratio: torch.Tensor) -> torch.Tensor:
-        """``[N]``: which envs got a chunk that is not the one they stored last.
-
-        torchrl's rollouts carry action entries over into the next step's input, so a
-        policy that skips a step leaves its previous chunk in place: equal value for value
-        (and ratio), it is the same chunk, not a new one.
-        """
-        same = (chunk == state["newest"]).flatten(1).all(-1) & (ratio == state["newest_ratio"])
-        return ~(state["has_newest"] & same)
-
-    def _store(
-        self, state: dict, chunk: torch.Tensor, ratio: torch.Tensor, rows: torch.Tensor
-    ) -> None:
-        """Writes the new chunks of the envs ``rows`` into their ring slots (oldest first out)."""
-        rows = rows.nonzero().squeeze(-1)
-        chunk, ratio, slot = chunk[rows], ratio[rows], state["cursor"][rows]
-        operator = dct_matrix(self.horizon, dtype=chunk.dtype, device=chunk.device)
-        state["coefficients"][rows, slot] = operator @ chunk
-        if "path_coefficients" in state:
-            path = torch.cat([torch.zeros_like(chunk[:, :1]), chunk.cumsum(dim=-2)], dim=-2)
-            path_operator = dct_matrix(self.horizon + 1, dtype=chunk.dtype, device=chunk.device)
-            state["path_coefficients"][rows, slot] = path_operator @ path
-        state["ratios"][rows, slot] = ratio
-        state["starts"][rows, slot] = state["progress"][rows]
-        state["order"][rows, slot] = state["issued"][rows]
-        state["stored"][rows, slot] = True
-        state["newest"][rows], state["newest_ratio"][rows] = chunk, ratio
-        state["has_newest"][rows] = True
-        state["issued"][rows] += 1
-        state["cursor"][rows] = (slot + 1) % self.window
+        self._history = _History(
+            batch_shape,
+            self.window,
+            self.horizon,
+            chunk.shape[-1],
+            dims_mask(self.delta_dims, chunk.shape[-1], device=chunk.device),
+            action_dtype,
+        )
+        return self._history
 
     def _progress(self, batch_shape: torch.Size) -> torch.Tensor:
-        if self._state is None:
+        if self._history is None:
             return torch.zeros(*batch_shape, 1)
-        return self._state["progress"].to(torch.float32).reshape(*batch_shape, 1)
+        return self._history.progress.to(torch.float32).reshape(*batch_shape, 1)
 
     def __repr__(self) -> str:
         return (
             f"{type(self).__name__}(horizon={self.horizon}, decay={self.decay}, "
             f"window={self.window}, delta_dims={self.delta_dims})"
         )
+
+
+class _History:
+    """The stored chunks of ``N`` envs over the last ``K`` control steps, and their clocks.
+
+    A ring with one cursor for all envs: every control step writes slot ``cursor`` of every
+    env, with the env's new chunk or, when it got none, an empty slot (``start = inf``). The
+    slots are then in the same chronological order for all envs, which is what lets
+    :func:`aggregate_step` rank chunks by a cumulative sum. Kept in float64 (it is small):
+    with every ratio 1 the interpolant then returns the chunks' own float32 actions to the
+    last bit, as ACT's loop does.
+    """
+
+    def __init__(
+        self,
+        batch_shape: torch.Size,
+        window: int,
+        horizon: int,
+        dims: int,
+        is_delta: torch.Tensor,
+        action_dtype: torch.dtype,
+    ) -> None:
+        num, device, f64 = batch_shape.numel(), is_delta.device, torch.float64
+        self.batch_shape, self.window, self.horizon = batch_shape, window, horizon
+        self.is_delta, self.action_dtype = is_delta, action_dtype
+        self.coefficients = torch.zeros(num, window, horizon, dims, dtype=f64, device=device)
+        self.path_coefficients = (
+            torch.zeros(num, window, horizon + 1, dims, dtype=f64, device=device)
+            if is_delta.any()
+            else None
+        )
+        self.ratios = torch.ones(num, window, dtype=f64, device=device)
+        self.starts = torch.full((num, window), math.inf, dtype=f64, device=device)
+        self.cursor = 0
+        # oldest-first slot order for each cursor position, built on first use
+        self._orders: dict[int, tuple[torch.Tensor, torch.Tensor]] = {}
+        self.progress = torch.zeros(num, dtype=f64, device=device)
+        self.last = torch.zeros(num, dims, dtype=f64, device=device)
+        self.has_last = torch.zeros(num, dtype=torch.bool, device=device)
+        # The newest chunk and ratio of each env, to recognise them when a rollout carries
+        # them over (NaN: none yet). Kept across resets, so that a chunk from before a reset
+        # never opens the next episode.
+        self.newest = torch.zeros(num, horizon, dims, dtype=f64, device=device)
+        self.newest_ratio = torch.full((num,), math.nan, dtype=f64, device=device)
+
+    def any_stored(self) -> torch.Tensor:
+        return (self.starts < math.inf).any(-1)
+
+    def clear(self, rows: torch.Tensor) -> None:
+        self.starts[rows] = math.inf
+        self.progress[rows] = 0.0
+        self.has_last[rows] = False
+
+    def fresh(self, chunk: torch.Tensor, ratio: torch.Tensor) -> torch.Tensor:
+        """``[N]``: which envs got a chunk that is not the one they stored last.
+
+        torchrl's rollouts carry action entries over into the next step's input, so a
+        policy that skips a step leaves its previous chunk in place: equal value for value
+        (and ratio), it is the same chunk, not a new one.
+        """
+        same = (chunk == self.newest).flatten(1).all(-1) & (ratio == self.newest_ratio)
+        return ~same
+
+    def store(
+        self,
+        chunk: torch.Tensor | None,
+        ratio: torch.Tensor | None,
+        fresh: torch.Tensor,
+        *,
+        all_fresh: bool,
+    ) -> None:
+        """Fills this step's slot: the new chunk of the ``fresh`` envs, empty for the others."""
+        slot = self.cursor
+        self.cursor = (slot + 1) % self.window
+        if not all_fresh and not fresh.any():
+            self.starts[:, slot] = math.inf
+            return
+        device = chunk.device
+        self.coefficients[:, slot] = dct_matrix(self.horizon, device=device) @ chunk
+        if self.path_coefficients is not None:
+            path = torch.cat([torch.zeros_like(chunk[:, :1]), chunk.cumsum(dim=-2)], dim=-2)
+            operator = dct_matrix(self.horizon + 1, device=device)
+            self.path_coefficients[:, slot] = operator @ path
+        self.ratios[:, slot] = ratio
+        if all_fresh:  # the usual case, without the masking
+            self.starts[:, slot] = self.progress
+            self.newest, self.newest_ratio = chunk, ratio
+        else:
+            self.starts[:, slot] = torch.where(fresh, self.progress, math.inf)
+            self.newest = torch.where(fresh[:, None, None], chunk, self.newest)
+            self.newest_ratio = torch.where(fresh, ratio, self.newest_ratio)
+
+    def order(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """``[K]`` slot indices oldest first (the cursor's slot is the oldest), and inverse."""
+        order = self._orders.get(self.cursor)
+        if order is None:
+            order = torch.arange(self.window, device=self.progress.device)
+            order = (order + self.cursor) % self.window
+            order = self._orders[self.cursor] = (order, order.argsort())
+        return order
+
+    def advance(self, action: torch.Tensor, speed: torch.Tensor, covered: torch.Tensor) -> None:
+        """Executes a step: uncovered envs hold (absolute dims) or stay still (delta dims)."""
+        if covered.all():  # the usual case, without the masking
+            self.last = action
+            self.progress += speed
+        else:
+            held = torch.where(self.is_delta, 0.0, self.last)
+            self.last = torch.where(covered.unsqueeze(-1), action, held)
+            self.progress += torch.where(covered, speed, 0.0)
+        self.has_last.fill_(True)
