@@ -1,0 +1,245 @@
+"""Evaluation: success rate and episode length with intervals, per-episode ratio traces.
+
+The paper's metrics: SR, the fraction of episodes that succeed, and Len, the mean number of
+steps to success over the successful episodes (so episodes must end at success for Len to
+mean anything). Methods are evaluated on the same episode seeds, which makes paired
+comparisons possible (:func:`compare`).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass, field
+from statistics import NormalDist
+
+import numpy as np
+import torch
+from tensordict import TensorDictBase
+from tensordict.utils import NestedKey
+from torchrl.envs import EnvBase
+from tqdm import tqdm
+
+from autospeed_rl.keys import PROGRESS_KEY
+
+__all__ = [
+    "EpisodeResult",
+    "bootstrap_interval",
+    "compare",
+    "evaluate",
+    "run_episode",
+    "summarize",
+    "wilson_interval",
+]
+
+
+@dataclass
+class EpisodeResult:
+    """One evaluation episode.
+
+    Attributes:
+        seed: the episode seed (env and torch).
+        success: whether the episode reached success.
+        steps_to_success: the 1-based step at which success was first reached, or None.
+        steps: how many steps the episode ran.
+        ratio_trace: the executed speed of each step (the progress clock's increments
+            under NonlinearTemporalAggregation; empty when the env has no progress clock).
+    """
+
+    seed: int
+    success: bool
+    steps_to_success: int | None
+    steps: int
+    ratio_trace: list[float] = field(default_factory=list)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def run_episode(
+    env: EnvBase,
+    policy: Callable[[TensorDictBase], TensorDictBase],
+    seed: int,
+    *,
+    max_steps: int,
+    success_key: NestedKey = "success",
+    progress_key: NestedKey | None = PROGRESS_KEY,
+) -> EpisodeResult:
+    """Runs one episode of ``policy`` in ``env`` (unbatched) from the given seed.
+
+    ``env.set_seed(seed)`` and ``torch.manual_seed(seed)`` come first, so that the initial
+    state and any sampling in the policy are reproducible. The episode runs until done or
+    ``max_steps``; it succeeds if ``("next", success_key)`` is ever True.
+    """
+    if env.batch_size:
+        raise ValueError(
+            f"run_episode takes an unbatched env, got batch_size={tuple(env.batch_size)}."
+        )
+    env.set_seed(int(seed))
+    torch.manual_seed(int(seed))
+    with torch.no_grad():
+        rollout = env.rollout(max_steps, policy, break_when_any_done=True)
+    success = rollout.get(("next", success_key), default=None)
+    if success is None:
+        raise KeyError(
+            f"the env writes no ('next', {success_key!r}) entry: pass the key that marks success."
+        )
+    success = success.reshape(len(rollout), -1).any(-1)
+    first = int(success.nonzero()[0, 0]) + 1 if success.any() else None
+    trace = []
+    if progress_key is not None and progress_key in rollout.keys(True):
+        now = rollout.get(progress_key).reshape(len(rollout))
+        after = rollout.get(("next", progress_key)).reshape(len(rollout))
+        trace = (after - now).tolist()
+    return EpisodeResult(int(seed), first is not None, first, len(rollout), trace)
+
+
+def evaluate(
+    env: EnvBase,
+    policy: Callable[[TensorDictBase], TensorDictBase],
+    seeds: Sequence[int],
+    *,
+    max_steps: int,
+    success_key: NestedKey = "success",
+    progress_key: NestedKey | None = PROGRESS_KEY,
+    progress_bar: bool = True,
+    description: str = "eval",
+) -> list[EpisodeResult]:
+    """Runs one episode per seed (see :func:`run_episode`), with a progress bar."""
+    results = []
+    bar = tqdm(seeds, desc=description, disable=not progress_bar, leave=False)
+    for seed in bar:
+        results.append(
+            run_episode(
+                env,
+                policy,
+                seed,
+                max_steps=max_steps,
+                success_key=success_key,
+                progress_key=progress_key,
+            )
+        )
+        bar.set_postfix(sr=f"{np.mean([r.success for r in results]):.2f}")
+    return results
+
+
+def wilson_interval(successes: int, trials: int, *, level: float = 0.95) -> tuple[float, float]:
+    r"""The Wilson score interval for a binomial proportion.
+
+    .. math::
+
+        \frac{\hat p + z^2 / 2n \pm z \sqrt{\hat p (1 - \hat p) / n + z^2 / 4n^2}}{1 + z^2 / n}
+
+    Examples:
+        >>> [round(x, 4) for x in wilson_interval(8, 10)]
+        [0.4902, 0.9433]
+    """
+    if trials < 1 or not 0 <= successes <= trials:
+        raise ValueError(
+            f"need 0 <= successes <= trials and trials >= 1, got {successes}/{trials}."
+        )
+    z = NormalDist().inv_cdf(0.5 + level / 2)
+    p = successes / trials
+    centre = p + z * z / (2 * trials)
+    half = z * math.sqrt(p * (1 - p) / trials + z * z / (4 * trials * trials))
+    scale = 1 + z * z / trials
+    return max(0.0, (centre - half) / scale), min(1.0, (centre + half) / scale)
+
+
+def bootstrap_interval(
+    values: Sequence[float] | np.ndarray,
+    *,
+    statistic: Callable[[np.ndarray], float] = np.mean,
+    level: float = 0.95,
+    resamples: int = 10_000,
+    seed: int = 0,
+) -> tuple[float, float]:
+    """The percentile bootstrap interval of ``statistic`` over ``values`` (rows resampled).
+
+    ``values`` may be ``[n]`` or ``[n, k]`` (paired samples: rows are resampled whole and
+    ``statistic`` receives ``[n, k]``). NaN when there are no values.
+    """
+    values = np.asarray(values, dtype=np.float64)
+    if len(values) == 0:
+        return math.nan, math.nan
+    rng = np.random.default_rng(seed)
+    rows = rng.integers(0, len(values), size=(resamples, len(values)))
+    stats = np.array([statistic(values[r]) for r in rows])
+    tail = (1 - level) / 2 * 100
+    low, high = np.percentile(stats, [tail, 100 - tail])
+    return float(low), float(high)
+
+
+def summarize(results: Sequence[EpisodeResult], *, level: float = 0.95, seed: int = 0) -> dict:
+    """SR with its Wilson interval and Len with its bootstrap interval.
+
+    Returns:
+        ``{"episodes", "successes", "sr", "sr_ci", "len", "len_ci"}``; ``len`` and
+        ``len_ci`` are NaN when no episode succeeded.
+    """
+    if not results:
+        raise ValueError("summarize needs at least one episode.")
+    successes = [r for r in results if r.success]
+    lengths = [r.steps_to_success for r in successes]
+    return {
+        "episodes": len(results),
+        "successes": len(successes),
+        "sr": len(successes) / len(results),
+        "sr_ci": list(wilson_interval(len(successes), len(results), level=level)),
+        "len": float(np.mean(lengths)) if lengths else math.nan,
+        "len_ci": list(bootstrap_interval(lengths, level=level, seed=seed)),
+    }
+
+
+def compare(
+    baseline: Sequence[EpisodeResult],
+    method: Sequence[EpisodeResult],
+    *,
+    level: float = 0.95,
+    seed: int = 0,
+) -> dict:
+    """Pairs two evaluations episode by episode (they must share their seeds).
+
+    Returns:
+        ``episodes``; the 2x2 counts ``both``, ``only_baseline``, ``only_method``,
+        ``neither``; ``sr_diff`` (method - baseline) with a paired bootstrap interval;
+        over the seeds where both succeeded, ``len_baseline``, ``len_method`` and
+        ``len_ratio`` (method / baseline, ratio of means) with a paired bootstrap interval.
+    """
+    by_seed = {r.seed: r for r in baseline}
+    other = {r.seed: r for r in method}
+    if by_seed.keys() != other.keys():
+        missing = sorted(by_seed.keys() ^ other.keys())
+        raise ValueError(f"the two evaluations must share their seeds; unmatched: {missing}.")
+    seeds = sorted(by_seed)
+    pairs = np.array([[by_seed[s].success, other[s].success] for s in seeds], dtype=np.float64)
+    both = [s for s in seeds if by_seed[s].success and other[s].success]
+    lengths = np.array(
+        [[by_seed[s].steps_to_success, other[s].steps_to_success] for s in both], dtype=np.float64
+    ).reshape(-1, 2)
+
+    def ratio_of_means(rows: np.ndarray) -> float:
+        return float(rows[:, 1].mean() / rows[:, 0].mean())
+
+    return {
+        "episodes": len(seeds),
+        "both": len(both),
+        "only_baseline": int(((pairs[:, 0] == 1) & (pairs[:, 1] == 0)).sum()),
+        "only_method": int(((pairs[:, 0] == 0) & (pairs[:, 1] == 1)).sum()),
+        "neither": int(((pairs[:, 0] == 0) & (pairs[:, 1] == 0)).sum()),
+        "sr_diff": float(pairs[:, 1].mean() - pairs[:, 0].mean()),
+        "sr_diff_ci": list(
+            bootstrap_interval(
+                pairs,
+                statistic=lambda rows: rows[:, 1].mean() - rows[:, 0].mean(),
+                level=level,
+                seed=seed,
+            )
+        ),
+        "len_baseline": float(lengths[:, 0].mean()) if len(both) else math.nan,
+        "len_method": float(lengths[:, 1].mean()) if len(both) else math.nan,
+        "len_ratio": ratio_of_means(lengths) if len(both) else math.nan,
+        "len_ratio_ci": list(
+            bootstrap_interval(lengths, statistic=ratio_of_means, level=level, seed=seed)
+        ),
+    }
