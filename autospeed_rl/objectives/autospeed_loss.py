@@ -13,6 +13,7 @@ from tensordict.utils import NestedKey
 from torchrl.data.vla import ACTION_CHUNK_KEY
 from torchrl.objectives.common import LossModule
 
+from autospeed_rl._masks import read_mask
 from autospeed_rl.keys import (
     CANDIDATES_IS_PAD_KEY,
     CANDIDATES_KEY,
@@ -305,22 +306,17 @@ class AutoSpeedLoss(LossModule):
                 f"(shape {tuple(candidates.shape)}) but the loss was built with horizon "
                 f"{self.horizon}."
             )
-        pad = tensordict.get(keys.candidates_is_pad, default=None)
-        if pad is not None and pad.shape != candidates.shape[:-1]:
-            raise ValueError(
-                f"{type(self).__name__}: {keys.candidates_is_pad!r} must be shaped "
-                f"{tuple(candidates.shape[:-1])}, got {tuple(pad.shape)}."
-            )
+        owner, device = type(self).__name__, candidates.device
+        # Absent, the pad mask stays None: the error pass then skips the masking.
+        pad = None
+        if keys.candidates_is_pad in tensordict.keys(True):
+            shape = candidates.shape[:-1]
+            pad = read_mask(tensordict, keys.candidates_is_pad, shape, fill=False, owner=owner)
         # Padding included: the fused error pass would turn an inf there into nan gradients.
         check_finite(candidates, repr(keys.candidates))
-        feasible = tensordict.get(keys.feasible, default=None)
-        if feasible is None:
-            feasible = torch.ones(candidates.shape[:-2], dtype=torch.bool, device=candidates.device)
-        elif feasible.shape != candidates.shape[:-2]:
-            raise ValueError(
-                f"{type(self).__name__}: {keys.feasible!r} must be shaped "
-                f"{tuple(candidates.shape[:-2])}, got {tuple(feasible.shape)}."
-            )
+        feasible = read_mask(
+            tensordict, keys.feasible, candidates.shape[:-2], fill=True, owner=owner, device=device
+        )
         return candidates, pad, feasible
 
     def _reduce(self, value: torch.Tensor) -> torch.Tensor:

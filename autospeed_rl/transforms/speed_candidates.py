@@ -11,6 +11,7 @@ from torchrl.data.tensor_specs import Composite
 from torchrl.data.vla import ACTION_CHUNK_KEY, ACTION_IS_PAD_KEY
 from torchrl.envs.transforms import Transform
 
+from autospeed_rl._masks import read_mask
 from autospeed_rl.keys import CANDIDATES_IS_PAD_KEY, CANDIDATES_KEY, FEASIBLE_KEY
 from autospeed_rl.retiming import check_finite, check_ratios, dims_mask, retime, window_length
 
@@ -174,15 +175,14 @@ class SpeedCandidates(Transform):
                 f"{type(self).__name__}: {self.in_key!r} must be a float tensor shaped "
                 f"[*B, H0, D], got {tuple(window.shape)} of dtype {window.dtype}."
             )
-        pad = tensordict.get(self.pad_key, default=None)
-        if pad is None:
-            pad = torch.zeros(window.shape[:-1], dtype=torch.bool, device=window.device)
-        elif pad.shape != window.shape[:-1]:
-            raise ValueError(
-                f"{type(self).__name__}: {self.pad_key!r} must be shaped "
-                f"{tuple(window.shape[:-1])} (the window {tuple(window.shape)} without its "
-                f"action dim), got {tuple(pad.shape)}."
-            )
+        pad = read_mask(
+            tensordict,
+            self.pad_key,
+            window.shape[:-1],
+            fill=False,
+            owner=f"{type(self).__name__} (window {tuple(window.shape)})",
+            device=window.device,
+        )
         if (pad[..., 1:] < pad[..., :-1]).any() or pad[..., 0].any():
             raise ValueError(
                 f"{type(self).__name__}: {self.pad_key!r} must mark a suffix of each window "
