@@ -1,4 +1,4 @@
-"""TorchRL modules: the ratio head and chunk policies."""
+"""TorchRL modules: chunk policies and their heads, and the ratio head."""
 
 from autospeed_rl.modules.chunk_policy import (
     ChunkPolicy,
@@ -6,13 +6,23 @@ from autospeed_rl.modules.chunk_policy import (
     StateEncoder,
     observation_stats,
 )
+from autospeed_rl.modules.denoisers import DiTDenoiser, MLPDenoiser, TimeEmbedding
+from autospeed_rl.modules.factory import make_chunk_policy
+from autospeed_rl.modules.generative_heads import DiffusionHead, FlowMatchingHead, beta_schedule
 from autospeed_rl.modules.ratio_head import RatioClassifier, RatioHead
 
 __all__ = [
     "ChunkPolicy",
+    "DiTDenoiser",
+    "DiffusionHead",
+    "FlowMatchingHead",
+    "MLPDenoiser",
     "RatioClassifier",
     "RatioHead",
     "RegressionHead",
     "StateEncoder",
+    "TimeEmbedding",
+    "beta_schedule",
+    "make_chunk_policy",
     "observation_stats",
 ]

@@ -137,7 +137,11 @@ class ChunkPolicy(TensorDictModuleBase):
     ``features = trunk(encoder(normalise(observation), task))`` and
     ``chunk = head(features)``. The features are written beside the chunk so that a
     :class:`~autospeed_rl.modules.RatioHead` can read them; the head is decoupled from
-    the trunk so that a generative head can take the regression head's place.
+    the trunk so that a generative head (:class:`~autospeed_rl.modules.DiffusionHead`,
+    :class:`~autospeed_rl.modules.FlowMatchingHead`) can take the regression head's place:
+    ``forward`` then samples, and :meth:`draw` / :meth:`candidate_errors` give
+    :class:`~autospeed_rl.objectives.AutoSpeedLoss` the per-candidate errors it selects on.
+    :func:`~autospeed_rl.modules.make_chunk_policy` builds either kind.
 
     Reads ``observation_key`` ``[*B, obs_dim]`` (and ``task_key`` ``[*B]`` or ``[*B, 1]``
     when ``task_count > 0``); writes ``chunk_key`` ``[*B, H, D]`` and ``features_key``
@@ -213,6 +217,26 @@ class ChunkPolicy(TensorDictModuleBase):
     @property
     def task_count(self) -> int:
         return self.encoder.task_count
+
+    @property
+    def is_generative(self) -> bool:
+        """Whether the head samples (and scores candidates with :meth:`candidate_errors`)."""
+        return hasattr(self.head, "candidate_errors")
+
+    def draw(self, features: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """A generative head's training draw: one noise and one step / time per sample."""
+        return self.head.draw(features)
+
+    def candidate_errors(
+        self,
+        features: torch.Tensor,
+        candidates: torch.Tensor,
+        pad: torch.Tensor | None,
+        noise: torch.Tensor,
+        step: torch.Tensor,
+    ) -> torch.Tensor:
+        """``[*B, M]`` errors of a generative head, every candidate under the same draw."""
+        return self.head.candidate_errors(features, candidates, pad, noise, step)
 
     def features(self, tensordict: TensorDictBase) -> torch.Tensor:
         """The latent features ``[*B, feature_dim]`` of the observations in ``tensordict``."""

@@ -1,6 +1,7 @@
-"""TorchRL objectives: AutoSpeedLoss and its functional core (errors, composite cost, selection)."""
+"""TorchRL objectives: AutoSpeedLoss, its schedule and functional core (errors, cost, selection)."""
 
-from autospeed_rl.objectives.autospeed_loss import AutoSpeedLoss
+from autospeed_rl.objectives.autospeed_loss import STAGES, AutoSpeedLoss
+from autospeed_rl.objectives.schedule import AutoSpeedSchedule
 from autospeed_rl.objectives.selection import (
     ERROR_SPACES,
     chunk_errors,
@@ -8,4 +9,12 @@ from autospeed_rl.objectives.selection import (
     select_candidates,
 )
 
-__all__ = ["ERROR_SPACES", "AutoSpeedLoss", "chunk_errors", "composite_cost", "select_candidates"]
+__all__ = [
+    "ERROR_SPACES",
+    "STAGES",
+    "AutoSpeedLoss",
+    "AutoSpeedSchedule",
+    "chunk_errors",
+    "composite_cost",
+    "select_candidates",
+]

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+import contextlib
+import math
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import torch
@@ -29,9 +31,11 @@ from autospeed_rl.objectives.selection import (
 )
 from autospeed_rl.retiming import check_finite, check_ratios
 
-__all__ = ["AutoSpeedLoss"]
+__all__ = ["STAGES", "AutoSpeedLoss"]
 
 _REDUCTIONS = ("none", "mean", "sum")
+#: The three-stage schedule of generative heads (regression heads stay in "select").
+STAGES = ("average", "select", "follow")
 
 
 class AutoSpeedLoss(LossModule):
@@ -57,6 +61,20 @@ class AutoSpeedLoss(LossModule):
     Candidates with no valid step (only possible for delta dims at the very end of an
     episode) are treated as infeasible; a row with no feasible candidate trains on the
     ratio closest to 1.
+
+    Generative policies (``policy.is_generative``, e.g. a
+    :func:`~autospeed_rl.modules.make_chunk_policy` with ``head="diffusion"`` or ``"flow"``)
+    provide ``features(tensordict)``, ``draw(features)`` (one noise and one diffusion step
+    or flow time per sample) and ``candidate_errors(features, candidates, pad, noise,
+    step)``: ``E_m`` is then the noise (or velocity) prediction error of candidate ``m``,
+    every candidate under the same draw, the encoder and trunk run once per sample and only
+    the head runs on ``B x M``. ``error_space`` must stay ``"action"`` for them.
+
+    ``stage`` (an attribute that :class:`AutoSpeedSchedule` steps) follows the paper's
+    recipe for generative heads: ``"average"`` trains on the mean error over the feasible
+    candidates; ``"select"`` on ``m*`` (regression heads use it throughout); ``"follow"``
+    freezes the ratio head (no gradient, no ``loss_ratio``) and trains on the feasible
+    candidate it ranks highest. The ratio head learns ``m*`` in the other two stages.
 
     Reads: the policy's ``in_keys`` (``"observation"``, ...), ``candidates``
     ``[*B, M, H, D]``, and optionally ``candidates_is_pad`` ``[*B, M, H]`` and
@@ -89,6 +107,7 @@ class AutoSpeedLoss(LossModule):
             dims are compared, see :func:`~autospeed_rl.objectives.chunk_errors`.
         delta_dims: indices of the delta action dims.
         reduction: ``"none"`` | ``"mean"`` | ``"sum"`` over the batch.
+        stage: ``"average"`` | ``"select"`` | ``"follow"``. Defaults to ``"select"``.
 
     Examples:
         >>> import torch
@@ -153,6 +172,7 @@ class AutoSpeedLoss(LossModule):
         error_space: str = "action",
         delta_dims: Sequence[int] | None = None,
         reduction: str = "mean",
+        stage: str = "select",
     ) -> None:
         self._in_keys = None
         self._out_keys = None
@@ -165,6 +185,12 @@ class AutoSpeedLoss(LossModule):
             raise ValueError(f"error_space must be one of {ERROR_SPACES}, got {error_space!r}.")
         if reduction not in _REDUCTIONS:
             raise ValueError(f"reduction must be one of {_REDUCTIONS}, got {reduction!r}.")
+        self._generative = bool(getattr(policy, "is_generative", False))
+        if self._generative and error_space != "action":
+            raise ValueError(
+                f"error_space={error_space!r} compares actions; a generative policy's errors "
+                'are on its noise or velocity prediction: use error_space="action".'
+            )
         self._ratio_values = ratio_values
         self.register_buffer("ratios", torch.tensor(ratio_values))
         self.horizon = int(horizon)
@@ -178,6 +204,7 @@ class AutoSpeedLoss(LossModule):
             self.convert_to_functional(ratio_head, "ratio_head")
         else:
             self.ratio_head = None
+        self.stage = stage
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:
         self._in_keys = None  # rebuilt from the renamed keys on next access
@@ -218,16 +245,106 @@ class AutoSpeedLoss(LossModule):
     def out_keys(self, value) -> None:
         self._out_keys = value
 
+    @property
+    def stage(self) -> str:
+        """The training stage: ``"average"``, ``"select"`` or ``"follow"`` (see the class doc)."""
+        return self._stage
+
+    @stage.setter
+    def stage(self, value: str) -> None:
+        if value not in STAGES:
+            raise ValueError(f"stage must be one of {STAGES}, got {value!r}.")
+        if value == "follow" and self.ratio_head is None:
+            raise ValueError(
+                'stage "follow" trains on the ratio head\'s pick: it needs a ratio head.'
+            )
+        self._stage = value
+
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
-        keys = self.tensor_keys
         candidates, pad, feasible = self._candidates(tensordict)
+        if pad is not None:
+            feasible = feasible & ~pad.all(dim=-1)
         policy_input = tensordict.select(*self.policy.in_keys, strict=False).copy()
         missing = [k for k in self.policy.in_keys if k not in policy_input.keys(True)]
         if missing:
             raise KeyError(f"{type(self).__name__}: the policy's input {missing} is missing.")
+
         with self.policy_params.to_module(self.policy):
-            policy_output = self.policy(policy_input)
-        prediction = policy_output.get(keys.action_chunk)
+            score = self._scorer(policy_input, candidates)
+            if self.stage == "average":
+                errors = score(candidates, pad, self.ratios)
+            else:
+                # Selection needs every candidate's error but the gradient only the selected
+                # one's: scoring all M without autograd and re-scoring m* with it keeps the
+                # backward pass as cheap as with a single target.
+                with torch.no_grad():
+                    errors = score(candidates, pad, self.ratios)
+            cost = composite_cost(errors.detach(), self._ratio_values, self.horizon, self.w)
+            index = select_candidates(cost, feasible, ratios=self._ratio_values)
+            logits = self._ratio_logits(policy_input, index.shape)
+            if self.stage == "average":
+                # the mean over feasible candidates (the selected one where none is)
+                weights = torch.where(
+                    feasible.any(-1, keepdim=True),
+                    feasible.to(errors.dtype),
+                    F.one_hot(index, feasible.shape[-1]).to(errors.dtype),
+                )
+                loss_policy = (errors * weights).sum(-1) / weights.sum(-1)
+            else:
+                if self.stage == "follow":  # the ratio head's most likely feasible candidate
+                    picked = logits.detach().masked_fill(~feasible, -math.inf).argmax(-1)
+                    index = torch.where(feasible.any(-1), picked, index)
+                loss_policy = score(
+                    _pick(candidates, index),
+                    None if pad is None else _pick(pad, index),
+                    self.ratios[index].unsqueeze(-1),
+                ).squeeze(-1)
+
+        num = len(self._ratio_values)
+        selected_ratio = self.ratios[index]
+        out = {
+            "loss_policy": self._reduce(loss_policy),
+            "selected_index": index,
+            "selected_ratio": selected_ratio,
+            "candidate_errors": errors.detach(),
+            "cost": cost,
+            "selected_ratio_mean": selected_ratio.mean(),
+            "selection_histogram": torch.bincount(index.flatten(), minlength=num).to(
+                selected_ratio.dtype
+            )
+            / max(index.numel(), 1),
+        }
+        if logits is not None:
+            out["ratio_accuracy"] = (logits.detach().argmax(-1) == index).float().mean()
+            if self.stage != "follow":
+                cross_entropy = F.cross_entropy(
+                    logits.flatten(0, -2), index.flatten(), reduction="none"
+                ).view(index.shape)
+                out["loss_ratio"] = self.ratio_coef * self._reduce(cross_entropy)
+        return TensorDict(out, batch_size=[])
+
+    def _scorer(
+        self, policy_input: TensorDictBase, candidates: torch.Tensor
+    ) -> Callable[[torch.Tensor, torch.Tensor | None, torch.Tensor], torch.Tensor]:
+        """Runs the policy's shared part once and returns ``(candidates, pad, ratios) -> E``.
+
+        Regression: the policy predicts one chunk, compared with each candidate. Generative:
+        the features and ONE draw (noise and step / time) per sample, under which the head
+        scores any subset of the candidates. Either way the policy's features end up in
+        ``policy_input`` for the ratio head.
+        """
+        keys = self.tensor_keys
+        if self._generative:
+            features = self.policy.features(policy_input)
+            policy_input.set(self.policy.features_key, features)
+            noise, step = self.policy.draw(features)
+
+            def generative(chunks, pad, ratios):
+                return self.policy.candidate_errors(features, chunks, pad, noise, step)
+
+            return generative
+
+        prediction = self.policy(policy_input).get(keys.action_chunk)
         if prediction.shape != candidates.shape[:-3] + candidates.shape[-2:]:
             raise ValueError(
                 f"{type(self).__name__}: the policy's chunk {keys.action_chunk!r} is shaped "
@@ -236,52 +353,34 @@ class AutoSpeedLoss(LossModule):
                 f"{tuple(candidates.shape[:-3] + candidates.shape[-2:])}."
             )
 
-        errors_kwargs = dict(delta_dims=self.delta_dims, error_space=self.error_space)
-        # Selection needs every candidate's error but the gradient only the selected one's:
-        # scoring all M without autograd and re-scoring m* with it keeps the backward pass
-        # as cheap as vanilla behaviour cloning's.
-        with torch.no_grad():
-            errors = chunk_errors(prediction, candidates, pad, ratios=self.ratios, **errors_kwargs)
-        cost = composite_cost(errors, self._ratio_values, self.horizon, self.w)
-        if pad is not None:
-            feasible = feasible & ~pad.all(dim=-1)
-        index = select_candidates(cost, feasible, ratios=self._ratio_values)
-        loss_policy = chunk_errors(
-            prediction,
-            _pick(candidates, index),
-            None if pad is None else _pick(pad, index),
-            ratios=self.ratios[index].unsqueeze(-1),
-            **errors_kwargs,
-        ).squeeze(-1)
-
-        num = len(self._ratio_values)
-        selected_ratio = self.ratios[index]
-        out = {
-            "loss_policy": self._reduce(loss_policy),
-            "selected_index": index,
-            "selected_ratio": selected_ratio,
-            "candidate_errors": errors,
-            "cost": cost,
-            "selected_ratio_mean": selected_ratio.mean(),
-            "selection_histogram": torch.bincount(index.flatten(), minlength=num).to(
-                selected_ratio.dtype
+        def regression(chunks, pad, ratios):
+            return chunk_errors(
+                prediction,
+                chunks,
+                pad,
+                ratios=ratios,
+                delta_dims=self.delta_dims,
+                error_space=self.error_space,
             )
-            / max(index.numel(), 1),
-        }
-        if self.ratio_head is not None:
-            with self.ratio_head_params.to_module(self.ratio_head):
-                logits = self.ratio_head(policy_output).get(keys.ratio_logits)
-            if logits.shape != index.shape + (num,):
-                raise ValueError(
-                    f"{type(self).__name__}: the ratio head's {keys.ratio_logits!r} must be "
-                    f"shaped {tuple(index.shape + (num,))}, got {tuple(logits.shape)}."
-                )
-            cross_entropy = F.cross_entropy(
-                logits.flatten(0, -2), index.flatten(), reduction="none"
-            ).view(index.shape)
-            out["loss_ratio"] = self.ratio_coef * self._reduce(cross_entropy)
-            out["ratio_accuracy"] = (logits.detach().argmax(-1) == index).float().mean()
-        return TensorDict(out, batch_size=[])
+
+        return regression
+
+    def _ratio_logits(
+        self, policy_output: TensorDictBase, batch: torch.Size
+    ) -> torch.Tensor | None:
+        """The ratio head's logits; frozen (no gradient) in the follow stage."""
+        if self.ratio_head is None:
+            return None
+        frozen = torch.no_grad() if self.stage == "follow" else contextlib.nullcontext()
+        with self.ratio_head_params.to_module(self.ratio_head), frozen:
+            logits = self.ratio_head(policy_output).get(self.tensor_keys.ratio_logits)
+        num = len(self._ratio_values)
+        if logits.shape != batch + (num,):
+            raise ValueError(
+                f"{type(self).__name__}: the ratio head's {self.tensor_keys.ratio_logits!r} "
+                f"must be shaped {tuple(batch + (num,))}, got {tuple(logits.shape)}."
+            )
+        return logits
 
     def _candidates(
         self, tensordict: TensorDictBase

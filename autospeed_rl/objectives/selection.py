@@ -47,7 +47,8 @@ def chunk_errors(
     - ``"path"``: ``cumsum_i(e)`` on delta dims, the error of the position reached.
 
     Args:
-        prediction: ``[*B, H, D]``.
+        prediction: ``[*B, H, D]`` (one prediction against every candidate) or
+            ``[*B, M, H, D]`` (one per candidate, as a generative head's denoiser makes).
         candidates: ``[*B, M, H, D]``.
         pad: ``[*B, M, H]`` bool, True = padded; None = all valid.
 
@@ -63,14 +64,16 @@ def chunk_errors(
     """
     if error_space not in ERROR_SPACES:
         raise ValueError(f"error_space must be one of {ERROR_SPACES}, got {error_space!r}.")
-    if candidates.dim() < 3 or prediction.shape != candidates.shape[:-3] + candidates.shape[-2:]:
+    one_for_all = candidates.shape[:-3] + candidates.shape[-2:]
+    if candidates.dim() < 3 or prediction.shape not in (one_for_all, candidates.shape):
         raise ValueError(
-            f"the prediction {tuple(prediction.shape)} must be [*B, H, D] for candidates "
-            f"[*B, M, H, D] = {tuple(candidates.shape)}."
+            f"the prediction {tuple(prediction.shape)} must be [*B, H, D] or [*B, M, H, D] "
+            f"for candidates [*B, M, H, D] = {tuple(candidates.shape)}."
         )
     # The error spaces are linear maps applied to both sides, so that one fused mse_loss
     # pass computes every candidate's squared error: the loss runs it on [*B, M, H, D].
-    prediction = prediction.unsqueeze(-3)
+    if prediction.shape == one_for_all:
+        prediction = prediction.unsqueeze(-3)
     if error_space == "action" or not delta_dims:
         error_space = "action"  # absolute dims are compared as they are in every space
     else:
