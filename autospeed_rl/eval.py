@@ -44,6 +44,7 @@ class EpisodeResult:
         steps: how many steps the episode ran.
         ratio_trace: the executed speed of each step (the progress clock's increments
             under NonlinearTemporalAggregation; empty when the env has no progress clock).
+        stage_trace: the task stage of each step, when a ``stage_fn`` was given.
     """
 
     seed: int
@@ -51,6 +52,7 @@ class EpisodeResult:
     steps_to_success: int | None
     steps: int
     ratio_trace: list[float] = field(default_factory=list)
+    stage_trace: list[int] = field(default_factory=list)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -64,12 +66,14 @@ def run_episode(
     max_steps: int,
     success_key: NestedKey = "success",
     progress_key: NestedKey | None = PROGRESS_KEY,
+    stage_fn: Callable[[TensorDictBase], list[int]] | None = None,
 ) -> EpisodeResult:
     """Runs one episode of ``policy`` in ``env`` (unbatched) from the given seed.
 
     ``env.set_seed(seed)`` and ``torch.manual_seed(seed)`` come first, so that the initial
     state and any sampling in the policy are reproducible. The episode runs until done or
-    ``max_steps``; it succeeds if ``("next", success_key)`` is ever True.
+    ``max_steps``; it succeeds if ``("next", success_key)`` is ever True. ``stage_fn`` maps
+    the rollout ``[T]`` to the stage of each step.
     """
     if env.batch_size:
         raise ValueError(
@@ -91,7 +95,8 @@ def run_episode(
         now = rollout.get(progress_key).reshape(len(rollout))
         after = rollout.get(("next", progress_key)).reshape(len(rollout))
         trace = (after - now).tolist()
-    return EpisodeResult(int(seed), first is not None, first, len(rollout), trace)
+    stages = [] if stage_fn is None else [int(s) for s in stage_fn(rollout)]
+    return EpisodeResult(int(seed), first is not None, first, len(rollout), trace, stages)
 
 
 def evaluate(
@@ -102,6 +107,7 @@ def evaluate(
     max_steps: int,
     success_key: NestedKey = "success",
     progress_key: NestedKey | None = PROGRESS_KEY,
+    stage_fn: Callable[[TensorDictBase], list[int]] | None = None,
     progress_bar: bool = True,
     description: str = "eval",
 ) -> list[EpisodeResult]:
@@ -117,6 +123,7 @@ def evaluate(
                 max_steps=max_steps,
                 success_key=success_key,
                 progress_key=progress_key,
+                stage_fn=stage_fn,
             )
         )
         bar.set_postfix(sr=f"{np.mean([r.success for r in results]):.2f}")

@@ -1,0 +1,272 @@
+"""Meta-World demonstrations from the scripted experts, at full speed or human-paced, on disk.
+
+Human teleoperators are slow and uneven, and slowest near contact; AutoSpeed's promise is to
+learn from such demonstrations where speeding up is safe. The human-paced mode emulates them
+by scaling the arm displacement of each expert step by a pace in ``[pace_min, 1]``, executed
+in the simulator so that the observations stay consistent (the expert, closed loop, simply
+takes more steps); the gripper command is not slowed. Pace models:
+
+- ``"none"``: pace 1 (the expert as it is);
+- ``"random"``: a smooth random pace, ``pace_min + (1 - pace_min) s(t)`` with ``s`` a sum of
+  two slow sinusoids of random period (40 to 120 steps) and phase;
+- ``"contact"``: the pace drops to ``pace_min`` as the hand comes within ``contact_radius``
+  of the object or the goal (linearly from ``free_radius``), times a smooth random
+  variation in ``[0.8, 1]``.
+
+Each step records its stage, ``1`` near contact (hand within ``free_radius`` of the object
+or goal) and ``0`` in free motion, so that the ratios a policy predicts can be scored
+against it.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import shutil
+import tempfile
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from tensordict import TensorDict
+from torchrl.data import LazyMemmapStorage, TensorDictReplayBuffer
+from tqdm import tqdm
+
+__all__ = [
+    "DemoSettings",
+    "HumanPace",
+    "collect_metaworld",
+    "contact_stage",
+    "load_demonstrations",
+]
+
+PACE_MODELS = ("none", "random", "contact")
+#: Meta-World's action: an xyz hand displacement (delta dims) and the gripper (absolute).
+METAWORLD_DELTA_DIMS = [0, 1, 2]
+# Where the state observation keeps the hand, the (first) object and the goal.
+_HAND, _OBJECT, _GOAL = slice(0, 3), slice(4, 7), slice(36, 39)
+
+
+@dataclass(frozen=True)
+class DemoSettings:
+    """Everything that determines a demonstration set (a rerun with equal settings reuses it)."""
+
+    tasks: tuple[str, ...]
+    num_demos: int
+    pace_model: str = "none"
+    pace_min: float = 1.0
+    seed: int = 0
+    max_steps: int = 500
+    contact_radius: float = 0.02
+    free_radius: float = 0.10
+
+    def __post_init__(self) -> None:
+        if self.pace_model not in PACE_MODELS:
+            raise ValueError(f"pace_model must be one of {PACE_MODELS}, got {self.pace_model!r}.")
+        if not 0 < self.pace_min <= 1:
+            raise ValueError(f"pace_min must lie in (0, 1], got {self.pace_min}.")
+        if self.num_demos < 1 or not self.tasks:
+            raise ValueError("need at least one task and one demonstration per task.")
+        if not 0 <= self.contact_radius < self.free_radius:
+            raise ValueError("need 0 <= contact_radius < free_radius.")
+
+    @classmethod
+    def from_config(cls, cfg) -> DemoSettings:
+        """The settings of a recipe config (``env.tasks``, ``data.*``, ``seed``)."""
+        return cls(
+            tasks=tuple(cfg.env.tasks),
+            num_demos=cfg.data.num_demos,
+            pace_model=cfg.data.pace_model,
+            pace_min=cfg.data.pace_min,
+            seed=cfg.seed,
+            max_steps=cfg.data.max_steps,
+        )
+
+
+def contact_distance(observation: np.ndarray | torch.Tensor):
+    """``[...]``: the hand's distance to the nearer of the object and the goal."""
+    lib = torch if torch.is_tensor(observation) else np
+    hand = observation[..., _HAND]
+    to_object = lib.linalg.norm(hand - observation[..., _OBJECT], axis=-1)
+    to_goal = lib.linalg.norm(hand - observation[..., _GOAL], axis=-1)
+    return lib.minimum(to_object, to_goal)
+
+
+def contact_stage(observation: np.ndarray | torch.Tensor, free_radius: float = 0.10):
+    """``[...]`` stage of Meta-World states ``[..., 39]``: 1 near contact, 0 in free motion."""
+    return (contact_distance(observation) < free_radius) * 1
+
+
+class HumanPace:
+    """The pace and stage of each step of one episode (see the module docstring)."""
+
+    def __init__(self, settings: DemoSettings, rng: np.random.Generator) -> None:
+        self.settings = settings
+        self.periods = rng.uniform(40, 120, size=2)
+        self.phases = rng.uniform(0, 2 * math.pi, size=2)
+
+    def smooth(self, step: int) -> float:
+        """A smooth random signal in ``[0, 1]``."""
+        waves = np.sin(2 * math.pi * step / self.periods + self.phases)
+        return float(0.5 + 0.25 * waves.sum())
+
+    def __call__(self, observation: np.ndarray, step: int) -> tuple[float, int]:
+        s = self.settings
+        distance = float(contact_distance(observation))
+        stage = int(contact_stage(observation, s.free_radius))
+        if s.pace_model == "none":
+            return 1.0, stage
+        if s.pace_model == "random":
+            return s.pace_min + (1 - s.pace_min) * self.smooth(step), stage
+        closeness = (distance - s.contact_radius) / (s.free_radius - s.contact_radius)
+        variation = 0.8 + 0.2 * self.smooth(step)
+        return s.pace_min + (1 - s.pace_min) * float(np.clip(closeness, 0, 1)) * variation, stage
+
+
+def collect_metaworld(
+    settings: DemoSettings, out_dir: str | Path, *, progress: bool = True
+) -> Path:
+    """Collects ``num_demos`` successful demonstrations per task into ``out_dir``.
+
+    ``out_dir/buffer`` is a replay buffer on disk (``LazyMemmapStorage``), one row per step:
+    ``observation`` [39], ``action`` [4] (what was executed), ``task`` [1], ``episode``,
+    ``step``, ``stage``, ``pace``, ``("next", "done")`` [1] (True on each episode's last step)
+    and ``("next", "success")``. ``out_dir/meta.json`` holds the settings, ``attempts`` and
+    ``successes`` per task, the action kinds (xyz delta, gripper absolute), the action
+    bounds and the counts. Only successful episodes are kept; a task whose expert cannot
+    reach ``num_demos`` successes in ``3 num_demos`` attempts is an error. Everything is
+    written to a temporary folder first and moved into place at the end, so an interrupted
+    run leaves nothing half-written; a rerun with the same settings returns the existing data.
+    """
+    from metaworld.policies import ENV_POLICY_MAP
+
+    from autospeed_rl.envs.metaworld import MetaWorldEnv
+
+    out_dir = Path(out_dir)
+    if _existing(out_dir, settings):
+        return out_dir
+    rows, counts, episode = [], {}, 0
+    for task_id, task in enumerate(settings.tasks):
+        if task not in ENV_POLICY_MAP:
+            raise ValueError(f"no scripted expert for task {task!r} in metaworld.policies.")
+        env = MetaWorldEnv(task, task_id=task_id, max_steps=settings.max_steps)
+        expert = ENV_POLICY_MAP[task]()
+        attempts = successes = 0
+        bar = tqdm(total=settings.num_demos, desc=f"collect {task}", disable=not progress)
+        while successes < settings.num_demos:
+            if attempts >= 3 * settings.num_demos:
+                raise RuntimeError(
+                    f"{task}: only {successes} of {attempts} attempts succeeded "
+                    f"(pace_model={settings.pace_model!r}, pace_min={settings.pace_min})."
+                )
+            seed = settings.seed * 1_000_003 + task_id * 10_007 + attempts
+            attempts += 1
+            demo = _run_episode(env, expert, settings, seed)
+            if demo is None:
+                continue
+            demo["episode"] = torch.full((demo.shape[0],), episode)
+            rows.append(demo)
+            episode += 1
+            successes += 1
+            bar.update()
+        bar.close()
+        counts[task] = {"attempts": attempts, "successes": successes}
+
+    data = torch.cat(rows)
+    meta = {
+        "settings": {**asdict(settings), "tasks": list(settings.tasks)},
+        "counts": counts,
+        "attempts": sum(c["attempts"] for c in counts.values()),
+        "successes": sum(c["successes"] for c in counts.values()),
+        "episodes": episode,
+        "steps": int(data.shape[0]),
+        "tasks": list(settings.tasks),
+        "obs_dim": 39,
+        "action_dim": 4,
+        "action_kinds": ["delta", "delta", "delta", "absolute"],
+        "delta_dims": METAWORLD_DELTA_DIMS,
+        "action_low": [-1.0] * 4,
+        "action_high": [1.0] * 4,
+        "fps": 80,
+        "mean_episode_length": float(data.shape[0] / episode),
+    }
+    out_dir.parent.mkdir(parents=True, exist_ok=True)
+    staging = Path(tempfile.mkdtemp(prefix=".collect-", dir=out_dir.parent))
+    try:
+        buffer = TensorDictReplayBuffer(
+            storage=LazyMemmapStorage(data.shape[0], scratch_dir=staging / "buffer")
+        )
+        buffer.extend(data)
+        (staging / "meta.json").write_text(json.dumps(meta, indent=2))
+        if out_dir.exists():
+            shutil.rmtree(out_dir)
+        staging.rename(out_dir)
+    except BaseException:
+        shutil.rmtree(staging, ignore_errors=True)
+        raise
+    return out_dir
+
+
+def load_demonstrations(out_dir: str | Path) -> tuple[TensorDict, dict]:
+    """The demonstration rows (memory-mapped, plain arrays: nothing is unpickled) and meta.json."""
+    out_dir = Path(out_dir)
+    meta_path = out_dir / "meta.json"
+    if not meta_path.exists():
+        raise FileNotFoundError(f"no meta.json in {out_dir}: collect the demonstrations first.")
+    meta = json.loads(meta_path.read_text())
+    rows = TensorDict.load_memmap(out_dir / "buffer").exclude("index")
+    if rows.shape[0] != meta["steps"]:
+        raise ValueError(
+            f"{out_dir}: meta.json counts {meta['steps']} steps but the buffer holds "
+            f"{rows.shape[0]}."
+        )
+    return rows, meta
+
+
+def _existing(out_dir: Path, settings: DemoSettings) -> bool:
+    meta_path = out_dir / "meta.json"
+    if not meta_path.exists():
+        return False
+    recorded = json.loads(meta_path.read_text()).get("settings")
+    return recorded == {**asdict(settings), "tasks": list(settings.tasks)}
+
+
+def _run_episode(env, expert, settings: DemoSettings, seed: int) -> TensorDict | None:
+    """One expert episode at the human pace; None if it does not succeed."""
+    pace = HumanPace(settings, np.random.default_rng(seed))
+    env.set_seed(seed)
+    td = env.reset()
+    columns = {"observation": [], "action": [], "stage": [], "pace": []}
+    for step in range(settings.max_steps):
+        observation = td["observation"].numpy().astype(np.float64)
+        # The experts' gains overshoot [-1, 1], which Meta-World clips: clip first (what the
+        # arm would do), then slow the displacement down, or the pace would often be lost.
+        action = np.clip(np.asarray(expert.get_action(observation), dtype=np.float64), -1, 1)
+        speed, stage = pace(observation, step)
+        action[:3] *= speed
+        td["action"] = torch.as_tensor(action, dtype=torch.float32)
+        td = env.step(td)
+        for key, value in zip(columns, (observation, action, stage, speed), strict=True):
+            columns[key].append(value)
+        if td["next", "success"].item():
+            length = step + 1
+            done = torch.zeros(length, 1, dtype=torch.bool)
+            done[-1] = True
+            return TensorDict(
+                {
+                    "observation": torch.as_tensor(np.stack(columns["observation"])).float(),
+                    "action": torch.as_tensor(np.stack(columns["action"])).float(),
+                    "task": torch.full((length, 1), env.task_id),
+                    "step": torch.arange(length),
+                    "stage": torch.as_tensor(columns["stage"]),
+                    "pace": torch.as_tensor(columns["pace"]).float(),
+                    ("next", "done"): done,
+                    ("next", "success"): done.clone(),
+                },
+                batch_size=[length],
+            )
+        if td["next", "done"].item():
+            return None
+        td = td["next"]
+    return None

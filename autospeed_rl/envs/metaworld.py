@@ -1,0 +1,146 @@
+"""MetaWorldEnv: one Meta-World v3 task as a TorchRL env (state observations)."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data import Bounded, Categorical, Composite, Unbounded
+from torchrl.envs import EnvBase
+
+__all__ = ["MT10", "MetaWorldEnv"]
+
+#: The ten tasks of Meta-World's MT10 benchmark.
+MT10 = (
+    "reach-v3",
+    "push-v3",
+    "pick-place-v3",
+    "door-open-v3",
+    "drawer-open-v3",
+    "drawer-close-v3",
+    "button-press-topdown-v3",
+    "peg-insert-side-v3",
+    "window-open-v3",
+    "window-close-v3",
+)
+
+
+class MetaWorldEnv(EnvBase):
+    """A Meta-World v3 task (``gymnasium.make("Meta-World/MT1", ...)``) as a TorchRL env.
+
+    - ``"observation"`` ``[39]`` float32: hand position, gripper opening, object poses, the
+      previous frame's copy of those, and the goal. Meta-World declares some of these
+      bounds with zero width (and its observations leave them): the spec is unbounded.
+    - ``"action"`` ``[4]`` in ``[-1, 1]``: an xyz displacement of the hand (delta dims) and
+      the gripper command (absolute).
+    - ``("next", "success")`` from ``info["success"]``; the episode terminates on success
+      when ``end_on_success`` (so that steps to success can be counted) and is truncated at
+      ``max_steps``.
+    - ``"task"`` ``[1]`` (long): ``task_id``, for multi-task policies (one env per task).
+    - Seeded resets: :meth:`set_seed` reseeds both the choice among the benchmark's goal
+      variations and the simulator. Those variations are drawn once from
+      ``benchmark_seed`` when the env is built, so keep it fixed to compare methods.
+
+    Args:
+        task: a Meta-World v3 task name, e.g. ``"pick-place-v3"`` (see :data:`MT10`).
+
+    Keyword Args:
+        task_id: the integer written as ``"task"``. Defaults to 0.
+        end_on_success: terminate at success. Defaults to True.
+        max_steps: truncation. Defaults to 500 (Meta-World's episode length).
+        benchmark_seed: seeds the benchmark's goal variations. Defaults to 0.
+
+    Examples:
+        >>> from torchrl.envs.utils import check_env_specs
+        >>> env = MetaWorldEnv("reach-v3")
+        >>> check_env_specs(env)
+        >>> env.rollout(3)["next", "observation"].shape
+        torch.Size([3, 39])
+    """
+
+    def __init__(
+        self,
+        task: str,
+        *,
+        task_id: int = 0,
+        end_on_success: bool = True,
+        max_steps: int = 500,
+        benchmark_seed: int = 0,
+    ) -> None:
+        import gymnasium
+        import metaworld  # noqa: F401  (registers the Meta-World/* ids)
+
+        super().__init__(batch_size=torch.Size([]))
+        self.task, self.task_id = task, int(task_id)
+        self.end_on_success, self.max_steps = bool(end_on_success), int(max_steps)
+        self._env = gymnasium.make(
+            "Meta-World/MT1",
+            env_name=task,
+            seed=benchmark_seed,
+            max_episode_steps=max_steps,
+            terminate_on_success=False,
+            disable_env_checker=True,
+        )
+        self._seed = benchmark_seed
+        self.action_spec = Bounded(-1.0, 1.0, shape=(4,))
+        self.observation_spec = Composite(
+            observation=Unbounded(shape=(39,)),
+            task=Unbounded(shape=(1,), dtype=torch.int64),
+        )
+        self.reward_spec = Unbounded(shape=(1,))
+        self.full_done_spec = Composite(
+            done=Categorical(2, shape=(1,), dtype=torch.bool),
+            terminated=Categorical(2, shape=(1,), dtype=torch.bool),
+            truncated=Categorical(2, shape=(1,), dtype=torch.bool),
+            success=Categorical(2, shape=(1,), dtype=torch.bool),
+        )
+
+    @property
+    def unwrapped(self):
+        """The Meta-World simulation (hand, object and goal positions live here)."""
+        return self._env.unwrapped
+
+    def _set_seed(self, seed: int | None) -> None:
+        from gymnasium.utils import seeding
+        from metaworld.wrappers import RandomTaskSelectWrapper
+
+        seed = self._seed if seed is None else int(seed)
+        wrapper = self._env
+        while hasattr(wrapper, "env"):
+            if isinstance(wrapper, RandomTaskSelectWrapper):
+                wrapper.np_random, _ = seeding.np_random(seed)
+            wrapper = wrapper.env
+        self.unwrapped.seed(seed)
+
+    def _reset(self, tensordict: TensorDictBase | None, **kwargs) -> TensorDictBase:
+        observation, _ = self._env.reset()
+        false = torch.zeros(1, dtype=torch.bool)
+        return TensorDict(
+            {
+                "observation": torch.as_tensor(observation, dtype=torch.float32),
+                "task": torch.tensor([self.task_id]),
+                "done": false,
+                "terminated": false.clone(),
+                "truncated": false.clone(),
+                "success": false.clone(),
+            },
+            batch_size=[],
+        )
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        action = tensordict.get("action").detach().cpu().numpy().astype(np.float64)
+        observation, reward, _, truncated, info = self._env.step(action)
+        success = bool(info["success"])
+        terminated = success and self.end_on_success
+        return TensorDict(
+            {
+                "observation": torch.as_tensor(observation, dtype=torch.float32),
+                "task": torch.tensor([self.task_id]),
+                "reward": torch.tensor([float(reward)]),
+                "done": torch.tensor([terminated or bool(truncated)]),
+                "terminated": torch.tensor([terminated]),
+                "truncated": torch.tensor([bool(truncated)]),
+                "success": torch.tensor([success]),
+            },
+            batch_size=[],
+        )

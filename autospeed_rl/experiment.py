@@ -1,0 +1,235 @@
+"""The pieces the recipes compose: training data, policies, the training loop, evaluation.
+
+A *method* is ``"vanilla"`` (ratios ``[1.0]``, executed with ACT's temporal ensembling) or
+``"autospeed"`` (the configured ratio set and ratio head, executed with NTA): one code path
+with two settings, so that the comparison is fair. Every function reads the same omegaconf
+config (see ``recipes/configs/*.yaml``).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from pathlib import Path
+
+import torch
+from omegaconf import DictConfig, OmegaConf
+from tensordict import TensorDict
+from tensordict.nn import TensorDictSequential
+from torchrl.data import RandomSampler, TensorDictReplayBuffer, TensorStorage
+from torchrl.envs import TransformedEnv
+from torchrl.envs.transforms import ActionChunkTransform
+from torchrl.record.loggers import CSVLogger
+from tqdm import tqdm
+
+from autospeed_rl.data.metaworld_demos import contact_stage
+from autospeed_rl.eval import EpisodeResult, evaluate
+from autospeed_rl.modules import RatioHead, make_chunk_policy, observation_stats
+from autospeed_rl.objectives import AutoSpeedLoss, AutoSpeedSchedule
+from autospeed_rl.transforms import NonlinearTemporalAggregation, SpeedCandidates, TemporalEnsemble
+
+__all__ = [
+    "METHODS",
+    "build_policy",
+    "evaluate_checkpoint",
+    "load_checkpoint",
+    "method_ratios",
+    "train",
+    "training_buffer",
+]
+
+METHODS = ("vanilla", "autospeed")
+
+
+def method_ratios(cfg: DictConfig, method: str) -> list[float]:
+    if method not in METHODS:
+        raise ValueError(f"method must be one of {METHODS}, got {method!r}.")
+    return [1.0] if method == "vanilla" else [float(r) for r in cfg.autospeed.ratios]
+
+
+def training_buffer(
+    rows: TensorDict, meta: dict, ratios: list[float], cfg: DictConfig
+) -> TensorDictReplayBuffer:
+    """Demonstration steps with their future windows; sampling yields the M candidates.
+
+    The windows are gathered once over the whole flat dataset: ``ActionChunkTransform``
+    cuts them at the episode ends that ``("next", "done")`` marks, so no window crosses
+    into the next episode.
+    """
+    delta_dims = list(meta["delta_dims"])
+    # Bounds on the arm only: an interpolated gripper toggle overshoots +-1 a little, which
+    # Meta-World clips, so it must not make a candidate infeasible.
+    low = [
+        meta["action_low"][d] if d in delta_dims else -math.inf for d in range(meta["action_dim"])
+    ]
+    high = [
+        meta["action_high"][d] if d in delta_dims else math.inf for d in range(meta["action_dim"])
+    ]
+    candidates = SpeedCandidates(
+        ratios, cfg.model.horizon, delta_dims=delta_dims, action_low=low, action_high=high
+    )
+    flat = rows.select("observation", "task", "action", "stage", ("next", "done")).unsqueeze(0)
+    windowed = ActionChunkTransform(candidates.window_length)(flat).squeeze(0)
+    data = windowed.select(
+        "observation", "task", "stage", ("vla_action", "chunk"), "action_is_pad"
+    ).contiguous()
+    return TensorDictReplayBuffer(
+        storage=TensorStorage(data),
+        sampler=RandomSampler(),
+        batch_size=cfg.train.batch_size,
+        transform=candidates,
+    )
+
+
+def build_policy(
+    cfg: DictConfig, meta: dict, ratios: list[float], obs_loc=None, obs_scale=None
+) -> tuple[torch.nn.Module, RatioHead | None]:
+    """The chunk policy of ``cfg.model`` and, for more than one ratio, its ratio head."""
+    policy = make_chunk_policy(
+        meta["obs_dim"],
+        meta["action_dim"],
+        cfg.model.horizon,
+        head=cfg.model.head,
+        num_steps=cfg.model.num_steps,
+        task_count=len(meta["tasks"]),
+        hidden=cfg.model.hidden,
+        feature_dim=cfg.model.feature_dim,
+        trunk_cells=tuple(cfg.model.trunk_cells),
+        obs_loc=obs_loc,
+        obs_scale=obs_scale,
+    )
+    ratio_head = RatioHead(policy.feature_dim, ratios) if len(ratios) > 1 else None
+    return policy, ratio_head
+
+
+def train(cfg: DictConfig, method: str, rows: TensorDict, meta: dict, out_dir: str | Path) -> Path:
+    """Trains ``method`` on the demonstrations; returns the checkpoint's path.
+
+    Resumable: a checkpoint already in ``out_dir`` is continued from its step (and returned
+    as it is when complete). Metrics go to a torchrl CSV logger under ``out_dir/logs``.
+    """
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    checkpoint_path = out_dir / "checkpoint.pt"
+    ratios = method_ratios(cfg, method)
+    torch.manual_seed(cfg.seed)
+    loc, scale = observation_stats(rows["observation"])
+    policy, ratio_head = build_policy(cfg, meta, ratios, loc, scale)
+    loss_fn = AutoSpeedLoss(
+        policy,
+        ratio_head,
+        ratios=ratios,
+        horizon=cfg.model.horizon,
+        w=cfg.autospeed.w,
+        ratio_coef=cfg.autospeed.ratio_coef,
+        error_space=cfg.autospeed.error_space if not policy.is_generative else "action",
+        delta_dims=meta["delta_dims"],
+    )
+    optimizer = torch.optim.AdamW(loss_fn.parameters(), lr=cfg.train.lr, weight_decay=1e-4)
+    generative = policy.is_generative and len(ratios) > 1
+    schedule = AutoSpeedSchedule(
+        cfg.train.steps,
+        average=cfg.autospeed.average if generative else 0.0,
+        follow=cfg.autospeed.follow if generative and ratio_head is not None else 0.0,
+    )
+    start = 0
+    if checkpoint_path.exists():
+        state = torch.load(checkpoint_path, weights_only=True)
+        loss_fn.load_state_dict(state["loss"])
+        optimizer.load_state_dict(state["optimizer"])
+        schedule.load_state_dict(state["schedule"])
+        torch.set_rng_state(state["rng"])
+        start = state["step"]
+    buffer = training_buffer(rows, meta, ratios, cfg)
+    logger = CSVLogger(exp_name=method, log_dir=str(out_dir / "logs"))
+    bar = tqdm(range(start, cfg.train.steps), desc=f"train {method}", disable=not cfg.progress)
+    began = time.perf_counter()
+    for step in bar:
+        schedule.step(loss_fn)
+        losses = loss_fn(buffer.sample())
+        total = sum(v for k, v in losses.items() if k.startswith("loss_"))
+        optimizer.zero_grad()
+        total.backward()
+        optimizer.step()
+        if step % cfg.train.log_every == 0 or step == cfg.train.steps - 1:
+            metrics = {k: float(v.detach()) for k, v in losses.items() if v.numel() == 1}
+            for name, value in metrics.items():
+                logger.log_scalar(name, value, step=step)
+            bar.set_postfix(
+                loss=f"{metrics['loss_policy']:.4f}", ratio=f"{metrics['selected_ratio_mean']:.2f}"
+            )
+        if (step + 1) % cfg.train.checkpoint_every == 0 or step == cfg.train.steps - 1:
+            _save(checkpoint_path, loss_fn, optimizer, schedule, step + 1, cfg, method, meta)
+    if start >= cfg.train.steps and not checkpoint_path.exists():
+        _save(checkpoint_path, loss_fn, optimizer, schedule, start, cfg, method, meta)
+    (out_dir / "train_time.json").write_text(
+        json.dumps({"seconds": time.perf_counter() - began, "steps": cfg.train.steps - start})
+    )
+    return checkpoint_path
+
+
+def _save(path, loss_fn, optimizer, schedule, step, cfg, method, meta) -> None:
+    """Writes the checkpoint atomically (a temporary file renamed over the old one)."""
+    state = {
+        "loss": loss_fn.state_dict(),
+        "optimizer": optimizer.state_dict(),
+        "schedule": schedule.state_dict(),
+        "rng": torch.get_rng_state(),
+        "step": step,
+        "method": method,
+        "config": OmegaConf.to_container(cfg, resolve=True),
+        "meta": meta,
+    }
+    partial = path.with_suffix(".tmp")
+    torch.save(state, partial)
+    partial.replace(path)
+
+
+def load_checkpoint(path: str | Path) -> tuple[torch.nn.Module, RatioHead | None, dict]:
+    """The trained policy and ratio head of a checkpoint (``torch.load(weights_only=True)``)."""
+    state = torch.load(path, weights_only=True)
+    cfg = OmegaConf.create(state["config"])
+    meta = state["meta"]
+    ratios = method_ratios(cfg, state["method"])
+    policy, ratio_head = build_policy(cfg, meta, ratios)
+    loss_fn = AutoSpeedLoss(policy, ratio_head, ratios=ratios, horizon=cfg.model.horizon)
+    loss_fn.load_state_dict(state["loss"])
+    return policy, ratio_head, state
+
+
+def evaluate_checkpoint(
+    cfg: DictConfig, checkpoint: str | Path, *, progress: bool = True
+) -> dict[str, list[EpisodeResult]]:
+    """Episodes of each task through TE (vanilla) or NTA.
+
+    Task ``t`` runs seeds ``eval.seed + 1000 t + i`` for ``i < eval.episodes``: the same for
+    every method, and distinct across tasks so that episodes pair up by seed.
+    """
+    from autospeed_rl.envs.metaworld import MetaWorldEnv
+
+    policy, ratio_head, state = load_checkpoint(checkpoint)
+    meta, method = state["meta"], state["method"]
+    actor = TensorDictSequential(policy, ratio_head) if ratio_head is not None else policy
+    actor.eval()
+    results = {}
+    for task_id, task in enumerate(meta["tasks"]):
+        seeds = [cfg.eval.seed + 1000 * task_id + i for i in range(cfg.eval.episodes)]
+        base = MetaWorldEnv(task, task_id=task_id, max_steps=cfg.eval.max_steps)
+        if method == "vanilla":
+            execution = TemporalEnsemble(cfg.model.horizon, decay=cfg.execution.decay)
+        else:
+            execution = NonlinearTemporalAggregation(
+                cfg.model.horizon, decay=cfg.execution.decay, delta_dims=meta["delta_dims"]
+            )
+        env = TransformedEnv(base, execution)
+        results[task] = evaluate(
+            env,
+            actor,
+            seeds,
+            max_steps=cfg.eval.max_steps,
+            stage_fn=lambda rollout: contact_stage(rollout["observation"]).tolist(),
+            progress_bar=progress,
+            description=f"eval {method} {task}",
+        )
+    return results

@@ -1,0 +1,36 @@
+"""Vanilla against AutoSpeed on the same demonstrations, seeds and evaluation episodes.
+
+    python recipes/compare.py --config recipes/configs/metaworld_quick.yaml [key=value ...]
+
+Collects (or reuses) the demonstrations, trains vanilla (ratios [1.0], executed with ACT's
+temporal ensembling) and AutoSpeed (executed with NTA), evaluates both on the same episode
+seeds and writes into ``out_dir``: results.json, episodes.json, report.md, ratio_traces.png
+and sr_len.png. Prints the report.
+"""
+
+from pathlib import Path
+
+from omegaconf import OmegaConf
+
+from autospeed_rl.config import load_config
+from autospeed_rl.data import DemoSettings, collect_metaworld, load_demonstrations
+from autospeed_rl.experiment import METHODS, evaluate_checkpoint, train
+from autospeed_rl.report import write_report
+
+# ---- config ----------------------------------------------------------------------------
+cfg = load_config(description=__doc__.splitlines()[0])
+out_dir = Path(cfg.out_dir)
+
+# ---- data --------------------------------------------------------------------------------
+settings = DemoSettings.from_config(cfg)
+rows, meta = load_demonstrations(collect_metaworld(settings, cfg.data.dir, progress=cfg.progress))
+
+# ---- train both, then evaluate both on the same seeds -------------------------------------
+results = {}
+for method in METHODS:
+    checkpoint = train(cfg, method, rows, meta, out_dir / method)
+    results[method] = evaluate_checkpoint(cfg, checkpoint, progress=cfg.progress)
+
+# ---- report ------------------------------------------------------------------------------
+write_report(out_dir, OmegaConf.to_container(cfg, resolve=True), results)
+print((out_dir / "report.md").read_text())

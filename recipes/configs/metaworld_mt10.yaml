@@ -1,0 +1,48 @@
+# The full benchmark: MT10, 50 human-paced demonstrations per task, 10 episodes per task.
+# Run once per training seed (seed=0, 1, 2) and head (model.head=mlp | flow | diffusion), and
+# at both paces (data.pace_model=none data.pace_min=1.0 for the experts' own speed).
+seed: 0
+out_dir: out/metaworld_mt10/${model.head}-${data.pace_model}-seed${seed}
+progress: true
+
+env:
+  tasks: [reach-v3, push-v3, pick-place-v3, door-open-v3, drawer-open-v3, drawer-close-v3,
+          button-press-topdown-v3, peg-insert-side-v3, window-open-v3, window-close-v3]
+
+data:
+  dir: out/metaworld_mt10/data-${data.pace_model}-${data.pace_min}
+  num_demos: 50
+  pace_model: contact
+  pace_min: 0.4
+  max_steps: 500
+
+model:
+  head: mlp
+  horizon: 16
+  num_steps: 10
+  hidden: 512
+  feature_dim: 512
+  trunk_cells: [512, 512]
+
+autospeed:
+  ratios: [0.8, 1.0, 1.2, 1.4, 1.6, 1.8, 2.0, 2.2]
+  w: 0.0
+  ratio_coef: 1.0
+  error_space: unit
+  average: 0.2
+  follow: 0.2
+
+train:
+  steps: 20000
+  batch_size: 256
+  lr: 3.0e-4
+  log_every: 200
+  checkpoint_every: 2000
+
+execution:
+  decay: 0.01
+
+eval:
+  episodes: 10
+  seed: 1000
+  max_steps: 500

@@ -1,0 +1,46 @@
+# The main job (`make demo`): a few MT10 tasks with human-paced demonstrations, the MLP head,
+# vanilla (ACT-style temporal ensembling) against AutoSpeed (NTA). Within 15 minutes on 2 cores.
+seed: 0
+out_dir: out/metaworld_quick
+progress: true
+
+env:
+  tasks: [reach-v3, drawer-close-v3, button-press-topdown-v3, window-open-v3]
+
+data:
+  dir: ${out_dir}/data
+  num_demos: 20          # per task
+  pace_model: contact    # none | random | contact
+  pace_min: 0.4
+  max_steps: 500
+
+model:
+  head: mlp              # mlp | diffusion | flow
+  horizon: 16
+  num_steps: 10          # sampling steps of a generative head
+  hidden: 256
+  feature_dim: 256
+  trunk_cells: [256]
+
+autospeed:
+  ratios: [0.8, 1.0, 1.2, 1.4, 1.6, 1.8, 2.0, 2.2]
+  w: 0.0
+  ratio_coef: 1.0
+  error_space: unit      # Meta-World's xyz are delta dims: compare them at unit speed
+  average: 0.2           # three-stage schedule, generative heads only
+  follow: 0.2
+
+train:
+  steps: 3000
+  batch_size: 256
+  lr: 3.0e-4
+  log_every: 100
+  checkpoint_every: 1000
+
+execution:
+  decay: 0.01            # ACT's m in exp(-m i)
+
+eval:
+  episodes: 10           # per task
+  seed: 1000
+  max_steps: 500

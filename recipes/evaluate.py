@@ -1,0 +1,30 @@
+"""Evaluate a trained method: SR and Len with intervals, per task and overall.
+
+    python recipes/evaluate.py --config recipes/configs/metaworld_quick.yaml method=autospeed \
+        [key=value ...]
+
+Reads ``<out_dir>/<method>/checkpoint.pt`` and writes ``<out_dir>/<method>/eval.json``.
+"""
+
+import json
+from pathlib import Path
+
+from omegaconf import OmegaConf
+
+from autospeed_rl.config import load_config
+from autospeed_rl.experiment import evaluate_checkpoint
+from autospeed_rl.report import method_summary
+
+# ---- config ----------------------------------------------------------------------------
+cfg = load_config(description=__doc__.splitlines()[0])
+method = OmegaConf.select(cfg, "method", default="autospeed")
+run_dir = Path(cfg.out_dir) / method
+
+# ---- evaluate ----------------------------------------------------------------------------
+results = evaluate_checkpoint(cfg, run_dir / "checkpoint.pt", progress=cfg.progress)
+summary = method_summary(results)
+(run_dir / "eval.json").write_text(json.dumps(summary, indent=2))
+print(
+    f"{method}: SR {summary['sr']:.2f} {summary['sr_ci']}, Len {summary['len']:.1f} "
+    f"{summary['len_ci']} over {summary['episodes']} episodes"
+)
