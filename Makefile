@@ -5,7 +5,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test lint venv clean
+.PHONY: demo retiming-demo test lint venv clean
 
 venv: $(STAMP)
 
@@ -13,11 +13,16 @@ venv: $(STAMP)
 $(STAMP): pyproject.toml constraints.txt
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install --quiet --upgrade pip
-	$(BIN)/pip install --quiet -c constraints.txt -e '.[test]'
+	$(BIN)/pip install --quiet -c constraints.txt -e '.[test,metaworld]'
 	touch $(STAMP)
 
+# The main job: vanilla against AutoSpeed on a few Meta-World tasks (human-paced demos).
 demo: $(STAMP)
-	MPLBACKEND=Agg $(BIN)/python recipes/retiming_demo.py --out-dir out/demo
+	MPLBACKEND=Agg $(BIN)/python recipes/compare.py --config recipes/configs/metaworld_quick.yaml
+
+# A demonstration of DCT retiming alone: one trajectory retimed at several speeds.
+retiming-demo: $(STAMP)
+	MPLBACKEND=Agg $(BIN)/python recipes/retiming_demo.py --out-dir out/retiming_demo
 
 lint: $(STAMP)
 	$(BIN)/ruff check autospeed_rl tests benchmarks recipes

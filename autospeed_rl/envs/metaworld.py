@@ -83,16 +83,17 @@ class MetaWorldEnv(EnvBase):
         )
         self._seed = benchmark_seed
         self.action_spec = Bounded(-1.0, 1.0, shape=(4,))
+        # success is an observation, not a done flag: rollouts stop on every done key
         self.observation_spec = Composite(
             observation=Unbounded(shape=(39,)),
             task=Unbounded(shape=(1,), dtype=torch.int64),
+            success=Categorical(2, shape=(1,), dtype=torch.bool),
         )
         self.reward_spec = Unbounded(shape=(1,))
         self.full_done_spec = Composite(
             done=Categorical(2, shape=(1,), dtype=torch.bool),
             terminated=Categorical(2, shape=(1,), dtype=torch.bool),
             truncated=Categorical(2, shape=(1,), dtype=torch.bool),
-            success=Categorical(2, shape=(1,), dtype=torch.bool),
         )
 
     @property

@@ -60,10 +60,12 @@ class PointMassEnv(EnvBase):
         bs = self.batch_size
         limit = delta_limit if control == "delta" else 1.0
         self.action_spec = Bounded(-limit, limit, shape=(*bs, dim))
+        # success is an observation, not a done flag: rollouts stop on every done key
         self.observation_spec = Composite(
             observation=Unbounded(shape=(*bs, 2 * dim)),
             executed_action=Unbounded(shape=(*bs, dim)),
             step_count=Unbounded(shape=(*bs, 1), dtype=torch.int64),
+            success=Categorical(2, shape=(*bs, 1), dtype=torch.bool),
             shape=bs,
         )
         self.reward_spec = Unbounded(shape=(*bs, 1))
@@ -71,7 +73,6 @@ class PointMassEnv(EnvBase):
             done=Categorical(2, shape=(*bs, 1), dtype=torch.bool),
             terminated=Categorical(2, shape=(*bs, 1), dtype=torch.bool),
             truncated=Categorical(2, shape=(*bs, 1), dtype=torch.bool),
-            success=Categorical(2, shape=(*bs, 1), dtype=torch.bool),
             shape=bs,
         )
         self._generator = torch.Generator().manual_seed(0)

@@ -1,0 +1,159 @@
+"""Meta-World: the env, human-paced demonstrations on disk, the training buffer."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+from omegaconf import OmegaConf
+from torchrl.envs import ParallelEnv
+from torchrl.envs.utils import check_env_specs
+
+pytest.importorskip("metaworld")
+
+from autospeed_rl.data import DemoSettings, HumanPace, collect_metaworld, load_demonstrations  # noqa: E402
+from autospeed_rl.data.metaworld_demos import contact_stage  # noqa: E402
+from autospeed_rl.envs.metaworld import MetaWorldEnv  # noqa: E402
+from autospeed_rl.experiment import training_buffer  # noqa: E402
+
+
+def test_env_specs_seeds_and_task_id():
+    env = MetaWorldEnv("drawer-close-v3", task_id=3)
+    check_env_specs(env)
+    other = MetaWorldEnv("drawer-close-v3", task_id=3)
+
+    def first_observation(e, seed):
+        e.set_seed(seed)
+        return e.reset()["observation"]
+
+    seven = first_observation(env, 7)
+    torch.testing.assert_close(first_observation(other, 7), seven)  # another instance
+    assert not torch.allclose(first_observation(env, 8), seven)
+    assert env.reset()["task"].item() == 3
+    assert env.reset()["observation"].dtype == torch.float32
+
+
+@pytest.mark.parametrize("end_on_success", [True, False])
+def test_success_ends_the_episode_when_asked(end_on_success):
+    from metaworld.policies import ENV_POLICY_MAP
+
+    env = MetaWorldEnv("reach-v3", end_on_success=end_on_success, max_steps=200)
+    expert = ENV_POLICY_MAP["reach-v3"]()
+
+    def policy(td):
+        action = np.clip(expert.get_action(td["observation"].double().numpy()), -1, 1)
+        return td.set("action", torch.as_tensor(action, dtype=torch.float32))
+
+    env.set_seed(0)
+    rollout = env.rollout(200, policy, break_when_any_done=True)
+    success = rollout["next", "success"][:, 0]
+    assert success.any()
+    first = int(success.nonzero()[0, 0])
+    if end_on_success:
+        assert len(rollout) == first + 1 and rollout["next", "terminated"][-1].item()
+    else:
+        assert len(rollout) == 200 and rollout["next", "truncated"][-1].item()
+        assert not rollout["next", "terminated"].any()
+
+
+@pytest.mark.slow
+def test_parallel_env():
+    env = ParallelEnv(2, lambda: MetaWorldEnv("reach-v3"), mp_start_method="spawn")
+    try:
+        check_env_specs(env)
+        assert env.rollout(5)["next", "observation"].shape == (2, 5, 39)
+    finally:
+        env.close()
+
+
+def observation_at(hand, obj, goal):
+    obs = np.zeros(39)
+    obs[0:3], obs[4:7], obs[36:39] = hand, obj, goal
+    return obs
+
+
+def test_human_pace_models():
+    far = observation_at([0, 0, 0], [1, 0, 0], [0, 1, 0])
+    touching = observation_at([0, 0, 0], [0.01, 0, 0], [0, 1, 0])
+    halfway = observation_at([0, 0, 0], [0.06, 0, 0], [0, 1, 0])
+    contact = HumanPace(DemoSettings(("reach-v3",), 1, "contact", 0.4), np.random.default_rng(0))
+    for step in range(0, 300, 7):
+        assert contact(touching, step) == (pytest.approx(0.4), 1)
+        pace, stage = contact(far, step)
+        assert 0.4 + 0.6 * 0.8 - 1e-9 <= pace <= 1.0 and stage == 0
+        pace, stage = contact(halfway, step)  # half-way between the radii, times [0.8, 1]
+        assert 0.4 + 0.6 * 0.5 * 0.8 - 1e-9 <= pace <= 0.4 + 0.6 * 0.5 + 1e-9 and stage == 1
+    random_pace = HumanPace(DemoSettings(("reach-v3",), 1, "random", 0.3), np.random.default_rng(1))
+    paces = [random_pace(far, step)[0] for step in range(300)]
+    assert min(paces) >= 0.3 and max(paces) <= 1.0 and np.std(paces) > 0.05
+    assert max(abs(a - b) for a, b in zip(paces, paces[1:], strict=False)) < 0.05  # smooth
+    none = HumanPace(DemoSettings(("reach-v3",), 1), np.random.default_rng(2))
+    assert none(touching, 0) == (1.0, 1)
+    stages = contact_stage(np.stack([far, touching, halfway]))
+    assert stages.tolist() == [0, 1, 1]
+    with pytest.raises(ValueError, match="pace_model"):
+        DemoSettings(("reach-v3",), 1, "sloppy", 0.5)
+    with pytest.raises(ValueError, match="pace_min"):
+        DemoSettings(("reach-v3",), 1, "random", 0.0)
+
+
+@pytest.fixture(scope="module")
+def demos(tmp_path_factory):
+    settings = DemoSettings(("reach-v3", "drawer-close-v3"), 2, "contact", 0.4)
+    out = tmp_path_factory.mktemp("demos") / "data"
+    return settings, collect_metaworld(settings, out, progress=False)
+
+
+def test_collected_demonstrations(demos):
+    settings, out = demos
+    rows, meta = load_demonstrations(out)
+    assert meta["episodes"] == 4 and meta["successes"] == 4 and meta["attempts"] >= 4
+    assert set(meta["counts"]) == {"reach-v3", "drawer-close-v3"}
+    assert meta["action_kinds"] == ["delta", "delta", "delta", "absolute"]
+    assert meta["settings"]["pace_model"] == "contact" and meta["steps"] == rows.shape[0]
+    episodes = rows["episode"]
+    assert episodes.unique().tolist() == [0, 1, 2, 3]
+    for e in range(4):
+        mask = episodes == e
+        steps = rows["step"][mask]
+        assert steps.tolist() == list(range(len(steps)))
+        done = rows["next", "done"][mask][:, 0]
+        assert done[-1] and not done[:-1].any()
+        assert rows["next", "success"][mask][-1].item()  # only successful demonstrations
+    assert (
+        rows["task"][:, 0][episodes < 2].eq(0).all()
+        and rows["task"][:, 0][episodes >= 2].eq(1).all()
+    )
+    # the arm is slowed by the recorded pace, the gripper is not
+    assert (rows["action"][:, :3].abs() <= rows["pace"][:, None] + 1e-6).all()
+    assert rows["pace"].min() < 0.6 and rows["stage"].unique().tolist() == [0, 1]
+    # each row's stage is the one of the observation its action was taken at
+    recomputed = contact_stage(rows["observation"].double().numpy())
+    np.testing.assert_array_equal(rows["stage"].numpy(), recomputed)
+
+
+def test_rerun_reuses_and_changed_settings_rewrite(demos):
+    settings, out = demos
+    stamp = (out / "meta.json").stat().st_mtime_ns
+    assert collect_metaworld(settings, out, progress=False) == out
+    assert (out / "meta.json").stat().st_mtime_ns == stamp
+    with pytest.raises(ValueError, match="no scripted expert"):
+        collect_metaworld(DemoSettings(("not-a-task-v3",), 1), out.parent / "bad", progress=False)
+    assert not (out.parent / "bad").exists()
+    assert not list(out.parent.glob(".collect-*"))  # nothing half-written
+
+
+def test_training_buffer_windows_stop_at_episode_ends(demos):
+    _, out = demos
+    rows, meta = load_demonstrations(out)
+    cfg = OmegaConf.create({"model": {"horizon": 8}, "train": {"batch_size": 64}})
+    buffer = training_buffer(rows, meta, [0.8, 1.0, 1.5], cfg)
+    sample = buffer.sample()
+    assert sample["autospeed", "candidates"].shape == (64, 3, 8, 4)
+    # the last step of each episode has a one-step window: only its first action is valid
+    windows = buffer.storage[:]
+    last = rows["next", "done"][:, 0]
+    assert (~windows["action_is_pad"][last]).sum(-1).eq(1).all()
+    torch.testing.assert_close(windows["vla_action", "chunk"][last][:, 0], rows["action"][last])
+    meta_on_disk = json.loads((out / "meta.json").read_text())
+    assert meta_on_disk["delta_dims"] == [0, 1, 2]

@@ -1,0 +1,67 @@
+"""The recipes end to end at a tiny budget: collect -> train -> evaluate -> compare."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+pytest.importorskip("metaworld")
+
+ROOT = Path(__file__).resolve().parents[1]
+CONFIG = ROOT / "recipes" / "configs" / "metaworld_quick.yaml"
+
+
+def run(script, out_dir, *overrides):
+    tiny = [
+        f"out_dir={out_dir}",
+        "env.tasks=[reach-v3,drawer-close-v3]",
+        "data.num_demos=2",
+        "train.steps=20",
+        "train.checkpoint_every=10",
+        "eval.episodes=2",
+        "eval.max_steps=120",
+        "progress=false",
+    ]
+    command = [sys.executable, str(ROOT / "recipes" / script), "--config", str(CONFIG)]
+    result = subprocess.run(
+        command + tiny + list(overrides), capture_output=True, text=True, cwd=ROOT, timeout=900
+    )
+    assert result.returncode == 0, result.stderr[-3000:]
+    return result.stdout
+
+
+@pytest.mark.slow
+def test_collect_train_evaluate_compare(tmp_path):
+    out = tmp_path / "run"
+    assert "4 demonstrations" in run("collect.py", out)
+    assert json.loads((out / "data" / "meta.json").read_text())["successes"] == 4
+
+    run("train.py", out, "method=autospeed")
+    checkpoint = out / "autospeed" / "checkpoint.pt"
+    state = torch.load(checkpoint, weights_only=True)
+    assert state["step"] == 20 and state["method"] == "autospeed"
+    stamp = checkpoint.stat().st_mtime_ns
+    run("train.py", out, "method=autospeed")  # complete: resumed at step 20, nothing to do
+    assert torch.load(checkpoint, weights_only=True)["step"] == 20
+    assert checkpoint.stat().st_mtime_ns == stamp
+    run("train.py", out, "method=autospeed", "train.steps=30")  # resumed and continued
+    assert torch.load(checkpoint, weights_only=True)["step"] == 30
+    assert list((out / "autospeed" / "logs").rglob("*.csv"))
+
+    printed = run("evaluate.py", out, "method=autospeed", "train.steps=30")
+    assert "SR" in printed
+    summary = json.loads((out / "autospeed" / "eval.json").read_text())
+    assert summary["episodes"] == 4 and set(summary["per_task"]) == {"reach-v3", "drawer-close-v3"}
+
+    report = run("compare.py", out, "train.steps=30")
+    assert "| **all** |" in report
+    results = json.loads((out / "results.json").read_text())
+    assert set(results["methods"]) == {"vanilla", "autospeed"}
+    for method in results["methods"].values():
+        assert {"sr", "sr_ci", "len", "len_ci", "episodes", "per_task"} <= set(method)
+    assert "len_ratio" in results and results["config"]["train"]["steps"] == 30
+    for name in ("report.md", "ratio_traces.png", "sr_len.png", "episodes.json"):
+        assert (out / name).stat().st_size > 0
