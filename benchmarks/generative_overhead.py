@@ -16,11 +16,10 @@ as in the paper's BAKU policies, is far heavier than this state MLP).
 """
 
 import argparse
-import statistics
-import time
 
 import torch
 from tensordict import TensorDict
+from timing import interleaved_medians, median_seconds
 
 from autospeed_rl.modules import make_chunk_policy
 from autospeed_rl.objectives import AutoSpeedLoss
@@ -59,15 +58,6 @@ def make_step(head, ratios, args):
     return step, policy
 
 
-def median_time(fn, repeats):
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - start)
-    return statistics.median(times)
-
-
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--batch", type=int, default=256)
@@ -86,15 +76,8 @@ def main() -> None:
     for head in ("diffusion", "flow"):
         vanilla, policy = make_step(head, [1.0], args)
         autospeed, _ = make_step(head, RATIOS, args)
-        for step in (vanilla, autospeed):  # warm-up
-            step()
-        times = {"M=1": [], "M=8": []}
-        for _ in range(args.steps):
-            for name, step in (("M=1", vanilla), ("M=8", autospeed)):
-                start = time.perf_counter()
-                step()
-                times[name].append(time.perf_counter() - start)
-        one, eight = (statistics.median(times[k]) for k in ("M=1", "M=8"))
+        medians = interleaved_medians({"M=1": vanilla, "M=8": autospeed}, args.steps)
+        one, eight = medians["M=1"], medians["M=8"]
         print(
             f"{head:9s} (DiT) step: M=1 {one * 1e3:8.1f} ms  M=8 {eight * 1e3:8.1f} ms  "
             f"ratio {eight / one:.3f}"
@@ -102,8 +85,7 @@ def main() -> None:
         with torch.no_grad():
             for batch in (1, args.batch):
                 td = TensorDict({"observation": torch.randn(batch, args.obs_dim)}, [batch])
-                policy(td)  # warm-up
-                latency = median_time(lambda td=td, policy=policy: policy(td.clone()), 10)
+                latency = median_seconds(lambda td=td, policy=policy: policy(td.clone()), 10)
                 print(
                     f"{head:9s} (DiT) sampling, 10 steps, B={batch:3d}: {latency * 1e3:8.2f} ms "
                     f"per call ({latency * 1e3 / batch:.3f} ms per chunk)"

@@ -10,11 +10,10 @@ with its ratio head against vanilla behaviour cloning with none (the whole metho
 """
 
 import argparse
-import statistics
-import time
 
 import torch
 from tensordict import TensorDict
+from timing import interleaved_medians
 
 from autospeed_rl.modules import ChunkPolicy, RatioHead
 from autospeed_rl.objectives import AutoSpeedLoss
@@ -62,21 +61,12 @@ def main() -> None:
         for head in (False, True)
         for m in (1, 8)
     }
-    times = {name: [] for name in methods}
-    for _ in range(5):  # warm-up
-        for step in methods.values():
-            step()
-    for _ in range(args.steps):
-        for name, step in methods.items():
-            start = time.perf_counter()
-            step()
-            times[name].append(time.perf_counter() - start)
+    medians = interleaved_medians(methods, args.steps, warmup=5)
 
     print(
         f"B={args.batch} H={args.horizon} D={args.dims} obs_dim={args.obs_dim} "
         f"steps={args.steps} torch_threads={torch.get_num_threads()}"
     )
-    medians = {name: statistics.median(t) for name, t in times.items()}
     for (m, head), median in medians.items():
         label = f"M={m}, {'with' if head else 'no'} ratio head"
         print(f"{label:26s} {median * 1e3:8.3f} ms/step (median)")

@@ -10,11 +10,11 @@ Prints candidate chunks per second for each and the speed-ups (issue floor: 20x 
 
 import argparse
 import math
-import time
 
 import numpy as np
 import scipy.fft
 import torch
+from timing import interleaved_medians
 
 from autospeed_rl.retiming import retime, window_length
 
@@ -35,16 +35,6 @@ def loop_retime(window: np.ndarray, ratios, horizon: int) -> np.ndarray:
 
 def per_sample_loop_retime(windows: np.ndarray, ratios, horizon: int) -> np.ndarray:
     return np.stack([loop_retime(window, ratios, horizon) for window in windows])
-
-
-def best_time(fn, repeats: int) -> float:
-    fn()  # warm-up (and, for retime, the one-off operator build)
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - start)
-    return float(np.median(times))
 
 
 def main() -> None:
@@ -77,7 +67,7 @@ def main() -> None:
         f"float32 torch_threads={torch.get_num_threads()}"
     )
     chunks = args.batch * len(ratios)
-    seconds = {name: best_time(fn, args.repeats) for name, fn in methods.items()}
+    seconds = interleaved_medians(methods, args.repeats)  # warm-up builds retime's operator
     ours = seconds["retime (batched matmul)"]
     for name, t in seconds.items():
         print(
