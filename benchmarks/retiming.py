@@ -14,7 +14,7 @@ import math
 import numpy as np
 import scipy.fft
 import torch
-from timing import interleaved_medians
+from timing import median_seconds
 
 from autospeed_rl.retiming import retime, window_length
 
@@ -67,7 +67,9 @@ def main() -> None:
         f"float32 torch_threads={torch.get_num_threads()}"
     )
     chunks = args.batch * len(ratios)
-    seconds = interleaved_medians(methods, args.repeats)  # warm-up builds retime's operator
+    # Timed one after the other, not interleaved: numpy's BLAS threads keep spinning after a
+    # call and would steal torch's cores. The warm-up builds retime's cached operator.
+    seconds = {name: median_seconds(fn, args.repeats) for name, fn in methods.items()}
     ours = seconds["retime (batched matmul)"]
     for name, t in seconds.items():
         print(
