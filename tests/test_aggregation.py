@@ -238,8 +238,15 @@ def test_inside_and_outside_serial_env():
 
 
 @pytest.mark.slow
-def test_inside_parallel_env():
-    env = ParallelEnv(2, transformed_point_mass, mp_start_method="spawn")
+@pytest.mark.parametrize("where", ["inside", "outside"])
+def test_parallel_env(where):
+    if where == "inside":
+        env = ParallelEnv(2, transformed_point_mass, mp_start_method="spawn")
+    else:
+        base = ParallelEnv(
+            2, functools.partial(PointMassEnv, D, end_on_success=False), mp_start_method="spawn"
+        )
+        env = TransformedEnv(base, NonlinearTemporalAggregation(H))
     try:
         check_env_specs(env)
         policy = RandomChunks(batch=[2], ratio=1.3, seed=7)
