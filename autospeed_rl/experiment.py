@@ -25,6 +25,7 @@ from tqdm import tqdm
 
 from autospeed_rl.data.metaworld_demos import contact_stage
 from autospeed_rl.eval import EpisodeResult, evaluate
+from autospeed_rl.keys import RATIO_KEY
 from autospeed_rl.modules import RatioHead, make_chunk_policy, observation_stats
 from autospeed_rl.objectives import AutoSpeedLoss, AutoSpeedSchedule
 from autospeed_rl.transforms import NonlinearTemporalAggregation, SpeedCandidates, TemporalEnsemble
@@ -203,6 +204,9 @@ def evaluate_checkpoint(
 ) -> dict[str, list[EpisodeResult]]:
     """Episodes of each task through TE (vanilla) or NTA.
 
+    ``execution.window`` (None: every chunk that covers the step) bounds how many control
+    steps of chunks are aggregated; 1 executes the newest chunk's first step alone (for
+    vanilla, the first action of each chunk; for AutoSpeed, its first ``r``-step increment).
     Task ``t`` runs seeds ``eval.seed + 1000 t + i`` for ``i < eval.episodes``: the same for
     every method, and distinct across tasks so that episodes pair up by seed.
     """
@@ -216,11 +220,16 @@ def evaluate_checkpoint(
     for task_id, task in enumerate(meta["tasks"]):
         seeds = [cfg.eval.seed + 1000 * task_id + i for i in range(cfg.eval.episodes)]
         base = MetaWorldEnv(task, task_id=task_id, max_steps=cfg.eval.max_steps)
-        if method == "vanilla":
+        window = OmegaConf.select(cfg, "execution.window", default=None)
+        if method == "vanilla" and window is None:
             execution = TemporalEnsemble(cfg.model.horizon, decay=cfg.execution.decay)
         else:
             execution = NonlinearTemporalAggregation(
-                cfg.model.horizon, decay=cfg.execution.decay, delta_dims=meta["delta_dims"]
+                cfg.model.horizon,
+                decay=cfg.execution.decay,
+                window=window,
+                delta_dims=meta["delta_dims"],
+                ratio_key=None if method == "vanilla" else RATIO_KEY,
             )
         env = TransformedEnv(base, execution)
         results[task] = evaluate(

@@ -289,3 +289,14 @@ def test_bad_inputs_are_named_and_nothing_is_executed():
     td = env.step(td)
     torch.testing.assert_close(td["next", "executed_action"], torch.full((D,), 0.3))
     assert td["next", "autospeed", "progress"].item() == 1.0
+
+
+@pytest.mark.parametrize("delta", [False, True])
+def test_a_window_of_one_executes_the_newest_chunks_first_step(delta):
+    transform = NonlinearTemporalAggregation(H, window=1, delta_dims=[0, 1, 2] if delta else None)
+    env = make_env(transform, control="delta" if delta else "absolute")
+    policy = RandomChunks(ratio=1.7, seed=11)
+    rollout = env.rollout(12, policy, break_when_any_done=False)
+    first_steps = torch.stack([policy.issued[t][0] for t in range(12)])
+    torch.testing.assert_close(rollout["next", "executed_action"], first_steps, atol=1e-6, rtol=0)
+    torch.testing.assert_close(rollout[PROGRESS][:, 0], 1.7 * torch.arange(12.0))

@@ -40,6 +40,7 @@ train:
   checkpoint_every: 2000
 
 execution:
+  window: null           # control steps of chunks aggregated (null: all that cover; 1: newest only)
   decay: 0.01
 
 eval:

@@ -38,6 +38,7 @@ train:
   checkpoint_every: 1000
 
 execution:
+  window: null           # control steps of chunks aggregated (null: all that cover; 1: newest only)
   decay: 0.01            # ACT's m in exp(-m i)
 
 eval:
