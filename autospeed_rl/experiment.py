@@ -162,11 +162,10 @@ def train(cfg: DictConfig, method: str, rows: TensorDict, meta: dict, out_dir: s
             )
         if (step + 1) % cfg.train.checkpoint_every == 0 or step == cfg.train.steps - 1:
             _save(checkpoint_path, loss_fn, optimizer, schedule, step + 1, cfg, method, meta)
-    if start >= cfg.train.steps and not checkpoint_path.exists():
-        _save(checkpoint_path, loss_fn, optimizer, schedule, start, cfg, method, meta)
-    (out_dir / "train_time.json").write_text(
-        json.dumps({"seconds": time.perf_counter() - began, "steps": cfg.train.steps - start})
-    )
+    if start < cfg.train.steps:  # a complete checkpoint keeps the time of the run that made it
+        (out_dir / "train_time.json").write_text(
+            json.dumps({"seconds": time.perf_counter() - began, "steps": cfg.train.steps - start})
+        )
     return checkpoint_path
 
 

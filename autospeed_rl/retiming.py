@@ -46,6 +46,7 @@ __all__ = [
     "resample",
     "retime",
     "retiming_operator",
+    "unit_ratio_index",
     "window_length",
 ]
 
@@ -81,6 +82,12 @@ def check_ratios(ratios: Sequence[float] | torch.Tensor) -> tuple[float, ...]:
     if len(set(values)) != len(values):
         raise ValueError(f"ratios must be distinct, got {list(values)}.")
     return values
+
+
+def unit_ratio_index(ratios: Sequence[float]) -> int:
+    """The index of the ratio closest to 1: the demonstration's own speed (first on ties)."""
+    values = check_ratios(ratios)
+    return min(range(len(values)), key=lambda m: abs(values[m] - 1.0))
 
 
 def window_length(

@@ -68,15 +68,18 @@ class _ChunkHead(nn.Module):
         )
         return out.view(x.shape)
 
-    def _denoise_candidates(
-        self, x: torch.Tensor, time: torch.Tensor, features: torch.Tensor
+    def candidate_errors(
+        self,
+        features: torch.Tensor,
+        candidates: torch.Tensor,
+        pad: torch.Tensor | None,
+        noise: torch.Tensor,
+        step: torch.Tensor,
     ) -> torch.Tensor:
-        """The denoiser on ``x`` ``[*B, M, H, D]``, with each sample's time and features."""
-        lead = x.shape[:-2]
-        features = features.unsqueeze(-2).expand(*lead, features.shape[-1])
-        return self._denoise(x, time.unsqueeze(-1).expand(lead), features)
+        """``E_m`` ``[*B, M]``: every candidate corrupted by the same draw, then denoised.
 
-    def _check(self, features: torch.Tensor, candidates: torch.Tensor) -> None:
+        ``noise`` ``[*B, H, D]`` and ``step`` ``[*B]`` come from :meth:`draw`.
+        """
         expected = (*features.shape[:-1], candidates.shape[-3], self.horizon, self.action_dim)
         if candidates.dim() < 3 or candidates.shape != expected:
             raise ValueError(
@@ -84,6 +87,17 @@ class _ChunkHead(nn.Module):
                 f"[*{tuple(features.shape[:-1])}, M, {self.horizon}, {self.action_dim}], "
                 f"got {tuple(candidates.shape)}."
             )
+        noisy, time, target = self._corrupt(candidates, noise.unsqueeze(-3), step)
+        lead = noisy.shape[:-2]
+        features = features.unsqueeze(-2).expand(*lead, features.shape[-1])
+        predicted = self._denoise(noisy, time.unsqueeze(-1).expand(lead), features)
+        return chunk_errors(predicted, target.expand_as(predicted), pad)
+
+    def _corrupt(
+        self, candidates: torch.Tensor, noise: torch.Tensor, step: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """``(x [*B, M, H, D], time [*B] in [0, 1], training target)`` of one draw."""
+        raise NotImplementedError
 
 
 class DiffusionHead(_ChunkHead):
@@ -131,20 +145,11 @@ class DiffusionHead(_ChunkHead):
         step = torch.randint(self.train_steps, features.shape[:-1], device=features.device)
         return self._noise(features), step
 
-    def candidate_errors(
-        self,
-        features: torch.Tensor,
-        candidates: torch.Tensor,
-        pad: torch.Tensor | None,
-        noise: torch.Tensor,
-        step: torch.Tensor,
-    ) -> torch.Tensor:
-        """``E_m`` ``[*B, M]``: the noise-prediction error of each candidate under one draw."""
-        self._check(features, candidates)
+    def _corrupt(self, candidates, noise, step):
+        """``x_t = sqrt(abar_t) A + sqrt(1 - abar_t) eps``; the target is the noise."""
         alpha_bar = self.alpha_bar[step].to(candidates.dtype)[..., None, None, None]
-        noisy = alpha_bar.sqrt() * candidates + (1 - alpha_bar).sqrt() * noise.unsqueeze(-3)
-        time = step.to(features.dtype) / self.train_steps
-        return chunk_errors(noise, self._denoise_candidates(noisy, time, features), pad)
+        noisy = alpha_bar.sqrt() * candidates + (1 - alpha_bar).sqrt() * noise
+        return noisy, step.to(candidates.dtype) / self.train_steps, noise
 
     def forward(self, features: torch.Tensor) -> torch.Tensor:
         x = self._noise(features)
@@ -189,21 +194,10 @@ class FlowMatchingHead(_ChunkHead):
         time = torch.rand(features.shape[:-1], dtype=features.dtype, device=features.device)
         return self._noise(features), time
 
-    def candidate_errors(
-        self,
-        features: torch.Tensor,
-        candidates: torch.Tensor,
-        pad: torch.Tensor | None,
-        noise: torch.Tensor,
-        time: torch.Tensor,
-    ) -> torch.Tensor:
-        """``E_m`` ``[*B, M]``: the velocity error of each candidate under one draw."""
-        self._check(features, candidates)
+    def _corrupt(self, candidates, noise, time):
+        """``x_tau = (1 - tau) eps + tau A``; the target is the velocity ``A - eps``."""
         tau = time.to(candidates.dtype)[..., None, None, None]
-        noise = noise.unsqueeze(-3)
-        noisy = (1 - tau) * noise + tau * candidates
-        predicted = self._denoise_candidates(noisy, time, features)
-        return chunk_errors(predicted, candidates - noise, pad)
+        return (1 - tau) * noise + tau * candidates, time, candidates - noise
 
     def forward(self, features: torch.Tensor) -> torch.Tensor:
         x = self._noise(features)

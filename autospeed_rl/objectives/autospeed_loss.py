@@ -295,8 +295,8 @@ class AutoSpeedLoss(LossModule):
                     picked = logits.detach().masked_fill(~feasible, -math.inf).argmax(-1)
                     index = torch.where(feasible.any(-1), picked, index)
                 loss_policy = score(
-                    _pick(candidates, index),
-                    None if pad is None else _pick(pad, index),
+                    candidates.take_along_dim(index[..., None, None, None], dim=-3),
+                    None if pad is None else pad.take_along_dim(index[..., None, None], dim=-2),
                     self.ratios[index].unsqueeze(-1),
                 ).squeeze(-1)
 
@@ -424,13 +424,3 @@ class AutoSpeedLoss(LossModule):
         if self.reduction == "sum":
             return value.sum()
         return value
-
-
-def _pick(values: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
-    """``values[..., index, :, ...]`` per sample, keeping a singleton candidate dim.
-
-    ``values``: ``[*B, M, ...]``; ``index``: ``[*B]``; returns ``[*B, 1, ...]``.
-    """
-    lead = index.dim()
-    gather_index = index.view(*index.shape, 1, *([1] * (values.dim() - lead - 1)))
-    return values.gather(lead, gather_index.expand(*index.shape, 1, *values.shape[lead + 1 :]))

@@ -14,7 +14,7 @@ from collections.abc import Sequence
 import torch
 import torch.nn.functional as F
 
-from autospeed_rl.retiming import check_ratios, dims_mask
+from autospeed_rl.retiming import check_ratios, dims_mask, unit_ratio_index
 
 __all__ = ["ERROR_SPACES", "chunk_errors", "composite_cost", "select_candidates"]
 
@@ -195,6 +195,5 @@ def select_candidates(
                 "a row has no feasible candidate: pass the ratios so that the one closest "
                 "to 1 is selected."
             )
-        r = torch.tensor(check_ratios(ratios), dtype=torch.float64)
-        index = torch.where(none_feasible, int((r - 1.0).abs().argmin()), index)
+        index = torch.where(none_feasible, unit_ratio_index(ratios), index)
     return index

@@ -13,7 +13,14 @@ from torchrl.envs.transforms import Transform
 
 from autospeed_rl._masks import read_mask
 from autospeed_rl.keys import CANDIDATES_IS_PAD_KEY, CANDIDATES_KEY, FEASIBLE_KEY
-from autospeed_rl.retiming import check_finite, check_ratios, dims_mask, retime, window_length
+from autospeed_rl.retiming import (
+    check_finite,
+    check_ratios,
+    dims_mask,
+    retime,
+    unit_ratio_index,
+    window_length,
+)
 
 __all__ = ["SpeedCandidates", "candidate_is_pad", "candidate_feasible"]
 
@@ -193,9 +200,7 @@ class SpeedCandidates(Transform):
 
         # Fill padded steps so the interpolant never sees what the padding held.
         valid_len = (~pad).sum(-1)
-        last_valid = window.gather(
-            -2, (valid_len - 1)[..., None, None].expand(*window.shape[:-2], 1, window.shape[-1])
-        )
+        last_valid = window.take_along_dim((valid_len - 1)[..., None, None], dim=-2)
         filled = torch.where(pad.unsqueeze(-1), torch.where(is_delta, 0.0, last_valid), window)
         candidates = retime(filled, self._ratio_values, self.horizon, delta_dims=self.delta_dims)
 
@@ -209,7 +214,7 @@ class SpeedCandidates(Transform):
             high=self.action_high,
             max_step_change=self.max_step_change,
         )
-        feasible[..., int((ratios - 1.0).abs().argmin())] = True
+        feasible[..., unit_ratio_index(self._ratio_values)] = True
         tensordict.set(self.out_key, candidates)
         tensordict.set(self.candidates_pad_key, candidates_pad)
         tensordict.set(self.feasible_key, feasible)
