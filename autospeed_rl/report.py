@@ -22,10 +22,7 @@ def method_summary(results: dict[str, list[EpisodeResult]]) -> dict:
     """
     episodes = [r for task_results in results.values() for r in task_results]
     summary = summarize(episodes)
-    summary["per_task"] = {
-        task: {k: v for k, v in summarize(rs).items() if k in ("sr", "len", "episodes")}
-        for task, rs in results.items()
-    }
+    summary["per_task"] = {task: summarize(rs) for task, rs in results.items()}
     ratios, stages = [], []
     for r in episodes:
         if r.ratio_trace and len(r.stage_trace) == len(r.ratio_trace):
@@ -79,18 +76,17 @@ def _markdown(summary: dict) -> str:
         "| task | vanilla SR | AutoSpeed SR | vanilla Len | AutoSpeed Len | Len ratio |",
         "|---|---|---|---|---|---|",
     ]
-    for task, row in methods["vanilla"]["per_task"].items():
-        other = methods["autospeed"]["per_task"][task]
-        ratio = other["len"] / row["len"] if row["len"] > 0 else math.nan
+    rows = [(task, v, methods["autospeed"]["per_task"][task])
+            for task, v in methods["vanilla"]["per_task"].items()]  # fmt: skip
+    rows.append(("**all**", methods["vanilla"], methods["autospeed"]))
+    for name, v, a in rows:
+        ratio = a["len"] / v["len"] if v["len"] > 0 else math.nan
         lines.append(
-            f"| {task} | {row['sr']:.2f} | {other['sr']:.2f} | {row['len']:.1f} | "
-            f"{other['len']:.1f} | {ratio:.2f} |"
+            f"| {name} | {_ci(v['sr'], v['sr_ci'], 2)} | {_ci(a['sr'], a['sr_ci'], 2)} | "
+            f"{_ci(v['len'], v['len_ci'], 1)} | {_ci(a['len'], a['len_ci'], 1)} | {ratio:.2f} |"
         )
-    v, a = methods["vanilla"], methods["autospeed"]
+    a = methods["autospeed"]
     lines += [
-        f"| **all** | {_ci(v['sr'], v['sr_ci'], 2)} | {_ci(a['sr'], a['sr_ci'], 2)} | "
-        f"{_ci(v['len'], v['len_ci'], 1)} | {_ci(a['len'], a['len_ci'], 1)} | "
-        f"**{summary['len_ratio']:.2f}** |",
         "",
         "SR with Wilson 95% intervals, Len (mean steps to success over successful episodes) "
         "with bootstrap 95% intervals.",
