@@ -140,7 +140,7 @@ def test_rerun_reuses_and_changed_settings_rewrite(demos):
     with pytest.raises(ValueError, match="no scripted expert"):
         collect_metaworld(DemoSettings(("not-a-task-v3",), 1), out.parent / "bad", progress=False)
     assert not (out.parent / "bad").exists()
-    assert not list(out.parent.glob(".collect-*"))  # nothing half-written
+    assert not list(out.parent.glob(".*-*"))  # nothing half-written
 
 
 def test_training_buffer_windows_stop_at_episode_ends(demos):

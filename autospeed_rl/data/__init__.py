@@ -1,17 +1,25 @@
-"""Demonstrations: scripted Meta-World experts (full speed or human-paced) on disk."""
+"""Demonstrations on disk: scripted-expert collectors and their shared storage layout."""
 
 from autospeed_rl.data.metaworld_demos import (
-    METAWORLD_DELTA_DIMS,
     DemoSettings,
     HumanPace,
     collect_metaworld,
+)
+from autospeed_rl.data.storage import (
+    ACTION_KINDS,
+    delta_dims_of,
+    episode_ends,
     load_demonstrations,
+    write_demonstrations,
 )
 
 __all__ = [
-    "METAWORLD_DELTA_DIMS",
+    "ACTION_KINDS",
     "DemoSettings",
     "HumanPace",
     "collect_metaworld",
+    "delta_dims_of",
+    "episode_ends",
     "load_demonstrations",
+    "write_demonstrations",
 ]

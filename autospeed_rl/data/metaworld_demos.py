@@ -22,28 +22,24 @@ from __future__ import annotations
 
 import json
 import math
-import shutil
-import tempfile
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
 from tensordict import TensorDict
-from torchrl.data import LazyMemmapStorage, TensorDictReplayBuffer
 from tqdm import tqdm
+
+from autospeed_rl.data.storage import write_demonstrations
 
 __all__ = [
     "DemoSettings",
     "HumanPace",
     "collect_metaworld",
     "contact_stage",
-    "load_demonstrations",
 ]
 
 PACE_MODELS = ("none", "random", "contact")
-#: Meta-World's action: an xyz hand displacement (delta dims) and the gripper (absolute).
-METAWORLD_DELTA_DIMS = [0, 1, 2]
 # Where the state observation keeps the hand, the (first) object and the goal.
 _HAND, _OBJECT, _GOAL = slice(0, 3), slice(4, 7), slice(36, 39)
 
@@ -175,53 +171,18 @@ def collect_metaworld(
 
     data = torch.cat(rows)
     meta = {
+        "source": "metaworld",
         "settings": {**asdict(settings), "tasks": list(settings.tasks)},
         "counts": counts,
         "attempts": sum(c["attempts"] for c in counts.values()),
         "successes": sum(c["successes"] for c in counts.values()),
-        "episodes": episode,
-        "steps": int(data.shape[0]),
         "tasks": list(settings.tasks),
-        "obs_dim": 39,
-        "action_dim": 4,
         "action_kinds": ["delta", "delta", "delta", "absolute"],
-        "delta_dims": METAWORLD_DELTA_DIMS,
         "action_low": [-1.0] * 4,
         "action_high": [1.0] * 4,
         "fps": 80,
-        "mean_episode_length": float(data.shape[0] / episode),
     }
-    out_dir.parent.mkdir(parents=True, exist_ok=True)
-    staging = Path(tempfile.mkdtemp(prefix=".collect-", dir=out_dir.parent))
-    try:
-        buffer = TensorDictReplayBuffer(
-            storage=LazyMemmapStorage(data.shape[0], scratch_dir=staging / "buffer")
-        )
-        buffer.extend(data)
-        (staging / "meta.json").write_text(json.dumps(meta, indent=2))
-        if out_dir.exists():
-            shutil.rmtree(out_dir)
-        staging.rename(out_dir)
-    except BaseException:
-        shutil.rmtree(staging, ignore_errors=True)
-        raise
-    return out_dir
-
-
-def load_demonstrations(out_dir: str | Path) -> tuple[TensorDict, dict]:
-    """The demonstration rows (memory-mapped, plain arrays: nothing is unpickled) and meta.json."""
-    out_dir = Path(out_dir)
-    meta_path = out_dir / "meta.json"
-    if not meta_path.exists():
-        raise FileNotFoundError(f"no meta.json in {out_dir}: collect the demonstrations first.")
-    meta = json.loads(meta_path.read_text())
-    rows = TensorDict.load_memmap(out_dir / "buffer").exclude("index")
-    if rows.shape[0] != meta["steps"]:
-        raise ValueError(
-            f"{out_dir}: meta.json counts {meta['steps']} steps but the buffer holds "
-            f"{rows.shape[0]}."
-        )
-    return rows, meta
+    return write_demonstrations(data, meta, out_dir)
 
 
 def _existing(out_dir: Path, settings: DemoSettings) -> bool:
