@@ -11,10 +11,9 @@ __all__ = ["REQUIRED_KEYS", "load_config"]
 
 #: Keys every recipe reads; a config without one of them is rejected up front.
 REQUIRED_KEYS = (
-    "env.tasks",
-    "data.num_demos",
-    "data.pace_min",
-    "data.pace_model",
+    "env.name",
+    "data.source",
+    "data.dir",
     "train.steps",
     "eval.episodes",
     "eval.seed",

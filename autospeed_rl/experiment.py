@@ -3,7 +3,11 @@
 A *method* is ``"vanilla"`` (ratios ``[1.0]``, executed with ACT's temporal ensembling) or
 ``"autospeed"`` (the configured ratio set and ratio head, executed with NTA): one code path
 with two settings, so that the comparison is fair. Every function reads the same omegaconf
-config (see ``recipes/configs/*.yaml``).
+config (see ``recipes/configs/*.yaml``): ``data.source`` says where the demonstrations come
+from (``"metaworld"`` or ``"aloha"``: collected by the scripted experts; ``"imported"``:
+already in ``data.dir``, e.g. from ``recipes/import_data.py``) and ``env.name`` which
+simulator evaluates the policies (``"metaworld"``, ``"aloha"``, or ``"none"`` for data of a
+real robot).
 """
 
 from __future__ import annotations
@@ -23,7 +27,7 @@ from torchrl.envs.transforms import ActionChunkTransform
 from torchrl.record.loggers import CSVLogger
 from tqdm import tqdm
 
-from autospeed_rl.data.metaworld_demos import contact_stage
+from autospeed_rl.data import load_demonstrations
 from autospeed_rl.eval import EpisodeResult, evaluate
 from autospeed_rl.keys import RATIO_KEY
 from autospeed_rl.modules import RatioHead, make_chunk_policy, observation_stats
@@ -31,16 +35,84 @@ from autospeed_rl.objectives import AutoSpeedLoss, AutoSpeedSchedule
 from autospeed_rl.transforms import NonlinearTemporalAggregation, SpeedCandidates, TemporalEnsemble
 
 __all__ = [
+    "DATA_SOURCES",
+    "ENVS",
     "METHODS",
     "build_policy",
     "evaluate_checkpoint",
     "load_checkpoint",
+    "make_eval_env",
     "method_ratios",
+    "prepare_demonstrations",
     "train",
     "training_buffer",
 ]
 
 METHODS = ("vanilla", "autospeed")
+DATA_SOURCES = ("metaworld", "aloha", "imported")
+ENVS = ("metaworld", "aloha", "none")
+
+
+def prepare_demonstrations(cfg: DictConfig) -> tuple[TensorDict, dict]:
+    """The rows and meta.json of ``data.dir``, collected first for a scripted source."""
+    source = OmegaConf.select(cfg, "data.source", default="metaworld")
+    if source == "metaworld":
+        from autospeed_rl.data import DemoSettings, collect_metaworld
+
+        collect_metaworld(DemoSettings.from_config(cfg), cfg.data.dir, progress=cfg.progress)
+    elif source == "aloha":
+        from autospeed_rl.data.aloha_demos import AlohaDemoSettings, collect_aloha
+
+        collect_aloha(AlohaDemoSettings.from_config(cfg), cfg.data.dir, progress=cfg.progress)
+    elif source != "imported":
+        raise ValueError(f"data.source must be one of {DATA_SOURCES}, got {source!r}.")
+    return load_demonstrations(cfg.data.dir)
+
+
+def make_eval_env(cfg: DictConfig, meta: dict, task_id: int):
+    """The simulator of ``env.name`` for task ``task_id`` of ``meta``, and its stage function.
+
+    The stage function maps a rollout to the stage (0 free motion, 1 near contact) of each
+    step. The env must run at the data's rate and observe what the data recorded: a
+    policy trained on 2x-oversampled demonstrations, say, would otherwise move at half
+    speed, so a mismatch is an error rather than a quietly wrong evaluation.
+    """
+    name = OmegaConf.select(cfg, "env.name", default="metaworld")
+    task = meta["tasks"][task_id]
+    if name == "metaworld":
+        from autospeed_rl.data.metaworld_demos import contact_stage
+        from autospeed_rl.envs.metaworld import MetaWorldEnv
+
+        env, fps = MetaWorldEnv(task, task_id=task_id, max_steps=cfg.eval.max_steps), 80
+
+        def stage_fn(rollout):
+            return contact_stage(rollout["observation"]).tolist()
+
+    elif name == "aloha":
+        from autospeed_rl.envs.aloha import AlohaEnv, aloha_stage
+
+        high_gain = bool(OmegaConf.select(cfg, "env.high_gain", default=False))
+        env = AlohaEnv(task, task_id=task_id, max_steps=cfg.eval.max_steps, high_gain=high_gain)
+        fps = 50
+
+        def stage_fn(rollout):
+            return aloha_stage(task, rollout["observation"]).tolist()
+
+    elif name == "none":
+        raise ValueError(
+            "env.name is 'none' (demonstrations of a real robot): there is no simulator to "
+            "evaluate in; evaluate on the robot, or set env.name to a simulator."
+        )
+    else:
+        raise ValueError(f"env.name must be one of {ENVS}, got {name!r}.")
+    obs_dim = env.observation_spec["observation"].shape[-1]
+    if obs_dim != meta["obs_dim"] or fps != meta["fps"]:
+        raise ValueError(
+            f"the {name} env for {task!r} observes {obs_dim} dims at {fps} Hz but the "
+            f"demonstrations recorded {meta['obs_dim']} dims at {meta['fps']} Hz "
+            f"(oversample={meta.get('oversample', 1)})."
+        )
+    return env, stage_fn
 
 
 def method_ratios(cfg: DictConfig, method: str) -> list[float]:
@@ -70,11 +142,11 @@ def training_buffer(
     candidates = SpeedCandidates(
         ratios, cfg.model.horizon, delta_dims=delta_dims, action_low=low, action_high=high
     )
-    flat = rows.select("observation", "task", "action", "stage", ("next", "done")).unsqueeze(0)
+    # "stage" is only known for scripted demonstrations; it is kept for diagnostics.
+    kept = [key for key in ("observation", "task", "stage") if key in rows.keys()]
+    flat = rows.select(*kept, "action", ("next", "done")).unsqueeze(0)
     windowed = ActionChunkTransform(candidates.window_length)(flat).squeeze(0)
-    data = windowed.select(
-        "observation", "task", "stage", ("vla_action", "chunk"), "action_is_pad"
-    ).contiguous()
+    data = windowed.select(*kept, ("vla_action", "chunk"), "action_is_pad").contiguous()
     return TensorDictReplayBuffer(
         storage=TensorStorage(data),
         sampler=RandomSampler(),
@@ -207,10 +279,9 @@ def evaluate_checkpoint(
     steps of chunks are aggregated; 1 executes the newest chunk's first step alone (for
     vanilla, the first action of each chunk; for AutoSpeed, its first ``r``-step increment).
     Task ``t`` runs seeds ``eval.seed + 1000 t + i`` for ``i < eval.episodes``: the same for
-    every method, and distinct across tasks so that episodes pair up by seed.
+    every method, and distinct across tasks so that episodes pair up by seed. The env is
+    :func:`make_eval_env`'s.
     """
-    from autospeed_rl.envs.metaworld import MetaWorldEnv
-
     policy, ratio_head, state = load_checkpoint(checkpoint)
     meta, method = state["meta"], state["method"]
     actor = TensorDictSequential(policy, ratio_head) if ratio_head is not None else policy
@@ -218,7 +289,7 @@ def evaluate_checkpoint(
     results = {}
     for task_id, task in enumerate(meta["tasks"]):
         seeds = [cfg.eval.seed + 1000 * task_id + i for i in range(cfg.eval.episodes)]
-        base = MetaWorldEnv(task, task_id=task_id, max_steps=cfg.eval.max_steps)
+        base, stage_fn = make_eval_env(cfg, meta, task_id)
         window = OmegaConf.select(cfg, "execution.window", default=None)
         if method == "vanilla" and window is None:
             execution = TemporalEnsemble(cfg.model.horizon, decay=cfg.execution.decay)
@@ -236,7 +307,7 @@ def evaluate_checkpoint(
             actor,
             seeds,
             max_steps=cfg.eval.max_steps,
-            stage_fn=lambda rollout: contact_stage(rollout["observation"]).tolist(),
+            stage_fn=stage_fn,
             progress_bar=progress,
             description=f"eval {method} {task}",
         )

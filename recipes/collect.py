@@ -1,4 +1,4 @@
-"""Collect Meta-World demonstrations (scripted experts, optionally human-paced) to disk.
+"""Collect demonstrations from the scripted experts (Meta-World or ALOHA) to disk.
 
     python recipes/collect.py --config recipes/configs/metaworld_quick.yaml [key=value ...]
 
@@ -6,20 +6,18 @@ Writes ``data.dir`` (by default ``<out_dir>/data``): the replay buffer of steps 
 meta.json. A rerun with the same settings reuses what is there.
 """
 
-import json
-
 from autospeed_rl.config import load_config
-from autospeed_rl.data import DemoSettings, collect_metaworld
+from autospeed_rl.experiment import prepare_demonstrations
 
 # ---- config ----------------------------------------------------------------------------
 cfg = load_config(description=__doc__.splitlines()[0])
-settings = DemoSettings.from_config(cfg)
+if cfg.data.source == "imported":
+    raise SystemExit("data.source=imported: nothing to collect (see recipes/import_data.py).")
 
 # ---- collect -----------------------------------------------------------------------------
-out = collect_metaworld(settings, cfg.data.dir, progress=cfg.progress)
-meta = json.loads((out / "meta.json").read_text())
+rows, meta = prepare_demonstrations(cfg)
 print(
-    f"{out}: {meta['episodes']} demonstrations, {meta['steps']} steps "
+    f"{cfg.data.dir}: {meta['episodes']} demonstrations, {meta['steps']} steps "
     f"(mean length {meta['mean_episode_length']:.1f}), "
     f"{meta['successes']}/{meta['attempts']} expert attempts succeeded"
 )

@@ -13,8 +13,7 @@ from pathlib import Path
 from omegaconf import OmegaConf
 
 from autospeed_rl.config import load_config
-from autospeed_rl.data import DemoSettings, collect_metaworld, load_demonstrations
-from autospeed_rl.experiment import METHODS, evaluate_checkpoint, train
+from autospeed_rl.experiment import METHODS, evaluate_checkpoint, prepare_demonstrations, train
 from autospeed_rl.report import write_report
 
 # ---- config ----------------------------------------------------------------------------
@@ -22,8 +21,7 @@ cfg = load_config(description=__doc__.splitlines()[0])
 out_dir = Path(cfg.out_dir)
 
 # ---- data --------------------------------------------------------------------------------
-settings = DemoSettings.from_config(cfg)
-rows, meta = load_demonstrations(collect_metaworld(settings, cfg.data.dir, progress=cfg.progress))
+rows, meta = prepare_demonstrations(cfg)
 
 # ---- train both, then evaluate both on the same seeds -------------------------------------
 results = {}

@@ -3,8 +3,10 @@
     python recipes/train.py --config recipes/configs/metaworld_quick.yaml method=autospeed \
         [key=value ...]
 
-Collects the demonstrations first if they are not there. Writes ``<out_dir>/<method>/``:
-``checkpoint.pt`` (``torch.load(weights_only=True)``; a rerun resumes from it), CSV logs.
+Collects the demonstrations first if they are not there (``data.source`` metaworld or
+aloha); ``data.source=imported`` trains on what ``recipes/import_data.py`` wrote to
+``data.dir``. Writes ``<out_dir>/<method>/``: ``checkpoint.pt``
+(``torch.load(weights_only=True)``; a rerun resumes from it), CSV logs.
 """
 
 from pathlib import Path
@@ -12,16 +14,14 @@ from pathlib import Path
 from omegaconf import OmegaConf
 
 from autospeed_rl.config import load_config
-from autospeed_rl.data import DemoSettings, collect_metaworld, load_demonstrations
-from autospeed_rl.experiment import train
+from autospeed_rl.experiment import prepare_demonstrations, train
 
 # ---- config ----------------------------------------------------------------------------
 cfg = load_config(description=__doc__.splitlines()[0])
 method = OmegaConf.select(cfg, "method", default="autospeed")
 
 # ---- data --------------------------------------------------------------------------------
-settings = DemoSettings.from_config(cfg)
-rows, meta = load_demonstrations(collect_metaworld(settings, cfg.data.dir, progress=cfg.progress))
+rows, meta = prepare_demonstrations(cfg)
 
 # ---- train -------------------------------------------------------------------------------
 checkpoint = train(cfg, method, rows, meta, Path(cfg.out_dir) / method)

@@ -14,7 +14,7 @@ pytest.importorskip("metaworld")
 from autospeed_rl.data import DemoSettings, HumanPace, collect_metaworld, load_demonstrations  # noqa: E402
 from autospeed_rl.data.metaworld_demos import contact_stage  # noqa: E402
 from autospeed_rl.envs.metaworld import MetaWorldEnv  # noqa: E402
-from autospeed_rl.experiment import training_buffer  # noqa: E402
+from autospeed_rl.experiment import make_eval_env, training_buffer  # noqa: E402
 
 
 def test_env_specs_seeds_and_task_id():
@@ -157,3 +157,17 @@ def test_training_buffer_windows_stop_at_episode_ends(demos):
     torch.testing.assert_close(windows["vla_action", "chunk"][last][:, 0], rows["action"][last])
     meta_on_disk = json.loads((out / "meta.json").read_text())
     assert meta_on_disk["delta_dims"] == [0, 1, 2]
+
+
+def test_oversampled_collection_records_the_finer_rate(tmp_path):
+    base = DemoSettings(("reach-v3",), 1, "none", 1.0)
+    rows, meta = load_demonstrations(collect_metaworld(base, tmp_path / "x1", progress=False))
+    fine = DemoSettings(("reach-v3",), 1, "none", 1.0, oversample=2)
+    rows2, meta2 = load_demonstrations(collect_metaworld(fine, tmp_path / "x2", progress=False))
+    assert meta2["fps"] == 160 and meta2["steps"] == 2 * meta["steps"]
+    # the hand's displacement over each recorded step is kept, split over two steps
+    pairs = rows2["action"][:, :3].reshape(-1, 2, 3).sum(1)
+    torch.testing.assert_close(pairs, rows["action"][:, :3], atol=1e-5, rtol=0)
+    cfg = OmegaConf.create({"env": {"name": "metaworld"}, "eval": {"max_steps": 10}})
+    with pytest.raises(ValueError, match=r"at 80 Hz but the demonstrations recorded .* 160"):
+        make_eval_env(cfg, meta2, 0)

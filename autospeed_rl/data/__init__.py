@@ -1,10 +1,14 @@
-"""Demonstrations on disk: scripted-expert collectors and their shared storage layout."""
+"""Demonstrations on disk: scripted-expert collectors, importers, and their shared layout."""
 
+from autospeed_rl.data.act_hdf5 import import_act_hdf5
+from autospeed_rl.data.importing import ImportSettings
+from autospeed_rl.data.lerobot import export_lerobot, import_lerobot
 from autospeed_rl.data.metaworld_demos import (
     DemoSettings,
     HumanPace,
     collect_metaworld,
 )
+from autospeed_rl.data.oversample import oversample
 from autospeed_rl.data.storage import (
     ACTION_KINDS,
     delta_dims_of,
@@ -17,9 +21,14 @@ __all__ = [
     "ACTION_KINDS",
     "DemoSettings",
     "HumanPace",
+    "ImportSettings",
     "collect_metaworld",
     "delta_dims_of",
     "episode_ends",
+    "export_lerobot",
+    "import_act_hdf5",
+    "import_lerobot",
     "load_demonstrations",
+    "oversample",
     "write_demonstrations",
 ]

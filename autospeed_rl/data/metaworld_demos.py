@@ -15,7 +15,9 @@ takes more steps); the gripper command is not slowed. Pace models:
 
 Each step records its stage, ``1`` near contact (hand within ``free_radius`` of the object
 or goal) and ``0`` in free motion, so that the ratios a policy predicts can be scored
-against it.
+against it. ``oversample`` > 1 resamples each demonstration that many times as finely
+(:func:`~autospeed_rl.data.oversample`); a policy trained on it needs an env stepping at that
+rate, which ``MetaWorldEnv`` (80 Hz) is not, so evaluation refuses such data.
 """
 
 from __future__ import annotations
@@ -27,10 +29,12 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from omegaconf import OmegaConf
 from tensordict import TensorDict
 from tqdm import tqdm
 
-from autospeed_rl.data.storage import write_demonstrations
+from autospeed_rl.data.oversample import oversample
+from autospeed_rl.data.storage import delta_dims_of, write_demonstrations
 
 __all__ = [
     "DemoSettings",
@@ -40,6 +44,9 @@ __all__ = [
 ]
 
 PACE_MODELS = ("none", "random", "contact")
+#: Meta-World's action: an xyz hand displacement (delta dims) and the gripper (absolute).
+METAWORLD_ACTION_KINDS = ["delta", "delta", "delta", "absolute"]
+METAWORLD_DELTA_DIMS = delta_dims_of(METAWORLD_ACTION_KINDS)
 # Where the state observation keeps the hand, the (first) object and the goal.
 _HAND, _OBJECT, _GOAL = slice(0, 3), slice(4, 7), slice(36, 39)
 
@@ -56,6 +63,7 @@ class DemoSettings:
     max_steps: int = 500
     contact_radius: float = 0.02
     free_radius: float = 0.10
+    oversample: int = 1
 
     def __post_init__(self) -> None:
         if self.pace_model not in PACE_MODELS:
@@ -66,6 +74,8 @@ class DemoSettings:
             raise ValueError("need at least one task and one demonstration per task.")
         if not 0 <= self.contact_radius < self.free_radius:
             raise ValueError("need 0 <= contact_radius < free_radius.")
+        if int(self.oversample) != self.oversample or self.oversample < 1:
+            raise ValueError(f"oversample must be an integer >= 1, got {self.oversample}.")
 
     @classmethod
     def from_config(cls, cfg) -> DemoSettings:
@@ -77,6 +87,7 @@ class DemoSettings:
             pace_min=cfg.data.pace_min,
             seed=cfg.seed,
             max_steps=cfg.data.max_steps,
+            oversample=OmegaConf.select(cfg, "data.oversample", default=1),
         )
 
 
@@ -162,7 +173,7 @@ def collect_metaworld(
             if demo is None:
                 continue
             demo["episode"] = torch.full((demo.shape[0],), episode)
-            rows.append(demo)
+            rows.append(oversample(demo, settings.oversample, delta_dims=METAWORLD_DELTA_DIMS))
             episode += 1
             successes += 1
             bar.update()
@@ -177,10 +188,11 @@ def collect_metaworld(
         "attempts": sum(c["attempts"] for c in counts.values()),
         "successes": sum(c["successes"] for c in counts.values()),
         "tasks": list(settings.tasks),
-        "action_kinds": ["delta", "delta", "delta", "absolute"],
+        "action_kinds": METAWORLD_ACTION_KINDS,
         "action_low": [-1.0] * 4,
         "action_high": [1.0] * 4,
-        "fps": 80,
+        "fps": 80 * settings.oversample,
+        "oversample": settings.oversample,
     }
     return write_demonstrations(data, meta, out_dir)
 

@@ -6,10 +6,12 @@ out_dir: out/metaworld_mt10/${model.head}-${data.pace_model}-seed${seed}
 progress: true
 
 env:
+  name: metaworld       # the simulator that evaluates: metaworld | aloha | none
   tasks: [reach-v3, push-v3, pick-place-v3, door-open-v3, drawer-open-v3, drawer-close-v3,
           button-press-topdown-v3, peg-insert-side-v3, window-open-v3, window-close-v3]
 
 data:
+  source: metaworld     # metaworld | aloha (scripted experts) | imported (data.dir as is)
   dir: out/metaworld_mt10/data-${data.pace_model}-${data.pace_min}
   num_demos: 50
   pace_model: contact

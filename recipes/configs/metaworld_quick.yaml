@@ -5,9 +5,11 @@ out_dir: out/metaworld_quick
 progress: true
 
 env:
+  name: metaworld       # the simulator that evaluates: metaworld | aloha | none
   tasks: [reach-v3, drawer-close-v3, button-press-topdown-v3, window-open-v3]
 
 data:
+  source: metaworld     # metaworld | aloha (scripted experts) | imported (data.dir as is)
   dir: ${out_dir}/data
   num_demos: 20          # per task
   pace_model: contact    # none | random | contact

@@ -1,0 +1,376 @@
+"""LeRobot datasets from a local folder (v3.0, and v2.1), read with pyarrow: no hub, no lerobot.
+
+A LeRobot v3.0 dataset is laid out as::
+
+    meta/info.json                          codebase_version, fps, features {name: dtype, shape}
+    meta/stats.json                         per-feature min / max / mean / std
+    meta/tasks.parquet                      task strings and their task_index
+    meta/episodes/chunk-*/file-*.parquet    episode_index, length, tasks, ...
+    data/chunk-*/file-*.parquet             one row per frame: action, observation.state,
+                                            episode_index, frame_index, task_index, ...
+    videos/<camera>/chunk-*/file-*.mp4      camera streams (skipped here)
+
+v2.1 differs in its metadata (``meta/episodes.jsonl``, ``meta/tasks.jsonl``) and keeps one
+data file per episode (``data/chunk-*/episode_*.parquet``). Column names follow LeRobot's
+(``observation.state``, ...); :func:`export_lerobot` writes v3.0 the same way.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import tempfile
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from autospeed_rl.data.importing import ImportSettings, RecordedEpisode, write_imported
+from autospeed_rl.data.storage import load_demonstrations
+
+__all__ = ["export_lerobot", "import_lerobot"]
+
+_INDEX_COLUMNS = ("episode_index", "frame_index", "task_index")
+_CAMERA_DTYPES = ("video", "image")
+
+
+def import_lerobot(
+    src: str | Path,
+    out_dir: str | Path,
+    settings: ImportSettings | None = None,
+    *,
+    observation_columns: Sequence[str] = ("observation.state",),
+) -> Path:
+    """Imports the LeRobot dataset in folder ``src`` into ``out_dir`` (see the module doc).
+
+    ``observation_columns`` are concatenated, in order, into ``"observation"``; camera
+    features (dtype ``video`` or ``image``) are not decoded and are listed in
+    ``meta.json``'s ``skipped_features``. Actions default to absolute (LeRobot's robots
+    record joint or end-effector positions). Bounds come from ``meta/stats.json`` unless
+    ``settings`` gives them. Returns ``out_dir``.
+
+    Raises:
+        FileNotFoundError, ValueError: a missing or malformed ``info.json``, a data file
+            without a needed column, episode lengths that disagree with the episode
+            metadata, non-finite actions, ...: the message names the file and the field.
+    """
+    import pyarrow.parquet as pq
+
+    settings = settings or ImportSettings()
+    src = Path(src)
+    info = _read_info(src)
+    features = info["features"]
+    columns = ["action", *observation_columns]
+    for name in columns:
+        if name not in features:
+            raise ValueError(
+                f"{src / 'meta/info.json'}: features has no {name!r}; it has {sorted(features)}."
+            )
+        if features[name].get("dtype") in _CAMERA_DTYPES:
+            raise ValueError(f"{name!r} is a camera stream; observation_columns must be numeric.")
+    v3 = info["codebase_version"].startswith("v3")
+    files = sorted((src / "data").glob("chunk-*/file-*.parquet" if v3 else "chunk-*/*.parquet"))
+    if not files:
+        raise FileNotFoundError(f"{src / 'data'}: no parquet data file.")
+    frames = {name: [] for name in (*columns, *_INDEX_COLUMNS, "file")}
+    for file_number, path in enumerate(files):
+        table = pq.read_table(path)
+        for name in (*columns, *_INDEX_COLUMNS):
+            if name not in table.column_names:
+                raise ValueError(f"{path}: no {name!r} column (it has {table.column_names}).")
+            width = _width(features[name]) if name in columns else None
+            frames[name].append(_column(table, name, width, path))
+        frames["file"].append(np.full(table.num_rows, file_number))
+    frames = {name: np.concatenate(parts) for name, parts in frames.items()}
+    task_names = _read_tasks(src, v3)
+    lengths = _read_episode_lengths(src, v3)
+    task_ids = {index: position for position, index in enumerate(sorted(task_names))}
+
+    episodes = []
+    order = np.lexsort((frames["frame_index"], frames["episode_index"]))
+    episode_ids, starts = np.unique(frames["episode_index"][order], return_index=True)
+    for episode_id, rows in zip(episode_ids, np.split(order, starts[1:]), strict=True):
+        where = f"{files[frames['file'][rows[0]]]}: episode {int(episode_id)}"
+        frame_index = frames["frame_index"][rows]
+        if not np.array_equal(frame_index, np.arange(len(rows))):
+            raise ValueError(f"{where}: frame_index is not 0 .. {len(rows) - 1} in order.")
+        if int(episode_id) in lengths and lengths[int(episode_id)] != len(rows):
+            raise ValueError(
+                f"{where}: the episode metadata says length {lengths[int(episode_id)]} but "
+                f"the data files hold {len(rows)} frames."
+            )
+        tasks = np.unique(frames["task_index"][rows])
+        if len(tasks) != 1 or int(tasks[0]) not in task_ids:
+            raise ValueError(f"{where}: task_index {tasks.tolist()} is not one known task.")
+        episodes.append(
+            RecordedEpisode(
+                source=where,
+                observation=np.concatenate(
+                    [frames[name][rows] for name in observation_columns], axis=1
+                ),
+                action=frames["action"][rows],
+                task=task_ids[int(tasks[0])],
+            )
+        )
+    missing = sorted(set(lengths) - {int(e) for e in episode_ids})
+    if missing:
+        raise ValueError(f"{src}: episodes {missing} are in the metadata but not in the data.")
+    meta = {
+        "source": "lerobot",
+        "src": str(src),
+        "codebase_version": info["codebase_version"],
+        "fps": info["fps"],
+        "tasks": [task_names[index] for index in sorted(task_names)],
+        "observation_columns": [
+            {"name": name, "dim": _width(features[name])} for name in observation_columns
+        ],
+        "skipped_features": sorted(
+            name for name, f in features.items() if f.get("dtype") in _CAMERA_DTYPES
+        ),
+    }
+    return write_imported(
+        episodes,
+        meta,
+        out_dir,
+        settings,
+        default_kind="absolute",
+        stats_bounds=_stats_bounds(src, _width(features["action"])),
+    )
+
+
+def export_lerobot(
+    data_dir: str | Path,
+    dst: str | Path,
+    *,
+    episodes_per_file: int = 1000,
+    robot_type: str = "unknown",
+) -> Path:
+    """Writes demonstrations of :mod:`autospeed_rl.data.storage` as a LeRobot v3.0 dataset.
+
+    ``observation`` becomes ``observation.state``, ``task`` the ``task_index`` into
+    ``meta.json``'s task names; ``episodes_per_file`` episodes go into each data file.
+    Written to a staging folder renamed into place. Returns ``dst``.
+    """
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    rows, meta = load_demonstrations(data_dir)
+    dst = Path(dst)
+    done = rows["next", "done"][:, 0].numpy()
+    ends = np.flatnonzero(done) + 1
+    starts = np.concatenate([[0], ends[:-1]])
+    fps = meta["fps"]
+    arrays = {
+        "observation.state": rows["observation"].numpy(),
+        "action": rows["action"].numpy(),
+        "task_index": rows["task"][:, 0].numpy().astype(np.int64),
+    }
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    staging = Path(tempfile.mkdtemp(prefix=f".{dst.name}-", dir=dst.parent))
+    try:
+        episode_rows = []
+        for file_index, first in enumerate(range(0, len(starts), episodes_per_file)):
+            chosen = range(first, min(first + episodes_per_file, len(starts)))
+            index = np.concatenate([np.arange(starts[e], ends[e]) for e in chosen])
+            frame = np.concatenate([np.arange(ends[e] - starts[e]) for e in chosen])
+            episode = np.concatenate([np.full(ends[e] - starts[e], e) for e in chosen])
+            table = pa.table(
+                {
+                    "observation.state": _list_array(arrays["observation.state"][index]),
+                    "action": _list_array(arrays["action"][index]),
+                    "timestamp": pa.array(frame / fps, pa.float32()),
+                    "frame_index": pa.array(frame, pa.int64()),
+                    "episode_index": pa.array(episode, pa.int64()),
+                    "index": pa.array(index, pa.int64()),
+                    "task_index": pa.array(arrays["task_index"][index], pa.int64()),
+                }
+            )
+            path = staging / f"data/chunk-000/file-{file_index:03d}.parquet"
+            path.parent.mkdir(parents=True, exist_ok=True)
+            pq.write_table(table, path)
+            for e in chosen:
+                episode_rows.append(
+                    {
+                        "episode_index": e,
+                        "tasks": [meta["tasks"][int(arrays["task_index"][starts[e]])]],
+                        "length": int(ends[e] - starts[e]),
+                        "data/chunk_index": 0,
+                        "data/file_index": file_index,
+                        "dataset_from_index": int(starts[e]),
+                        "dataset_to_index": int(ends[e]),
+                    }
+                )
+        (staging / "meta/episodes/chunk-000").mkdir(parents=True)
+        pq.write_table(
+            pa.Table.from_pylist(episode_rows), staging / "meta/episodes/chunk-000/file-000.parquet"
+        )
+        pq.write_table(
+            pa.table({"task_index": range(len(meta["tasks"])), "task": meta["tasks"]}),
+            staging / "meta/tasks.parquet",
+        )
+        features = {
+            name: {"dtype": "float32", "shape": [values.shape[1]], "names": None}
+            for name, values in (
+                ("observation.state", arrays["observation.state"]),
+                ("action", arrays["action"]),
+            )
+        }
+        for name, dtype in (("timestamp", "float32"),) + tuple(
+            (column, "int64") for column in ("frame_index", "episode_index", "index", "task_index")
+        ):
+            features[name] = {"dtype": dtype, "shape": [1], "names": None}
+        info = {
+            "codebase_version": "v3.0",
+            "robot_type": robot_type,
+            "total_episodes": len(starts),
+            "total_frames": int(rows.shape[0]),
+            "total_tasks": len(meta["tasks"]),
+            "chunks_size": 1000,
+            "fps": fps,
+            "splits": {"train": f"0:{len(starts)}"},
+            "data_path": "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet",
+            "video_path": None,
+            "features": features,
+        }
+        (staging / "meta/info.json").write_text(json.dumps(info, indent=2))
+        stats = {
+            name: {
+                "min": values.min(0).tolist(),
+                "max": values.max(0).tolist(),
+                "mean": values.mean(0).tolist(),
+                "std": values.std(0).tolist(),
+                "count": [len(values)],
+            }
+            for name, values in (
+                ("observation.state", arrays["observation.state"]),
+                ("action", arrays["action"]),
+            )
+        }
+        (staging / "meta/stats.json").write_text(json.dumps(stats, indent=2))
+        if dst.exists():
+            shutil.rmtree(dst)
+        staging.rename(dst)
+    except BaseException:
+        shutil.rmtree(staging, ignore_errors=True)
+        raise
+    return dst
+
+
+def _read_info(src: Path) -> dict:
+    path = src / "meta" / "info.json"
+    if not path.exists():
+        raise FileNotFoundError(f"{path}: not found; is {src} a LeRobot dataset?")
+    try:
+        info = json.loads(path.read_text())
+    except json.JSONDecodeError as error:
+        raise ValueError(f"{path}: not valid JSON ({error}).") from error
+    if not isinstance(info, dict):
+        raise ValueError(f"{path}: expected a JSON object, got {type(info).__name__}.")
+    for field, kind in (("codebase_version", str), ("fps", (int, float)), ("features", dict)):
+        if not isinstance(info.get(field), kind):
+            raise ValueError(
+                f"{path}: field {field!r} is missing or malformed: {info.get(field)!r}."
+            )
+    if not info["codebase_version"].startswith(("v3", "v2.1")):
+        raise ValueError(
+            f"{path}: codebase_version {info['codebase_version']!r} is neither v3.x nor v2.1."
+        )
+    if info["fps"] <= 0:
+        raise ValueError(f"{path}: fps must be positive, got {info['fps']}.")
+    return info
+
+
+def _width(feature: dict) -> int:
+    return int(np.prod(feature.get("shape") or [1]))
+
+
+def _column(table, name: str, width: int | None, path: Path) -> np.ndarray:
+    """A column as ``[frames, width]`` (list columns) or ``[frames]`` (scalars)."""
+    import pyarrow as pa
+    import pyarrow.compute as pc
+
+    column = table.column(name).combine_chunks()
+    if column.null_count:
+        raise ValueError(f"{path}: column {name!r} holds {column.null_count} null value(s).")
+    if (
+        width is None
+        or not pa.types.is_list(column.type)
+        and not pa.types.is_fixed_size_list(column.type)
+    ):
+        values = column.to_numpy(zero_copy_only=False)
+        return values.reshape(-1, 1).astype(np.float64) if width is not None else values
+    sizes = pc.list_value_length(column).to_numpy(zero_copy_only=False)
+    if len(sizes) and (sizes != width).any():
+        first = int(np.flatnonzero(sizes != width)[0])
+        raise ValueError(
+            f"{path}: column {name!r} row {first} holds {sizes[first]} values, but info.json "
+            f"declares {width}."
+        )
+    return column.flatten().to_numpy(zero_copy_only=False).reshape(len(column), width)
+
+
+def _read_tasks(src: Path, v3: bool) -> dict[int, str]:
+    import pyarrow.parquet as pq
+
+    path = src / "meta" / ("tasks.parquet" if v3 else "tasks.jsonl")
+    if not path.exists():
+        raise FileNotFoundError(f"{path}: not found.")
+    if v3:
+        records = pq.read_table(path).to_pylist()
+    else:
+        records = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+    tasks = {}
+    for record in records:
+        # pandas writes the task string, LeRobot's table index, as "__index_level_0__"
+        text = record.get("task", record.get("__index_level_0__"))
+        if not isinstance(text, str) or "task_index" not in record:
+            raise ValueError(f"{path}: a row lacks its task string or task_index: {record}.")
+        tasks[int(record["task_index"])] = text
+    return tasks
+
+
+def _read_episode_lengths(src: Path, v3: bool) -> dict[int, int]:
+    import pyarrow.parquet as pq
+
+    meta = src / "meta"
+    if v3:
+        files = sorted((meta / "episodes").glob("chunk-*/file-*.parquet"))
+        if not files:
+            raise FileNotFoundError(f"{meta / 'episodes'}: no episode metadata parquet.")
+        records = [record for path in files for record in pq.read_table(path).to_pylist()]
+    else:
+        path = meta / "episodes.jsonl"
+        if not path.exists():
+            raise FileNotFoundError(f"{path}: not found.")
+        records = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+    lengths = {}
+    for record in records:
+        if "episode_index" not in record or "length" not in record:
+            raise ValueError(
+                f"{meta}: an episode record lacks episode_index or length: {sorted(record)}."
+            )
+        lengths[int(record["episode_index"])] = int(record["length"])
+    return lengths
+
+
+def _stats_bounds(src: Path, action_dim: int) -> tuple[list[float], list[float]] | None:
+    path = src / "meta" / "stats.json"
+    if not path.exists():
+        return None
+    action = json.loads(path.read_text()).get("action", {})
+    if "min" not in action or "max" not in action:
+        return None
+    low, high = np.ravel(action["min"]).tolist(), np.ravel(action["max"]).tolist()
+    if len(low) != action_dim or len(high) != action_dim:
+        raise ValueError(
+            f"{path}: action min/max hold {len(low)}/{len(high)} values for {action_dim} dims."
+        )
+    return low, high
+
+
+def _list_array(values: np.ndarray):
+    import pyarrow as pa
+
+    return pa.FixedSizeListArray.from_arrays(
+        pa.array(values.astype(np.float32).ravel()), values.shape[1]
+    )

@@ -1,0 +1,89 @@
+"""Import your own demonstrations (a LeRobot v3.0/v2.1 folder, or ACT HDF5 episodes).
+
+    python recipes/import_data.py --format lerobot --src DIR out_dir=DIR2 [key=value ...]
+    python recipes/import_data.py --format act_hdf5 --src DIR out_dir=DIR2 fps=50 task=NAME
+
+Writes ``out_dir``: the replay buffer of steps and its meta.json, which the other recipes
+train on with ``data.source=imported data.dir=DIR2``. The keys below (dotted overrides)
+declare what the data cannot say itself; the printed summary says what was assumed.
+"""
+
+import argparse
+import warnings
+
+from omegaconf import OmegaConf
+
+from autospeed_rl.data.act_hdf5 import import_act_hdf5
+from autospeed_rl.data.importing import ImportSettings
+from autospeed_rl.data.lerobot import import_lerobot
+from autospeed_rl.retiming import window_length
+
+# ---- config ----------------------------------------------------------------------------
+DEFAULTS = {
+    "out_dir": None,  # required
+    "action_kinds": None,  # absolute | delta, or one per dim; null: the format's default
+    "action_low": None,  # one per dim; null: from the dataset's stats (or its min/max)
+    "action_high": None,
+    "oversample": 1,  # the paper oversamples its real demonstrations 2x
+    # episodes must cover the training window of this horizon and these ratios
+    "horizon": 16,
+    "ratios": [0.8, 1.0, 1.2, 1.4, 1.6, 1.8, 2.0, 2.2],
+    "min_length": None,  # null: that window's length
+    "observation_columns": ["observation.state"],  # lerobot
+    "observation_keys": ["qpos", "qvel"],  # act_hdf5
+    "fps": 50,  # act_hdf5 (LeRobot records its own)
+    "task": None,  # act_hdf5: the task's name (null: the folder's)
+}
+parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+parser.add_argument("--format", required=True, choices=["lerobot", "act_hdf5"])
+parser.add_argument("--src", required=True, help="the dataset's folder on local disk")
+parser.add_argument("overrides", nargs="*", help=f"key=value among {sorted(DEFAULTS)}")
+args = parser.parse_args()
+cfg = OmegaConf.merge(DEFAULTS, OmegaConf.from_dotlist(args.overrides))
+unknown = sorted(set(cfg) - set(DEFAULTS))
+if unknown or cfg.out_dir is None:
+    parser.error(f"out_dir=DIR is required; unknown keys: {unknown}")
+
+
+def as_tuple(value):
+    return tuple(value) if OmegaConf.is_list(value) else value
+
+
+min_length = cfg.min_length
+if min_length is None:  # absolute dims need the longer window of the two kinds
+    min_length = window_length(cfg.horizon, list(cfg.ratios))
+settings = ImportSettings(
+    action_kinds=as_tuple(cfg.action_kinds),
+    action_low=as_tuple(cfg.action_low),
+    action_high=as_tuple(cfg.action_high),
+    oversample=cfg.oversample,
+    min_length=min_length,
+)
+
+# ---- import ------------------------------------------------------------------------------
+with warnings.catch_warnings(record=True) as assumed:
+    warnings.simplefilter("always")
+    if args.format == "lerobot":
+        out = import_lerobot(
+            args.src, cfg.out_dir, settings, observation_columns=list(cfg.observation_columns)
+        )
+    else:
+        out = import_act_hdf5(
+            args.src,
+            cfg.out_dir,
+            settings,
+            observation_keys=list(cfg.observation_keys),
+            fps=cfg.fps,
+            task=cfg.task,
+        )
+for warning in assumed:
+    print(f"assumed: {warning.message}")
+
+# ---- summary -----------------------------------------------------------------------------
+meta = OmegaConf.create((out / "meta.json").read_text())
+print(
+    f"{out}: {meta.episodes} episodes, {meta.steps} steps at {meta.fps} Hz "
+    f"(oversample {meta.oversample}), observation {meta.obs_dim} dims, "
+    f"action {meta.action_dim} dims {list(meta.action_kinds)}, "
+    f"bounds from {meta.action_bounds_from}, tasks {list(meta.tasks)}"
+)

@@ -1,0 +1,463 @@
+"""Importers: LeRobot v3.0 / v2.1 folders and ACT HDF5 episodes written here, then imported."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from omegaconf import OmegaConf
+
+pa = pytest.importorskip("pyarrow")
+pq = pytest.importorskip("pyarrow.parquet")
+h5py = pytest.importorskip("h5py")
+
+from autospeed_rl.data import load_demonstrations  # noqa: E402
+from autospeed_rl.data.act_hdf5 import import_act_hdf5  # noqa: E402
+from autospeed_rl.data.importing import ImportSettings  # noqa: E402
+from autospeed_rl.data.lerobot import export_lerobot, import_lerobot  # noqa: E402
+from autospeed_rl.experiment import train  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+STATE, ENV_STATE, ACTION = 6, 3, 4
+DECLARED = ImportSettings(action_kinds="absolute")
+
+
+def make_episodes(lengths, seed=0):
+    """Smooth random episodes: (state [L, 6], env state [L, 3], action [L, 4], task)."""
+    rng = np.random.default_rng(seed)
+    episodes = []
+    for i, length in enumerate(lengths):
+        t = np.arange(length)[:, None]
+        phase = rng.uniform(0, 2 * np.pi, size=(1, STATE + ENV_STATE + ACTION))
+        signal = np.sin(2 * np.pi * t / 40 + phase).astype(np.float32)
+        episodes.append((signal[:, :STATE], signal[:, STATE:-ACTION], signal[:, -ACTION:], i % 2))
+    return episodes
+
+
+def list_column(values):
+    # HF datasets store a Sequence feature as a variable-size list column
+    return pa.array(list(values.astype(np.float32)), type=pa.list_(pa.float32()))
+
+
+def write_lerobot_v3(root, episodes, *, files=2, fps=30, stats=True):
+    """A LeRobot v3.0 folder with the real layout, episodes spread over ``files`` data files."""
+    root.mkdir(parents=True)
+    features = {
+        "observation.state": {"dtype": "float32", "shape": [STATE], "names": None},
+        "observation.environment_state": {"dtype": "float32", "shape": [ENV_STATE]},
+        "observation.images.top": {"dtype": "video", "shape": [48, 64, 3]},
+        "action": {"dtype": "float32", "shape": [ACTION], "names": None},
+        "timestamp": {"dtype": "float32", "shape": [1]},
+        "frame_index": {"dtype": "int64", "shape": [1]},
+        "episode_index": {"dtype": "int64", "shape": [1]},
+        "index": {"dtype": "int64", "shape": [1]},
+        "task_index": {"dtype": "int64", "shape": [1]},
+    }
+    info = {
+        "codebase_version": "v3.0",
+        "robot_type": "test",
+        "total_episodes": len(episodes),
+        "total_frames": sum(len(e[2]) for e in episodes),
+        "fps": fps,
+        "data_path": "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet",
+        "features": features,
+    }
+    (root / "meta").mkdir()
+    (root / "meta/info.json").write_text(json.dumps(info))
+    index, records = 0, []
+    groups = np.array_split(np.arange(len(episodes)), files)
+    for file_index, group in enumerate(groups):
+        columns = {name: [] for name in ("state", "env", "action", "frame", "episode", "task")}
+        for e in group:
+            state, env, action, task = episodes[e]
+            length = len(action)
+            columns["state"].append(state)
+            columns["env"].append(env)
+            columns["action"].append(action)
+            columns["frame"].append(np.arange(length))
+            columns["episode"].append(np.full(length, e))
+            columns["task"].append(np.full(length, task))
+            records.append(
+                {
+                    "episode_index": int(e),
+                    "tasks": [["pick the cube", "open the drawer"][task]],
+                    "length": length,
+                    "data/chunk_index": 0,
+                    "data/file_index": file_index,
+                    "dataset_from_index": index,
+                    "dataset_to_index": index + length,
+                }
+            )
+            index += length
+        joined = {k: np.concatenate(v) for k, v in columns.items()}
+        # rows shuffled within the file: the importer must order frames itself
+        order = np.random.default_rng(file_index).permutation(len(joined["frame"]))
+        table = pa.table(
+            {
+                "observation.state": list_column(joined["state"][order]),
+                "observation.environment_state": list_column(joined["env"][order]),
+                "action": list_column(joined["action"][order]),
+                "timestamp": pa.array(joined["frame"][order] / fps, pa.float32()),
+                "frame_index": pa.array(joined["frame"][order]),
+                "episode_index": pa.array(joined["episode"][order]),
+                "task_index": pa.array(joined["task"][order]),
+            }
+        )
+        path = root / f"data/chunk-000/file-{file_index:03d}.parquet"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        pq.write_table(table, path)
+    (root / "meta/episodes/chunk-000").mkdir(parents=True)
+    pq.write_table(pa.Table.from_pylist(records), root / "meta/episodes/chunk-000/file-000.parquet")
+    # pandas keeps LeRobot's task strings as the table index: "__index_level_0__"
+    pq.write_table(
+        pa.table({"task_index": [1, 0], "__index_level_0__": ["open the drawer", "pick the cube"]}),
+        root / "meta/tasks.parquet",
+    )
+    if stats:
+        actions = np.concatenate([e[2] for e in episodes])
+        stats_json = {"action": {"min": (actions.min(0) - 1).tolist(), "max": [5.0] * ACTION}}
+        (root / "meta/stats.json").write_text(json.dumps(stats_json))
+    return root
+
+
+def write_lerobot_v21(root, episodes, fps=10):
+    """The v2.1 layout: JSON-lines metadata and one data file per episode."""
+    (root / "meta").mkdir(parents=True)
+    features = {
+        "observation.state": {"dtype": "float32", "shape": [STATE]},
+        "action": {"dtype": "float32", "shape": [ACTION]},
+    }
+    info = {"codebase_version": "v2.1", "fps": fps, "features": features}
+    (root / "meta/info.json").write_text(json.dumps(info))
+    lines = []
+    for e, (state, _, action, task) in enumerate(episodes):
+        length = len(action)
+        path = root / f"data/chunk-000/episode_{e:06d}.parquet"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        table = pa.table(
+            {
+                "observation.state": list_column(state),
+                "action": list_column(action),
+                "frame_index": pa.array(np.arange(length)),
+                "episode_index": pa.array(np.full(length, e)),
+                "task_index": pa.array(np.full(length, task)),
+            }
+        )
+        pq.write_table(table, path)
+        lines.append(json.dumps({"episode_index": e, "tasks": ["t"], "length": length}))
+    (root / "meta/episodes.jsonl").write_text("\n".join(lines))
+    tasks = [{"task_index": 0, "task": "pick the cube"}, {"task_index": 1, "task": "open"}]
+    (root / "meta/tasks.jsonl").write_text("\n".join(json.dumps(t) for t in tasks))
+    return root
+
+
+def write_act_hdf5(root, episodes, *, images=True):
+    root.mkdir(parents=True)
+    for e, (state, env, action, _) in enumerate(episodes):
+        with h5py.File(root / f"episode_{e}.hdf5", "w") as f:
+            f.attrs["sim"] = True
+            f["action"] = action
+            f["observations/qpos"] = state
+            f["observations/qvel"] = env
+            if images:
+                f["observations/images/top"] = np.zeros((len(action), 8, 8, 3), np.uint8)
+    return root
+
+
+def assert_rows_match(rows, episodes, observation, task_ids=None):
+    for e, episode in enumerate(episodes):
+        mask = rows["episode"] == e
+        np.testing.assert_array_equal(rows["observation"][mask].numpy(), observation(episode))
+        np.testing.assert_array_equal(rows["action"][mask].numpy(), episode[2])
+        length = len(episode[2])
+        assert rows["step"][mask].tolist() == list(range(length))
+        done = rows["next", "done"][mask][:, 0]
+        assert done[-1] and not done[:-1].any()
+        if task_ids is not None:
+            assert rows["task"][mask].unique().tolist() == [task_ids[episode[3]]]
+
+
+def test_lerobot_v3_import(tmp_path):
+    episodes = make_episodes([40, 37, 45, 52])
+    src = write_lerobot_v3(tmp_path / "lerobot", episodes)
+    with pytest.warns(UserWarning, match="assuming every one of the 4 action dims is 'absolute'"):
+        out = import_lerobot(
+            src,
+            tmp_path / "data",
+            observation_columns=["observation.state", "observation.environment_state"],
+        )
+    rows, meta = load_demonstrations(out)
+    # task_index 0 is "pick the cube", whatever order tasks.parquet lists them in
+    assert meta["tasks"] == ["pick the cube", "open the drawer"]
+    assert_rows_match(
+        rows, episodes, lambda e: np.concatenate([e[0], e[1]], axis=1), task_ids=[0, 1]
+    )
+    assert (meta["episodes"], meta["steps"], meta["fps"]) == (4, 174, 30)
+    assert (meta["obs_dim"], meta["action_dim"]) == (9, 4)
+    assert meta["action_kinds"] == ["absolute"] * 4 and meta["action_kinds_assumed"]
+    assert meta["delta_dims"] == [] and meta["action_bounds_from"] == "stats"
+    actions = np.concatenate([e[2] for e in episodes])
+    np.testing.assert_allclose(meta["action_low"], actions.min(0) - 1, rtol=1e-6)
+    assert meta["action_high"] == [5.0] * 4
+    assert meta["skipped_features"] == ["observation.images.top"]
+
+
+def test_lerobot_v21_import_declared_kinds_and_data_bounds(tmp_path):
+    episodes = make_episodes([30, 33])
+    src = write_lerobot_v21(tmp_path / "v21", episodes)
+    settings = ImportSettings(action_kinds=("delta", "delta", "delta", "absolute"))
+    rows, meta = load_demonstrations(import_lerobot(src, tmp_path / "data", settings))
+    assert_rows_match(rows, episodes, lambda e: e[0], task_ids=[0, 1])
+    assert meta["delta_dims"] == [0, 1, 2] and not meta["action_kinds_assumed"]
+    assert meta["codebase_version"] == "v2.1" and meta["fps"] == 10
+    actions = np.concatenate([e[2] for e in episodes])
+    assert meta["action_bounds_from"] == "data"
+    np.testing.assert_allclose(meta["action_low"], actions.min(0), rtol=1e-6)
+    np.testing.assert_allclose(meta["action_high"], actions.max(0), rtol=1e-6)
+
+
+def test_act_hdf5_import_in_episode_order(tmp_path):
+    episodes = make_episodes([35] * 3 + [36] * 9)  # episode_10 and _11 sort after episode_9
+    src = write_act_hdf5(tmp_path / "sim_transfer_cube", episodes)
+    rows, meta = load_demonstrations(import_act_hdf5(src, tmp_path / "data", DECLARED))
+    assert_rows_match(rows, episodes, lambda e: np.concatenate([e[0], e[1]], axis=1))
+    assert meta["tasks"] == ["sim_transfer_cube"] and meta["fps"] == 50.0
+    assert rows["task"].unique().tolist() == [0]
+    assert [c["name"] for c in meta["observation_columns"]] == [
+        "observations/qpos",
+        "observations/qvel",
+    ]
+
+
+def test_oversampled_import_halves_the_period(tmp_path):
+    episodes = make_episodes([40, 44])
+    src = write_act_hdf5(tmp_path / "act", episodes, images=False)
+    settings = ImportSettings(action_kinds=("delta", "delta", "absolute", "absolute"), oversample=2)
+    rows, meta = load_demonstrations(import_act_hdf5(src, tmp_path / "data", settings, fps=50))
+    assert meta["fps"] == 100 and meta["oversample"] == 2 and meta["steps"] == 2 * 84
+    first = rows[rows["episode"] == 0]
+    state, _, action, _ = episodes[0]
+    # absolute dims and observations pass through the recorded samples at even steps
+    np.testing.assert_allclose(first["observation"][::2, :STATE].numpy(), state, atol=1e-5)
+    np.testing.assert_allclose(first["action"][::2, 2:].numpy(), action[:, 2:], atol=1e-5)
+    # delta dims: each recorded displacement split over its two half steps
+    pairs = first["action"][:, :2].reshape(40, 2, 2).sum(1)
+    np.testing.assert_allclose(pairs.numpy(), action[:, :2], atol=1e-5)
+
+
+def test_train_autospeed_on_imported_data(tmp_path):
+    episodes = make_episodes([60, 64, 70, 58])
+    src = write_lerobot_v3(tmp_path / "lerobot", episodes)
+    rows, meta = load_demonstrations(import_lerobot(src, tmp_path / "data", DECLARED))
+    cfg = OmegaConf.load(ROOT / "recipes/configs/metaworld_quick.yaml")
+    cfg.merge_with(
+        {"train": {"steps": 6, "batch_size": 32, "checkpoint_every": 3}, "progress": False}
+    )
+    checkpoint = train(cfg, "autospeed", rows, meta, tmp_path / "run")
+    state = torch.load(checkpoint, weights_only=True)
+    assert state["step"] == 6 and state["meta"]["tasks"] == ["pick the cube", "open the drawer"]
+    logged = (tmp_path / "run/logs").rglob("loss_policy.csv")
+    values = [float(line.split(",")[1]) for line in next(logged).read_text().splitlines()]
+    assert values and all(np.isfinite(values))
+
+
+def test_metaworld_round_trip_through_lerobot(tmp_path):
+    pytest.importorskip("metaworld")
+    from autospeed_rl.data import DemoSettings, collect_metaworld
+
+    collected = collect_metaworld(
+        DemoSettings(("reach-v3", "drawer-close-v3"), 2, "contact", 0.4),
+        tmp_path / "collected",
+        progress=False,
+    )
+    exported = export_lerobot(collected, tmp_path / "lerobot", episodes_per_file=3)
+    assert len(list((exported / "data").rglob("file-*.parquet"))) == 2
+    settings = ImportSettings(action_kinds=("delta", "delta", "delta", "absolute"))
+    imported = import_lerobot(exported, tmp_path / "imported", settings)
+    before, meta_before = load_demonstrations(collected)
+    after, meta_after = load_demonstrations(imported)
+    for key in ("observation", "action", "task", "episode", "step", ("next", "done")):
+        torch.testing.assert_close(after[key], before[key], rtol=0, atol=0)
+    for key in ("tasks", "fps", "delta_dims", "episodes", "steps", "obs_dim"):
+        assert meta_after[key] == meta_before[key], key
+
+
+# ---- bad input -------------------------------------------------------------------------------
+
+
+def assert_nothing_written(out):
+    assert not out.exists()
+    assert not [p for p in out.parent.iterdir() if p.name.startswith(f".{out.name}-")]
+
+
+def test_missing_or_malformed_info_json(tmp_path):
+    src, out = tmp_path / "lerobot", tmp_path / "data"
+    (src / "meta").mkdir(parents=True)
+    with pytest.raises(FileNotFoundError, match=r"meta/info.json: not found"):
+        import_lerobot(src, out, DECLARED)
+    (src / "meta/info.json").write_text("{not json")
+    with pytest.raises(ValueError, match=r"info.json: not valid JSON"):
+        import_lerobot(src, out, DECLARED)
+    (src / "meta/info.json").write_text(json.dumps({"codebase_version": "v3.0", "features": {}}))
+    with pytest.raises(ValueError, match=r"info.json: field 'fps' is missing or malformed"):
+        import_lerobot(src, out, DECLARED)
+    assert_nothing_written(out)
+
+
+def test_parquet_without_action_column(tmp_path):
+    src = write_lerobot_v3(tmp_path / "lerobot", make_episodes([40, 40]), files=1)
+    path = src / "data/chunk-000/file-000.parquet"
+    pq.write_table(pq.read_table(path).drop_columns(["action"]), path)
+    with pytest.raises(ValueError, match=r"file-000.parquet: no 'action' column"):
+        import_lerobot(src, tmp_path / "data", DECLARED)
+    assert_nothing_written(tmp_path / "data")
+
+
+def test_episode_shorter_than_the_window(tmp_path):
+    src = write_lerobot_v3(tmp_path / "lerobot", make_episodes([40, 20]), files=1)
+    settings = ImportSettings(action_kinds="absolute", min_length=34)
+    with pytest.raises(ValueError, match=r"file-000.parquet: episode 1: 20 steps, shorter than"):
+        import_lerobot(src, tmp_path / "data", settings)
+    assert_nothing_written(tmp_path / "data")
+
+
+def test_nan_in_actions(tmp_path):
+    episodes = make_episodes([40, 40])
+    episodes[1][2][7, 2] = np.nan
+    src = write_act_hdf5(tmp_path / "act", episodes)
+    with pytest.raises(ValueError, match=r"episode_1.hdf5: action holds 1 non-finite .* step 7"):
+        import_act_hdf5(src, tmp_path / "data", DECLARED)
+    assert_nothing_written(tmp_path / "data")
+
+
+def test_mismatched_lengths(tmp_path):
+    episodes = make_episodes([40, 40])
+    src = write_act_hdf5(tmp_path / "act", episodes)
+    with h5py.File(src / "episode_1.hdf5", "a") as f:
+        del f["observations/qpos"]
+        f["observations/qpos"] = episodes[1][0][:-3]
+    with pytest.raises(ValueError, match=r"episode_1.hdf5: /action has 40 steps but "):
+        import_act_hdf5(src, tmp_path / "data", DECLARED)
+    src = write_lerobot_v3(tmp_path / "lerobot", make_episodes([40, 40]))
+    episodes_file = src / "meta/episodes/chunk-000/file-000.parquet"
+    table = pq.read_table(episodes_file)
+    lengths = table.column("length").to_pylist()
+    table = table.set_column(
+        table.column_names.index("length"), "length", pa.array([lengths[0], lengths[1] + 5])
+    )
+    pq.write_table(table, episodes_file)
+    with pytest.raises(ValueError, match=r"episode 1: the episode metadata says length 45"):
+        import_lerobot(src, tmp_path / "data", DECLARED)
+    assert_nothing_written(tmp_path / "data")
+
+
+def test_declarations_are_checked(tmp_path):
+    src = write_act_hdf5(tmp_path / "act", make_episodes([40]))
+    with pytest.raises(ValueError, match=r"action_kinds names 3 dims but the actions have 4"):
+        import_act_hdf5(src, tmp_path / "data", ImportSettings(action_kinds=("delta",) * 3))
+    with pytest.raises(ValueError, match=r"action_kinds must be among"):
+        import_act_hdf5(src, tmp_path / "data", ImportSettings(action_kinds="velocity"))
+    with pytest.raises(ValueError, match=r"give both action_low and action_high"):
+        import_act_hdf5(
+            src, tmp_path / "data", ImportSettings(action_kinds="absolute", action_low=(0,) * 4)
+        )
+    with pytest.raises(ValueError, match=r"no /observations/qvel dataset"):
+        write_act_hdf5(tmp_path / "noqvel", [])
+        with h5py.File(tmp_path / "noqvel/episode_0.hdf5", "w") as f:
+            f["action"] = np.zeros((40, 4))
+            f["observations/qpos"] = np.zeros((40, 6))
+        import_act_hdf5(tmp_path / "noqvel", tmp_path / "data", DECLARED)
+    assert_nothing_written(tmp_path / "data")
+
+
+def test_import_recipe(tmp_path):
+    src = write_lerobot_v3(tmp_path / "lerobot", make_episodes([40, 40, 40]))
+    command = [
+        sys.executable,
+        str(ROOT / "recipes/import_data.py"),
+        "--format",
+        "lerobot",
+        "--src",
+        str(src),
+        f"out_dir={tmp_path / 'data'}",
+        "oversample=2",
+    ]
+    result = subprocess.run(command, capture_output=True, text=True, cwd=ROOT, timeout=300)
+    assert result.returncode == 0, result.stderr[-3000:]
+    assert "assumed: no action kinds declared" in result.stdout
+    assert "3 episodes, 240 steps at 60 Hz (oversample 2)" in result.stdout
+    bad = subprocess.run(
+        command[:-2] + [f"out_dir={tmp_path / 'short'}", "min_length=41"],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+        timeout=300,
+    )
+    assert bad.returncode != 0 and "shorter than the 41 steps" in bad.stderr
+
+
+# ---- oversampling ----------------------------------------------------------------------------
+
+
+def dct_interpolant(signal, times):
+    """x(t) from scipy's unnormalised DCT-II coefficients, a cosine sum per sample time."""
+    from scipy.fft import dct
+
+    n = signal.shape[0]
+    coefficients = dct(signal, type=2, axis=0)
+    k = np.arange(1, n)[:, None]
+    out = []
+    for t in times:
+        cosines = np.cos(np.pi * k * (2 * t + 1) / (2 * n))
+        out.append((coefficients[0] + 2 * (coefficients[1:] * cosines).sum(0)) / (2 * n))
+    return np.stack(out)
+
+
+def test_oversample_against_the_dct_interpolant():
+    from tensordict import TensorDict
+
+    from autospeed_rl.data.oversample import oversample
+
+    rng = np.random.default_rng(3)
+    length, factor = 11, 3
+    observation = rng.normal(size=(length, 5))
+    action = rng.normal(size=(length, 3))
+    stage = torch.as_tensor(rng.integers(0, 2, size=length))
+    success = torch.zeros(length, 1, dtype=torch.bool)
+    success[-1] = True
+    episode = TensorDict(
+        {
+            "observation": torch.as_tensor(observation),
+            "action": torch.as_tensor(action),
+            "stage": stage,
+            "step": torch.arange(length),
+            ("next", "success"): success,
+        },
+        batch_size=[length],
+    )
+    fine = oversample(episode, factor, delta_dims=[0, 2])
+    times = np.arange(factor * length) / factor
+    np.testing.assert_allclose(
+        fine["observation"].numpy(),
+        dct_interpolant(observation, np.minimum(times, length - 1)),
+        atol=1e-10,
+    )
+    np.testing.assert_allclose(
+        fine["action"][:, 1].numpy(),
+        dct_interpolant(action[:, 1:2], np.minimum(times, length - 1))[:, 0],
+        atol=1e-10,
+    )
+    path = np.concatenate([np.zeros((1, 3)), action.cumsum(0)])
+    moves = dct_interpolant(path, times + 1 / factor) - dct_interpolant(path, times)
+    np.testing.assert_allclose(fine["action"][:, [0, 2]].numpy(), moves[:, [0, 2]], atol=1e-10)
+    assert fine["stage"].tolist() == np.repeat(stage.numpy(), factor).tolist()
+    assert fine["step"].tolist() == list(range(factor * length))
+    flags = fine["next", "success"][:, 0]
+    assert flags[-1] and flags.sum() == 1
+    with pytest.raises(ValueError, match=r"\('next', 'reward'\) is not a bool flag"):
+        oversample(episode.set(("next", "reward"), torch.ones(length, 1)), 2)
+    with pytest.raises(ValueError, match="factor must be an integer >= 1"):
+        oversample(episode, 1.5)
