@@ -30,7 +30,12 @@ from tqdm import tqdm
 from autospeed_rl.data import load_demonstrations
 from autospeed_rl.eval import EpisodeResult, evaluate
 from autospeed_rl.keys import RATIO_KEY
-from autospeed_rl.modules import RatioHead, make_chunk_policy, observation_stats
+from autospeed_rl.modules import (
+    ACTChunkPolicy,
+    RatioHead,
+    make_chunk_policy,
+    observation_stats,
+)
 from autospeed_rl.objectives import AutoSpeedLoss, AutoSpeedSchedule
 from autospeed_rl.transforms import NonlinearTemporalAggregation, SpeedCandidates, TemporalEnsemble
 
@@ -158,7 +163,23 @@ def training_buffer(
 def build_policy(
     cfg: DictConfig, meta: dict, ratios: list[float], obs_loc=None, obs_scale=None
 ) -> tuple[torch.nn.Module, RatioHead | None]:
-    """The chunk policy of ``cfg.model`` and, for more than one ratio, its ratio head."""
+    """The chunk policy of ``cfg.model`` and, for more than one ratio, its ratio head.
+
+    ``model.head``: ``"mlp"``, ``"diffusion"`` or ``"flow"`` (a :class:`ChunkPolicy`), or
+    ``"act"`` (an :class:`ACTChunkPolicy` of the sizes in ``model.act``).
+    """
+    if cfg.model.head == "act":
+        policy = ACTChunkPolicy(
+            meta["obs_dim"],
+            meta["action_dim"],
+            cfg.model.horizon,
+            task_count=len(meta["tasks"]),
+            obs_loc=obs_loc,
+            obs_scale=obs_scale,
+            **OmegaConf.to_container(cfg.model.act),
+        )
+        ratio_head = RatioHead(policy.feature_dim, ratios) if len(ratios) > 1 else None
+        return policy, ratio_head
     policy = make_chunk_policy(
         meta["obs_dim"],
         meta["action_dim"],

@@ -1,5 +1,6 @@
 """TorchRL modules: chunk policies and their heads, and the ratio head."""
 
+from autospeed_rl.modules.act_policy import ACTChunkPolicy
 from autospeed_rl.modules.chunk_policy import (
     ChunkPolicy,
     RegressionHead,
@@ -12,6 +13,7 @@ from autospeed_rl.modules.generative_heads import DiffusionHead, FlowMatchingHea
 from autospeed_rl.modules.ratio_head import RatioClassifier, RatioHead
 
 __all__ = [
+    "ACTChunkPolicy",
     "ChunkPolicy",
     "DiTDenoiser",
     "DiffusionHead",

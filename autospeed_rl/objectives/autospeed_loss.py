@@ -70,6 +70,12 @@ class AutoSpeedLoss(LossModule):
     every candidate under the same draw, the encoder and trunk run once per sample and only
     the head runs on ``B x M``. ``error_space`` must stay ``"action"`` for them.
 
+    Conditional policies, whose training pass needs the target (a CVAE such as ACT:
+    :class:`~autospeed_rl.modules.ACTChunkPolicy`), provide ``conditional_loss(tensordict,
+    target, pad)`` ``[*B]``: selection scores the chunk the policy executes (its ``forward``)
+    against every candidate, and ``loss_policy`` is ``conditional_loss`` on the selected
+    candidate (for ACT: L1 + beta KL of the posterior pass).
+
     ``stage`` (an attribute that :class:`AutoSpeedSchedule` steps) follows the paper's
     recipe for generative heads: ``"average"`` trains on the mean error over the feasible
     candidates; ``"select"`` on ``m*`` (regression heads use it throughout); ``"follow"``
@@ -191,6 +197,9 @@ class AutoSpeedLoss(LossModule):
                 f"error_space={error_space!r} compares actions; a generative policy's errors "
                 'are on its noise or velocity prediction: use error_space="action".'
             )
+        self._conditional = hasattr(policy, "conditional_loss")
+        if self._conditional and self._generative:
+            raise ValueError("a policy is either generative or conditional, not both.")
         self._ratio_values = ratio_values
         self.register_buffer("ratios", torch.tensor(ratio_values))
         self.horizon = int(horizon)
@@ -254,6 +263,11 @@ class AutoSpeedLoss(LossModule):
     def stage(self, value: str) -> None:
         if value not in STAGES:
             raise ValueError(f"stage must be one of {STAGES}, got {value!r}.")
+        if value == "average" and self._conditional:
+            raise ValueError(
+                'stage "average" trains on every candidate\'s error; a conditional policy '
+                'trains on one target at a time: use "select" or "follow".'
+            )
         if value == "follow" and self.ratio_head is None:
             raise ValueError(
                 'stage "follow" trains on the ratio head\'s pick: it needs a ratio head.'
@@ -294,11 +308,20 @@ class AutoSpeedLoss(LossModule):
                 if self.stage == "follow":  # the ratio head's most likely feasible candidate
                     picked = logits.detach().masked_fill(~feasible, -math.inf).argmax(-1)
                     index = torch.where(feasible.any(-1), picked, index)
-                loss_policy = score(
-                    candidates.take_along_dim(index[..., None, None, None], dim=-3),
-                    None if pad is None else pad.take_along_dim(index[..., None, None], dim=-2),
-                    self.ratios[index].unsqueeze(-1),
-                ).squeeze(-1)
+                chosen = candidates.take_along_dim(index[..., None, None, None], dim=-3)
+                chosen_pad = (
+                    None if pad is None else pad.take_along_dim(index[..., None, None], dim=-2)
+                )
+                if self._conditional:
+                    loss_policy = self.policy.conditional_loss(
+                        policy_input,
+                        chosen.squeeze(-3),
+                        None if chosen_pad is None else chosen_pad.squeeze(-2),
+                    )
+                else:
+                    loss_policy = score(
+                        chosen, chosen_pad, self.ratios[index].unsqueeze(-1)
+                    ).squeeze(-1)
 
         num = len(self._ratio_values)
         selected_ratio = self.ratios[index]

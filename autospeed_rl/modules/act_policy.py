@@ -1,0 +1,189 @@
+"""ACT (torchrl's ``ACTModel``) as an AutoSpeed chunk policy."""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from tensordict.utils import NestedKey
+from torchrl.data.vla import ACTION_CHUNK_KEY, OBSERVATION_KEY
+from torchrl.modules.models import ACTModel
+
+from autospeed_rl.keys import FEATURES_KEY, TASK_KEY
+
+__all__ = ["ACTChunkPolicy"]
+
+
+class ACTChunkPolicy(TensorDictModuleBase):
+    r"""ACT's CVAE transformer (:class:`~torchrl.modules.models.ACTModel`) as a chunk policy.
+
+    **Execution** (``forward``): the latent is the prior mean ``z = 0``, as in ACT; the
+    policy writes the chunk ``[*B, H, D]`` and, for the ratio head, the decoder's
+    features ``[*B, hidden_dim]`` (the mean of its ``H`` output tokens).
+
+    **Training under** :class:`~autospeed_rl.objectives.AutoSpeedLoss`: the CVAE's
+    posterior needs the target chunk, and the target is what selection picks. The loss
+    selects with the prior prediction, the chunk that is executed: ``E_m`` is the MSE
+    between the ``z = 0`` chunk and candidate ``m`` (the paper's composite cost), and
+    :meth:`conditional_loss` then trains the CVAE on the selected candidate alone, ACT's
+    own loss ``L1(decode(z ~ q(z | o, a*)), a*) + kl_weight KL(q || N(0, I))``. Selecting
+    with the posterior instead would be circular: ``q(z | o, a_m)`` encodes each
+    candidate itself, so every candidate would be reconstructed from its own latent and
+    the errors would measure how well the CVAE auto-encodes a chunk, not how predictable
+    it is from the observation; it would also cost ``M`` encoder and decoder passes. The
+    ratio head's gradient reaches the decoder through the ``z = 0`` features, which ACT
+    otherwise never trains directly.
+
+    Observations are normalised by ``obs_loc`` / ``obs_scale``; a multi-task policy
+    appends the task's one-hot code to the observation. Actions are not normalised (ACT's
+    sim tasks command joint angles of order 1 and grippers in ``[0, 1]``).
+
+    Reads ``observation_key`` ``[*B, obs_dim]`` (and ``task_key`` when ``task_count > 1``);
+    writes ``chunk_key`` ``[*B, H, D]`` and ``features_key`` ``[*B, hidden_dim]``.
+
+    Args:
+        obs_dim, action_dim, horizon: sizes of the state, the action and the chunk.
+
+    Keyword Args:
+        hidden_dim, nheads, num_encoder_layers, num_decoder_layers, latent_dim, dropout,
+            dim_feedforward: :class:`~torchrl.modules.models.ACTModel`'s. Its defaults
+            (256, 8, 4, 7, 32, 0.1) are the paper's size.
+        kl_weight: ``beta`` of the KL term. Defaults to 10 (ACT's).
+        task_count: tasks of a multi-task policy (0 or 1: single task).
+        obs_loc, obs_scale: ``[obs_dim]`` normalisation statistics. Defaults: 0 and 1.
+        observation_key, task_key, chunk_key, features_key: the keys.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> policy = ACTChunkPolicy(14, 4, 8, hidden_dim=32, nheads=2, num_encoder_layers=1,
+        ...                         num_decoder_layers=1)
+        >>> td = policy(TensorDict({"observation": torch.randn(3, 14)}, [3]))
+        >>> td["vla_action", "chunk"].shape, td["features"].shape
+        (torch.Size([3, 8, 4]), torch.Size([3, 32]))
+        >>> policy.conditional_loss(td, torch.randn(3, 8, 4), None).shape
+        torch.Size([3])
+    """
+
+    is_generative = False
+
+    def __init__(
+        self,
+        obs_dim: int,
+        action_dim: int,
+        horizon: int,
+        *,
+        hidden_dim: int = 256,
+        nheads: int = 8,
+        num_encoder_layers: int = 4,
+        num_decoder_layers: int = 7,
+        latent_dim: int = 32,
+        dropout: float = 0.1,
+        dim_feedforward: int | None = None,
+        kl_weight: float = 10.0,
+        task_count: int = 0,
+        obs_loc: torch.Tensor | None = None,
+        obs_scale: torch.Tensor | None = None,
+        observation_key: NestedKey = OBSERVATION_KEY,
+        task_key: NestedKey = TASK_KEY,
+        chunk_key: NestedKey = ACTION_CHUNK_KEY,
+        features_key: NestedKey = FEATURES_KEY,
+    ) -> None:
+        super().__init__()
+        self.obs_dim, self.action_dim, self.horizon = int(obs_dim), int(action_dim), int(horizon)
+        self.task_count = int(task_count) if task_count > 1 else 0
+        self.feature_dim = int(hidden_dim)
+        self.kl_weight = float(kl_weight)
+        self.observation_key, self.task_key = observation_key, task_key
+        self.chunk_key, self.features_key = chunk_key, features_key
+        loc = torch.zeros(obs_dim) if obs_loc is None else torch.as_tensor(obs_loc).float()
+        scale = torch.ones(obs_dim) if obs_scale is None else torch.as_tensor(obs_scale).float()
+        if loc.shape != (obs_dim,) or scale.shape != (obs_dim,) or (scale <= 0).any():
+            raise ValueError(
+                f"obs_loc and obs_scale must be shaped ({obs_dim},) with obs_scale > 0, got "
+                f"{tuple(loc.shape)} and {tuple(scale.shape)}."
+            )
+        self.register_buffer("obs_loc", loc)
+        self.register_buffer("obs_scale", scale)
+        self.model = ACTModel(
+            obs_dim + self.task_count,
+            action_dim,
+            horizon,
+            hidden_dim=hidden_dim,
+            nheads=nheads,
+            num_encoder_layers=num_encoder_layers,
+            num_decoder_layers=num_decoder_layers,
+            latent_dim=latent_dim,
+            dropout=dropout,
+            dim_feedforward=dim_feedforward,
+        )
+        # ACTModel returns the chunk, not the decoder's tokens the ratio head reads: a hook
+        # keeps them from the very forward pass that made the chunk.
+        self._decoded: torch.Tensor | None = None
+        self.model.transformer_decoder.register_forward_hook(self._keep_decoded)
+        self.in_keys = [observation_key] + ([task_key] if self.task_count else [])
+        self.out_keys = [chunk_key, features_key]
+
+    def _keep_decoded(self, module, args, output: torch.Tensor) -> None:
+        self._decoded = output
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        observation = self._model_input(tensordict)
+        chunk, _, _ = self.model(observation)
+        features = self._decoded.mean(-2).reshape(*observation.shape[:-1], self.feature_dim)
+        tensordict.set(self.chunk_key, chunk)
+        tensordict.set(self.features_key, features)
+        return tensordict
+
+    def conditional_loss(
+        self, tensordict: TensorDictBase, target: torch.Tensor, pad: torch.Tensor | None
+    ) -> torch.Tensor:
+        """``[*B]`` ACT's loss on ``target`` ``[*B, H, D]``: L1 over valid steps + beta KL.
+
+        ``pad`` ``[*B, H]`` (True: past the demonstration's end) or None.
+        """
+        observation = self._model_input(tensordict)
+        expected = observation.shape[:-1] + (self.horizon, self.action_dim)
+        if target.shape != expected:
+            raise ValueError(
+                f"{type(self).__name__}: the target chunk must be shaped {tuple(expected)}, "
+                f"got {tuple(target.shape)}."
+            )
+        chunk, mu, log_var = self.model(observation, target)
+        l1 = F.l1_loss(chunk, target, reduction="none").mean(-1)
+        if pad is None:
+            reconstruction = l1.mean(-1)
+        else:
+            valid = (~pad).to(l1.dtype)
+            reconstruction = (l1 * valid).sum(-1) / valid.sum(-1).clamp(min=1)
+        kl = -0.5 * (1 + log_var - mu.pow(2) - log_var.exp()).sum(-1)
+        return reconstruction + self.kl_weight * kl
+
+    def _model_input(self, tensordict: TensorDictBase) -> torch.Tensor:
+        observation = tensordict.get(self.observation_key, default=None)
+        if observation is None:
+            raise KeyError(
+                f"{type(self).__name__}: the observation {self.observation_key!r} is missing."
+            )
+        if observation.shape[-1:] != (self.obs_dim,):
+            raise ValueError(
+                f"{type(self).__name__}: {self.observation_key!r} must be shaped "
+                f"[*B, {self.obs_dim}], got {tuple(observation.shape)}."
+            )
+        x = (observation - self.obs_loc) / self.obs_scale
+        if not self.task_count:
+            return x
+        task = tensordict.get(self.task_key, default=None)
+        if task is None:
+            raise KeyError(
+                f"{type(self).__name__}: the task id {self.task_key!r} is missing "
+                f"(the policy was built with task_count={self.task_count})."
+            )
+        task = task.squeeze(-1) if task.dim() == observation.dim() else task
+        if task.numel() and (task.min() < 0 or task.max() >= self.task_count):
+            raise ValueError(
+                f"task ids must lie in [0, {self.task_count}), got range "
+                f"[{int(task.min())}, {int(task.max())}]."
+            )
+        return torch.cat([x, F.one_hot(task.long(), self.task_count).to(x.dtype)], dim=-1)
