@@ -43,19 +43,17 @@ def write_report(
     """Writes ``results.json``, ``episodes.json``, ``report.md`` and the plots; returns the results.
 
     ``results`` maps ``"vanilla"`` and ``"autospeed"`` to ``{task: [EpisodeResult]}``
-    evaluated on the same seeds.
+    evaluated on the same seeds, and optionally ``"vanilla_high_gain"`` and
+    ``"autospeed_high_gain"`` (the same policies under a stiffer controller), reported in a
+    second table and under ``"high_gain"``.
     """
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     methods = {name: method_summary(per_task) for name, per_task in results.items()}
     flat = {name: [r for rs in per_task.values() for r in rs] for name, per_task in results.items()}
-    vanilla_len, autospeed_len = methods["vanilla"]["len"], methods["autospeed"]["len"]
-    summary = {
-        "methods": methods,
-        "len_ratio": autospeed_len / vanilla_len if vanilla_len > 0 else math.nan,
-        "paired": compare(flat["vanilla"], flat["autospeed"]),
-        "config": config,
-    }
+    summary = {"methods": methods, **_pair(methods, flat, ""), "config": config}
+    if "vanilla_high_gain" in results:
+        summary["high_gain"] = _pair(methods, flat, "_high_gain")
     (out_dir / "results.json").write_text(json.dumps(summary, indent=2))
     episodes = {
         name: {task: [r.to_dict() for r in rs] for task, rs in per_task.items()}
@@ -68,30 +66,46 @@ def write_report(
     return summary
 
 
+def _pair(methods: dict, flat: dict, suffix: str) -> dict:
+    """The Len ratio and the paired comparison of AutoSpeed against vanilla."""
+    vanilla, autospeed = f"vanilla{suffix}", f"autospeed{suffix}"
+    vanilla_len, autospeed_len = methods[vanilla]["len"], methods[autospeed]["len"]
+    return {
+        "len_ratio": autospeed_len / vanilla_len if vanilla_len > 0 else math.nan,
+        "paired": compare(flat[vanilla], flat[autospeed]),
+    }
+
+
 def _markdown(summary: dict) -> str:
-    methods = summary["methods"]
+    lines = ["# Vanilla (temporal ensembling) vs AutoSpeed (NTA)", ""]
+    lines += _table(summary["methods"], summary, "")
+    if "high_gain" in summary:
+        lines += ["", "## Under the high-gain controller", ""]
+        lines += _table(summary["methods"], summary["high_gain"], "_high_gain")
+    return "\n".join(lines) + "\n"
+
+
+def _table(methods: dict, pair: dict, suffix: str) -> list[str]:
+    vanilla, autospeed = methods[f"vanilla{suffix}"], methods[f"autospeed{suffix}"]
     lines = [
-        "# Vanilla (temporal ensembling) vs AutoSpeed (NTA)",
-        "",
         "| task | vanilla SR | AutoSpeed SR | vanilla Len | AutoSpeed Len | Len ratio |",
         "|---|---|---|---|---|---|",
     ]
-    rows = [(task, v, methods["autospeed"]["per_task"][task])
-            for task, v in methods["vanilla"]["per_task"].items()]  # fmt: skip
-    rows.append(("**all**", methods["vanilla"], methods["autospeed"]))
+    rows = [(task, v, autospeed["per_task"][task]) for task, v in vanilla["per_task"].items()]
+    rows.append(("**all**", vanilla, autospeed))
     for name, v, a in rows:
         ratio = a["len"] / v["len"] if v["len"] > 0 else math.nan
         lines.append(
             f"| {name} | {_ci(v['sr'], v['sr_ci'], 2)} | {_ci(a['sr'], a['sr_ci'], 2)} | "
             f"{_ci(v['len'], v['len_ci'], 1)} | {_ci(a['len'], a['len_ci'], 1)} | {ratio:.2f} |"
         )
-    a = methods["autospeed"]
+    a = autospeed
     lines += [
         "",
         "SR with Wilson 95% intervals, Len (mean steps to success over successful episodes) "
         "with bootstrap 95% intervals.",
     ]
-    paired = summary["paired"]
+    paired = pair["paired"]
     lines += [
         "",
         f"Paired over {paired['episodes']} shared seeds: both succeeded {paired['both']}, "
@@ -106,7 +120,7 @@ def _markdown(summary: dict) -> str:
             f"AutoSpeed's executed speed: {stage['free']:.2f} in free motion, "
             f"{stage['contact']:.2f} near contact.",
         ]
-    return "\n".join(lines) + "\n"
+    return lines
 
 
 def _ci(value: float, interval: list[float], digits: int) -> str:

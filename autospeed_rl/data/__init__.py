@@ -1,6 +1,7 @@
 """Demonstrations on disk: scripted-expert collectors, importers, and their shared layout."""
 
 from autospeed_rl.data.act_hdf5 import import_act_hdf5
+from autospeed_rl.data.aloha_demos import AlohaDemoSettings, collect_aloha
 from autospeed_rl.data.importing import ImportSettings
 from autospeed_rl.data.lerobot import export_lerobot, import_lerobot
 from autospeed_rl.data.metaworld_demos import (
@@ -14,14 +15,17 @@ from autospeed_rl.data.storage import (
     delta_dims_of,
     episode_ends,
     load_demonstrations,
+    settings_match,
     write_demonstrations,
 )
 
 __all__ = [
     "ACTION_KINDS",
+    "AlohaDemoSettings",
     "DemoSettings",
     "HumanPace",
     "ImportSettings",
+    "collect_aloha",
     "collect_metaworld",
     "delta_dims_of",
     "episode_ends",
@@ -30,5 +34,6 @@ __all__ = [
     "import_lerobot",
     "load_demonstrations",
     "oversample",
+    "settings_match",
     "write_demonstrations",
 ]

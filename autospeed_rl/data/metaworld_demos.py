@@ -22,7 +22,6 @@ rate, which ``MetaWorldEnv`` (80 Hz) is not, so evaluation refuses such data.
 
 from __future__ import annotations
 
-import json
 import math
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -34,7 +33,7 @@ from tensordict import TensorDict
 from tqdm import tqdm
 
 from autospeed_rl.data.oversample import oversample
-from autospeed_rl.data.storage import delta_dims_of, write_demonstrations
+from autospeed_rl.data.storage import delta_dims_of, settings_match, write_demonstrations
 
 __all__ = [
     "DemoSettings",
@@ -76,6 +75,10 @@ class DemoSettings:
             raise ValueError("need 0 <= contact_radius < free_radius.")
         if int(self.oversample) != self.oversample or self.oversample < 1:
             raise ValueError(f"oversample must be an integer >= 1, got {self.oversample}.")
+
+    def to_dict(self) -> dict:
+        """The settings as recorded in meta.json."""
+        return {**asdict(self), "tasks": list(self.tasks)}
 
     @classmethod
     def from_config(cls, cfg) -> DemoSettings:
@@ -151,7 +154,7 @@ def collect_metaworld(
     from autospeed_rl.envs.metaworld import MetaWorldEnv
 
     out_dir = Path(out_dir)
-    if _existing(out_dir, settings):
+    if settings_match(out_dir, settings.to_dict()):
         return out_dir
     rows, counts, episode = [], {}, 0
     for task_id, task in enumerate(settings.tasks):
@@ -183,7 +186,7 @@ def collect_metaworld(
     data = torch.cat(rows)
     meta = {
         "source": "metaworld",
-        "settings": {**asdict(settings), "tasks": list(settings.tasks)},
+        "settings": settings.to_dict(),
         "counts": counts,
         "attempts": sum(c["attempts"] for c in counts.values()),
         "successes": sum(c["successes"] for c in counts.values()),
@@ -195,14 +198,6 @@ def collect_metaworld(
         "oversample": settings.oversample,
     }
     return write_demonstrations(data, meta, out_dir)
-
-
-def _existing(out_dir: Path, settings: DemoSettings) -> bool:
-    meta_path = out_dir / "meta.json"
-    if not meta_path.exists():
-        return False
-    recorded = json.loads(meta_path.read_text()).get("settings")
-    return recorded == {**asdict(settings), "tasks": list(settings.tasks)}
 
 
 def _run_episode(env, expert, settings: DemoSettings, seed: int) -> TensorDict | None:

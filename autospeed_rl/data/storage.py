@@ -35,6 +35,7 @@ __all__ = [
     "delta_dims_of",
     "episode_ends",
     "load_demonstrations",
+    "settings_match",
     "write_demonstrations",
 ]
 
@@ -115,6 +116,12 @@ def write_demonstrations(rows: TensorDict, meta: dict, out_dir: str | Path) -> P
         shutil.rmtree(staging, ignore_errors=True)
         raise
     return out_dir
+
+
+def settings_match(out_dir: str | Path, settings: dict) -> bool:
+    """Whether ``out_dir`` holds demonstrations collected with exactly these settings."""
+    meta_path = Path(out_dir) / "meta.json"
+    return meta_path.exists() and json.loads(meta_path.read_text()).get("settings") == settings
 
 
 def load_demonstrations(out_dir: str | Path) -> tuple[TensorDict, dict]:

@@ -1,0 +1,63 @@
+# ALOHA Transfer Cube (state observations): ACT trained on 50 human-paced scripted
+# demonstrations, vanilla (ACT's temporal ensembling) against AutoSpeed (NTA), both evaluated
+# again under the high-gain controller. The small ACT below trains on 2 CPU cores in about
+# half an hour for both methods; the paper's size is
+#   model.horizon=100 model.act.hidden_dim=256 model.act.nheads=8
+#   model.act.num_encoder_layers=4 model.act.num_decoder_layers=7
+seed: 0
+out_dir: out/aloha_transfer_cube
+progress: true
+
+env:
+  name: aloha
+  tasks: [transfer_cube]
+  high_gain: false       # the controller of the main evaluation
+
+data:
+  source: aloha
+  dir: ${out_dir}/data
+  num_demos: 50
+  pace_model: human      # none | human: segments stretched, contact ones more
+  pace_min: 0.3          # contact segments run at a pace in [pace_min, contact_pace_max]
+  contact_pace_max: 0.6
+  free_pace_min: 0.7     # free motion at a pace in [free_pace_min, 1]
+  max_steps: 400
+  oversample: 1
+
+model:
+  head: act
+  horizon: 32
+  num_steps: 10          # unused by ACT
+  act:
+    hidden_dim: 128
+    nheads: 4
+    num_encoder_layers: 2
+    num_decoder_layers: 3
+    latent_dim: 32
+    dropout: 0.1
+    kl_weight: 10.0
+
+autospeed:
+  ratios: [0.8, 1.0, 1.2, 1.4, 1.6, 1.8, 2.0, 2.2]
+  w: 0.0
+  ratio_coef: 1.0
+  error_space: action    # every ALOHA dim is an absolute joint target
+  average: 0.0           # ACT is not generative: "select" throughout
+  follow: 0.0
+
+train:
+  steps: 3000
+  batch_size: 64
+  lr: 3.0e-4
+  log_every: 100
+  checkpoint_every: 500
+
+execution:
+  window: null
+  decay: 0.01
+
+eval:
+  episodes: 20
+  seed: 1000
+  max_steps: 600         # human-paced demonstrations run up to ~420 steps
+  high_gain: true        # also evaluate both methods with env.high_gain=true

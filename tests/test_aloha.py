@@ -1,0 +1,281 @@
+"""ALOHA: the joint-position env, the scripted experts, human-paced demonstrations on disk."""
+
+import numpy as np
+import pytest
+import torch
+from omegaconf import OmegaConf
+from torchrl.envs import SerialEnv
+from torchrl.envs.utils import check_env_specs, step_mdp
+
+pytest.importorskip("gym_aloha")
+
+from autospeed_rl.data import load_demonstrations  # noqa: E402
+from autospeed_rl.data.aloha_demos import (  # noqa: E402
+    SCHEDULES,
+    SUCCESS_HOLD,
+    AlohaDemoSettings,
+    ScriptedExpert,
+    collect_aloha,
+    record_episode,
+)
+from autospeed_rl.envs.aloha import ALOHA_TASKS, OBS_DIM, AlohaEnv, aloha_stage  # noqa: E402
+
+ARM = [0, 1, 2, 3, 4, 5, 7, 8, 9, 10, 11, 12]
+# The arm joints' ranges, as bimanual_viperx_*.xml declare them (waist to wrist rotate).
+ARM_RANGE = [
+    (-3.14158, 3.14158),
+    (-1.85005, 1.25664),
+    (-1.76278, 1.6057),
+    (-3.14158, 3.14158),
+    (-1.8675, 2.23402),
+    (-3.14158, 3.14158),
+]
+
+
+def contact_pairs(physics) -> set[tuple[str, str]]:
+    """The names of the geoms in contact, each pair in both orders."""
+    pairs = set()
+    for contact in physics.data.contact[: physics.data.ncon]:
+        a = physics.model.id2name(contact.geom1, "geom")
+        b = physics.model.id2name(contact.geom2, "geom")
+        pairs |= {(a, b), (b, a)}
+    return pairs
+
+
+def replay(env, seed, actions):
+    """Steps ``actions`` ``[T, 14]`` from the placement of ``seed``; the stacked steps."""
+    env.set_seed(seed)
+    td = env.reset()
+    steps = []
+    for action in actions:
+        td["action"] = action
+        td = env.step(td)
+        steps.append(td.clone())
+        if td["next", "done"].item():
+            break
+        td = step_mdp(td)
+    return torch.stack(steps)
+
+
+@pytest.mark.parametrize("task", ALOHA_TASKS)
+@pytest.mark.parametrize("high_gain", [False, True])
+def test_env_specs(task, high_gain):
+    env = AlohaEnv(task, high_gain=high_gain, task_id=2)
+    check_env_specs(env)
+    td = env.reset()
+    assert td["observation"].shape == (OBS_DIM,) and td["observation"].dtype == torch.float32
+    assert td["task"].item() == 2 and "pixels" not in td.keys()
+    low, high = env.action_spec.space.low, env.action_spec.space.high
+    for arm in (slice(0, 6), slice(7, 13)):
+        torch.testing.assert_close(low[arm], torch.tensor([r[0] for r in ARM_RANGE]))
+        torch.testing.assert_close(high[arm], torch.tensor([r[1] for r in ARM_RANGE]))
+    assert low[[6, 13]].tolist() == [0, 0] and high[[6, 13]].tolist() == [1, 1]
+
+
+def test_serial_env():
+    env = SerialEnv(2, lambda: AlohaEnv("insertion", max_steps=3))
+    try:
+        check_env_specs(env)
+        rollout = env.rollout(3)
+        assert rollout["next", "observation"].shape == (2, 3, OBS_DIM)
+        assert rollout["next", "truncated"][:, -1].all()
+    finally:
+        env.close()
+
+
+@pytest.mark.parametrize("task", ALOHA_TASKS)
+def test_seeded_placements(task):
+    env, other = AlohaEnv(task), AlohaEnv(task)
+
+    def objects(e, seed):
+        e.set_seed(seed)
+        return e.reset()["observation"][34:48]
+
+    seven = objects(env, 7)
+    torch.testing.assert_close(objects(other, 7), seven)
+    assert not torch.allclose(objects(env, 8), seven)
+    # ACT's ranges: the cube (or the peg) right of centre, the socket left of it
+    lows = {"transfer_cube": (0.0, 0.4), "insertion": (0.1, 0.4)}[task]
+    highs = {"transfer_cube": (0.2, 0.6), "insertion": (0.2, 0.6)}[task]
+    for seed in range(10):
+        pose = objects(env, seed)
+        assert lows[0] <= pose[0] <= highs[0] and lows[1] <= pose[1] <= highs[1]
+        if task == "insertion":
+            assert -0.2 <= pose[7] <= -0.1 and 0.4 <= pose[8] <= 0.6
+        else:
+            assert (pose[7:] == 0).all()
+
+
+@pytest.mark.parametrize("task", ALOHA_TASKS)
+def test_scripted_expert_succeeds(task):
+    settings = AlohaDemoSettings((task,))
+    env = AlohaEnv(task)  # terminates at success
+    for seed in range(3):
+        demo = record_episode(task, seed, settings)
+        assert demo is not None
+        first = int(demo["next", "success"][:, 0].nonzero()[0, 0])
+        assert len(demo) == first + 1 + SUCCESS_HOLD
+        steps = replay(env, seed, demo["action"])
+        assert len(steps) == first + 1 and steps["next", "terminated"][-1].item()
+        assert steps["next", "reward"][-1].item() == 4
+        # the reward definition, checked on the contacts at success
+        pairs = contact_pairs(env.physics)
+        final = steps["next", "observation"][-1]
+        if task == "transfer_cube":
+            assert ("red_box", "vx300s_left/10_left_gripper_finger") in pairs
+            assert ("red_box", "table") not in pairs
+            assert final[36] > 0.05  # the cube is off the table (its centre rests at 0.02)
+        else:
+            assert ("red_peg", "pin") in pairs
+        # the recorded observations are the replay's
+        torch.testing.assert_close(demo["observation"][: first + 1], steps["observation"])
+
+
+def ramp_error(high_gain: bool) -> float:
+    """Mean |q - target| of the arm joints over the last half of a 0.5 s ramp of 1 rad/s."""
+    env = AlohaEnv("transfer_cube", high_gain=high_gain, end_on_success=False)
+    env.set_seed(0)
+    td = env.reset()
+    start, errors = td["observation"][:14].clone(), []
+    direction = torch.ones(14)
+    direction[[2, 9]] = -1  # the elbows start 0.45 rad below their upper limit
+    for step in range(25):
+        target = start + direction * 1.0 * 0.02 * (step + 1)
+        td["action"] = target
+        td = env.step(td)
+        q = td["next", "observation"][:14]
+        assert torch.isfinite(q).all()
+        if step >= 12:
+            errors.append((q - target)[ARM].abs().mean())
+        td = td["next"]
+    return float(torch.stack(errors).mean())
+
+
+def test_high_gain_tracks_a_ramp_better():
+    default, stiff = ramp_error(False), ramp_error(True)
+    assert stiff < 0.5 * default, (default, stiff)
+    assert default > 0.01  # the default servos do lag (by about 0.02 rad)
+
+
+def test_demonstrations_round_trip(tmp_path):
+    settings = AlohaDemoSettings(("transfer_cube",), num_demos=2, seed=3)
+    out = collect_aloha(settings, tmp_path / "demos", progress=False)
+    rows, meta = load_demonstrations(out)
+    assert meta["source"] == "aloha" and meta["fps"] == 50 and meta["episodes"] == 2
+    assert meta["counts"]["transfer_cube"]["successes"] == 2 == meta["successes"]
+    assert meta["action_kinds"] == ["absolute"] * 14
+    assert meta["action_low"][:6] == pytest.approx([r[0] for r in ARM_RANGE])
+    assert meta["action_high"][7:13] == pytest.approx([r[1] for r in ARM_RANGE])
+    assert rows["observation"].shape[-1] == OBS_DIM and rows["action"].shape[-1] == 14
+    done = rows["next", "done"][:, 0]
+    ends = done.nonzero()[:, 0]
+    assert done.sum() == 2 and ends[-1] == len(rows) - 1
+    for episode, (start, end) in enumerate(zip([0, ends[0] + 1], ends, strict=True)):
+        chunk = rows[int(start) : int(end) + 1]
+        assert (chunk["episode"] == episode).all()
+        assert chunk["step"].tolist() == list(range(len(chunk)))
+        assert (chunk["seed"] == chunk["seed"][0]).all()
+        assert chunk["next", "success"][-1].item()
+    # the first episode's actions, replayed from its seed, succeed again
+    first = rows[: int(ends[0]) + 1]
+    steps = replay(AlohaEnv("transfer_cube"), int(first["seed"][0]), first["action"])
+    assert steps["next", "success"][-1].item()
+    # equal settings reuse the data
+    stamp = (out / "meta.json").stat().st_mtime_ns
+    assert collect_aloha(settings, out, progress=False) == out
+    assert (out / "meta.json").stat().st_mtime_ns == stamp
+
+
+def test_human_pace_stretches_contact_segments():
+    task = "transfer_cube"
+    bounds, contact = SCHEDULES[task]
+    nominal = np.diff(bounds)
+    human = AlohaDemoSettings((task,), pace_model="human")
+    slow = record_episode(task, 0, human)
+    fast = record_episode(task, 0, AlohaDemoSettings((task,)))
+    assert slow is not None and fast is not None
+    assert len(slow) > 1.3 * len(fast)
+    assert (fast["pace"] == 1).all() and (fast["segment"].diff() >= 0).all()
+    # the steps each complete segment lasted, against its full-speed duration
+    segments = slow["segment"]
+    stretch = {}
+    for k in range(int(segments[-1])):  # the last segment is cut at success
+        steps = int((segments == k).sum())
+        stretch[k] = steps / nominal[k]
+        assert slow["pace"][segments == k].unique().tolist() == pytest.approx(
+            [nominal[k] / steps], rel=0.1
+        )
+        assert (slow["stage"][segments == k] == int(contact[k])).all()
+    contact_stretch = [s for k, s in stretch.items() if contact[k]]
+    free_stretch = [s for k, s in stretch.items() if not contact[k]]
+    assert min(contact_stretch) > max(free_stretch)
+    assert all(1 / 0.6 - 0.1 <= s <= 1 / 0.3 + 0.1 for s in contact_stretch)
+    assert all(1 - 0.1 <= s <= 1 / 0.7 + 0.1 for s in free_stretch)
+
+
+def test_expert_clock():
+    start = np.array([0.0, 0.5, 0.3, 1.0, 0.0, 0.0, 0.0])
+    paces = np.full(len(SCHEDULES["insertion"][1]), 0.5)
+    objects = np.array([0.15, 0.5, 0.02, 1, 0, 0, 0, -0.15, 0.5, 0.02, 1, 0, 0, 0])
+    expert = ScriptedExpert("insertion", objects, start, start, paces)
+    assert expert.length == 800  # every segment twice as long
+    # at full speed the right gripper is above the peg at step 120; at half pace at step 240
+    np.testing.assert_allclose(expert(240)[8:11], objects[:3] + [0, 0, 0.08])
+    assert expert(240)[15] == 1.0  # open
+
+
+def observation(left=(-0.3, 0.5, 0.3), right=(0.3, 0.5, 0.3), a=(0.1, 0.5, 0.02), b=None):
+    obs = torch.zeros(OBS_DIM)
+    obs[28:31], obs[31:34], obs[34:37] = torch.tensor(left), torch.tensor(right), torch.tensor(a)
+    if b is not None:
+        obs[41:44] = torch.tensor(b)
+    return obs
+
+
+def test_stage():
+    cube = (0.1, 0.5, 0.02)
+    lifted = (0.0, 0.5, 0.25)
+    states = torch.stack(
+        [
+            observation(a=cube),  # both grippers far: free
+            observation(right=(0.1, 0.5, 0.05), a=cube),  # grasping: contact
+            observation(right=(0.0, 0.5, 0.26), a=lifted),  # carrying: free
+            observation(left=(-0.03, 0.5, 0.25), right=(0.0, 0.5, 0.26), a=lifted),  # hand-over
+        ]
+    )
+    assert aloha_stage("transfer_cube", states).tolist() == [0, 1, 0, 1]
+    peg, socket = (0.15, 0.5, 0.02), (-0.15, 0.5, 0.02)
+    states = torch.stack(
+        [
+            observation(a=peg, b=socket),
+            observation(left=(-0.15, 0.5, 0.05), a=peg, b=socket),
+            observation(a=(0.15, 0.5, 0.15), b=(-0.15, 0.5, 0.15)),  # lifted, 0.3 m apart
+            observation(a=(0.05, 0.5, 0.15), b=(-0.05, 0.5, 0.15)),  # being inserted
+        ]
+    )
+    assert aloha_stage("insertion", states).tolist() == [0, 1, 0, 1]
+
+
+def test_settings_from_config():
+    cfg = OmegaConf.create(
+        {
+            "env": {"tasks": ["insertion"]},
+            "data": {"num_demos": 4, "pace_model": "human", "pace_min": 0.2, "max_steps": 450},
+            "seed": 5,
+        }
+    )
+    settings = AlohaDemoSettings.from_config(cfg)
+    assert settings == AlohaDemoSettings(("insertion",), 4, "human", 0.2, seed=5, max_steps=450)
+
+
+def test_bad_inputs():
+    with pytest.raises(ValueError, match="unknown ALOHA task"):
+        AlohaEnv("pick_place")
+    with pytest.raises(ValueError, match="unknown ALOHA task"):
+        aloha_stage("pick_place", torch.zeros(OBS_DIM))
+    with pytest.raises(ValueError, match="unknown ALOHA tasks"):
+        AlohaDemoSettings(("transfer_cube", "pick_place"))
+    with pytest.raises(ValueError, match="pace_model"):
+        AlohaDemoSettings(("insertion",), pace_model="contact")
+    with pytest.raises(ValueError, match="slower"):
+        AlohaDemoSettings(("insertion",), pace_min=0.8)
