@@ -13,7 +13,6 @@ real robot).
 from __future__ import annotations
 
 import json
-import math
 import time
 from pathlib import Path
 
@@ -37,6 +36,7 @@ from autospeed_rl.modules import (
     observation_stats,
 )
 from autospeed_rl.objectives import AutoSpeedLoss, AutoSpeedSchedule
+from autospeed_rl.retiming import delta_dims_of
 from autospeed_rl.transforms import NonlinearTemporalAggregation, SpeedCandidates, TemporalEnsemble
 
 __all__ = [
@@ -135,18 +135,7 @@ def training_buffer(
     cuts them at the episode ends that ``("next", "done")`` marks, so no window crosses
     into the next episode.
     """
-    delta_dims = list(meta["delta_dims"])
-    # Bounds on the arm only: an interpolated gripper toggle overshoots +-1 a little, which
-    # Meta-World clips, so it must not make a candidate infeasible.
-    low = [
-        meta["action_low"][d] if d in delta_dims else -math.inf for d in range(meta["action_dim"])
-    ]
-    high = [
-        meta["action_high"][d] if d in delta_dims else math.inf for d in range(meta["action_dim"])
-    ]
-    candidates = SpeedCandidates(
-        ratios, cfg.model.horizon, delta_dims=delta_dims, action_low=low, action_high=high
-    )
+    candidates = SpeedCandidates.from_meta(meta, ratios, cfg.model.horizon)
     # "stage" is only known for scripted demonstrations; it is kept for diagnostics.
     kept = [key for key in ("observation", "task", "stage") if key in rows.keys()]
     flat = rows.select(*kept, "action", ("next", "done")).unsqueeze(0)
@@ -218,7 +207,7 @@ def train(cfg: DictConfig, method: str, rows: TensorDict, meta: dict, out_dir: s
         w=cfg.autospeed.w,
         ratio_coef=cfg.autospeed.ratio_coef,
         error_space=cfg.autospeed.error_space if not policy.is_generative else "action",
-        delta_dims=meta["delta_dims"],
+        delta_dims=delta_dims_of(meta["action_kinds"]),
     )
     optimizer = torch.optim.AdamW(loss_fn.parameters(), lr=cfg.train.lr, weight_decay=1e-4)
     generative = policy.is_generative and len(ratios) > 1
@@ -228,6 +217,14 @@ def train(cfg: DictConfig, method: str, rows: TensorDict, meta: dict, out_dir: s
         follow=cfg.autospeed.follow if generative and ratio_head is not None else 0.0,
     )
     start = 0
+    init_from = OmegaConf.select(cfg, "train.init_from", default=None)
+    if init_from and not checkpoint_path.exists():
+        # fine-tuning: the policy's weights of another run (e.g. vanilla), a fresh ratio head
+        weights = torch.load(init_from, weights_only=True)["loss"]
+        policy_weights = {k: v for k, v in weights.items() if k.startswith("policy_params.")}
+        missing, _ = loss_fn.load_state_dict(policy_weights, strict=False)
+        if any(k.startswith("policy_params.") for k in missing):
+            raise ValueError(f"train.init_from={init_from}: not a checkpoint of this policy.")
     if checkpoint_path.exists():
         state = torch.load(checkpoint_path, weights_only=True)
         loss_fn.load_state_dict(state["loss"])
@@ -315,11 +312,11 @@ def evaluate_checkpoint(
         if method == "vanilla" and window is None:
             execution = TemporalEnsemble(cfg.model.horizon, decay=cfg.execution.decay)
         else:
-            execution = NonlinearTemporalAggregation(
+            execution = NonlinearTemporalAggregation.from_meta(
+                meta,
                 cfg.model.horizon,
                 decay=cfg.execution.decay,
                 window=window,
-                delta_dims=meta["delta_dims"],
                 ratio_key=None if method == "vanilla" else RATIO_KEY,
             )
         env = TransformedEnv(base, execution)

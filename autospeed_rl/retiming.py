@@ -37,10 +37,12 @@ from collections.abc import Sequence
 import torch
 
 __all__ = [
+    "ACTION_KINDS",
     "check_finite",
     "check_ratios",
     "cosine_basis",
     "dct_matrix",
+    "delta_dims_of",
     "dims_mask",
     "interpolation_matrix",
     "resample",
@@ -345,6 +347,23 @@ def _apply_operator(operator: torch.Tensor, window: torch.Tensor) -> torch.Tenso
     num, horizon, length = operator.shape
     flat = window.transpose(-2, -1) @ operator.reshape(num * horizon, length).T
     return flat.unflatten(-1, (num, horizon)).movedim(-3, -1)
+
+
+#: How an action dim commands the robot: a position target, or a displacement per step.
+ACTION_KINDS = ("absolute", "delta")
+
+
+def delta_dims_of(action_kinds: Sequence[str]) -> list[int]:
+    """The indices of the ``"delta"`` dims of a per-dimension list of action kinds.
+
+    Examples:
+        >>> delta_dims_of(["delta", "delta", "delta", "absolute"])
+        [0, 1, 2]
+    """
+    bad = [kind for kind in action_kinds if kind not in ACTION_KINDS]
+    if bad:
+        raise ValueError(f"action kinds must be among {ACTION_KINDS}, got {bad}.")
+    return [d for d, kind in enumerate(action_kinds) if kind == "delta"]
 
 
 def dims_mask(

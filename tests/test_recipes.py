@@ -65,3 +65,47 @@ def test_collect_train_evaluate_compare(tmp_path):
     assert "len_ratio" in results and results["config"]["train"]["steps"] == 30
     for name in ("report.md", "ratio_traces.png", "sr_len.png", "episodes.json"):
         assert (out / name).stat().st_size > 0
+
+
+@pytest.mark.slow
+def test_aloha_compare_with_act_and_the_high_gain_evaluation(tmp_path):
+    pytest.importorskip("gym_aloha")
+    config = ROOT / "recipes" / "configs" / "aloha_transfer_cube.yaml"
+    command = [sys.executable, str(ROOT / "recipes" / "compare.py"), "--config", str(config)]
+    tiny = [
+        f"out_dir={tmp_path}",
+        "data.num_demos=2",
+        "train.steps=4",
+        "train.batch_size=8",
+        "eval.episodes=1",
+        "eval.max_steps=30",
+        "progress=false",
+    ]
+    result = subprocess.run(command + tiny, capture_output=True, text=True, cwd=ROOT, timeout=900)
+    assert result.returncode == 0, result.stderr[-3000:]
+    assert "## Under the high-gain controller" in result.stdout
+    results = json.loads((tmp_path / "results.json").read_text())
+    assert set(results["methods"]) == {
+        "vanilla",
+        "autospeed",
+        "vanilla_high_gain",
+        "autospeed_high_gain",
+    }
+    assert results["high_gain"]["paired"]["episodes"] == 1
+    state = torch.load(tmp_path / "autospeed" / "checkpoint.pt", weights_only=True)
+    assert state["config"]["model"]["head"] == "act" and state["step"] == 4
+    meta = json.loads((tmp_path / "data" / "meta.json").read_text())
+    assert meta["source"] == "aloha" and meta["episodes"] == 2 and meta["fps"] == 50
+
+
+def test_evaluation_needs_a_simulator(tmp_path):
+    from omegaconf import OmegaConf
+
+    from autospeed_rl.experiment import make_eval_env
+
+    cfg = OmegaConf.create({"env": {"name": "none"}, "eval": {"max_steps": 10}})
+    meta = {"tasks": ["my robot task"], "obs_dim": 14, "fps": 30}
+    with pytest.raises(ValueError, match="no simulator to evaluate in"):
+        make_eval_env(cfg, meta, 0)
+    with pytest.raises(ValueError, match="env.name must be one of"):
+        make_eval_env(OmegaConf.merge(cfg, {"env": {"name": "gazebo"}}), meta, 0)

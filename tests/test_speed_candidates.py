@@ -192,3 +192,28 @@ def test_env_hooks_are_no_ops_and_ratios_follow_the_module():
     assert "ratios" in dict(transform.named_buffers())
     torch.testing.assert_close(transform.ratios, torch.tensor(RATIOS))
     assert transform.window_length == 9
+
+
+def test_from_meta_reads_the_declared_kinds_and_bounds():
+    from autospeed_rl.transforms import NonlinearTemporalAggregation
+
+    meta = {
+        "action_kinds": ["delta", "absolute"],
+        "action_dim": 2,
+        "action_low": [-1.0, -0.1],
+        "action_high": [1.0, 0.1],
+    }
+    transform = SpeedCandidates.from_meta(meta, [1.0, 2.0], 4)
+    assert transform.delta_dims == [0]
+    assert NonlinearTemporalAggregation.from_meta(meta, 4).delta_dims == [0]
+    # 0.6 per step is within the delta bound at r = 1 and twice that (1.2) past it at r = 2;
+    # the absolute dim's 5.0 lies far outside its recorded range but is not bounded
+    length = transform.window_length
+    chunk = torch.tensor([[0.6, 5.0]]).expand(length, 2)[None]
+    td = TensorDict(
+        {("vla_action", "chunk"): chunk, "action_is_pad": torch.zeros(1, length, dtype=torch.bool)},
+        [1],
+    )
+    assert transform(td)["autospeed", "feasible"].tolist() == [[True, False]]
+    with pytest.raises(ValueError, match="action kinds must be among"):
+        SpeedCandidates.from_meta({**meta, "action_kinds": ["delta", "velocity"]}, [1.0], 4)

@@ -28,6 +28,8 @@ import torch
 from tensordict import TensorDict
 from torchrl.data import LazyMemmapStorage, TensorDictReplayBuffer
 
+from autospeed_rl.retiming import ACTION_KINDS, delta_dims_of
+
 __all__ = [
     "ACTION_KINDS",
     "REQUIRED_COLUMNS",
@@ -39,7 +41,6 @@ __all__ = [
     "write_demonstrations",
 ]
 
-ACTION_KINDS = ("absolute", "delta")
 REQUIRED_COLUMNS = ("observation", "action", "task", "episode", "step", ("next", "done"))
 REQUIRED_META = (
     "episodes",
@@ -52,14 +53,6 @@ REQUIRED_META = (
     "action_low",
     "action_high",
 )
-
-
-def delta_dims_of(action_kinds: Sequence[str]) -> list[int]:
-    """The indices of the ``"delta"`` dims of a per-dimension list of action kinds."""
-    bad = [kind for kind in action_kinds if kind not in ACTION_KINDS]
-    if bad:
-        raise ValueError(f"action kinds must be among {ACTION_KINDS}, got {bad}.")
-    return [d for d, kind in enumerate(action_kinds) if kind == "delta"]
 
 
 def episode_ends(lengths: Sequence[int]) -> torch.Tensor:

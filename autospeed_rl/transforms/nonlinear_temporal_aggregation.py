@@ -14,7 +14,13 @@ from torchrl.envs.transforms import Transform
 from torchrl.envs.transforms.utils import _get_reset
 
 from autospeed_rl.keys import PROGRESS_KEY, RATIO_KEY
-from autospeed_rl.retiming import check_finite, cosine_basis, dct_matrix, dims_mask
+from autospeed_rl.retiming import (
+    check_finite,
+    cosine_basis,
+    dct_matrix,
+    delta_dims_of,
+    dims_mask,
+)
 
 __all__ = ["NonlinearTemporalAggregation", "aggregate_step"]
 
@@ -187,6 +193,11 @@ class NonlinearTemporalAggregation(Transform):
         >>> td["next", "executed_action"]
         tensor([0.1000, 0.1000])
     """
+
+    @classmethod
+    def from_meta(cls, meta: dict, horizon: int, **kwargs) -> NonlinearTemporalAggregation:
+        """The transform for a dataset's ``meta.json``: its ``action_kinds`` give the delta dims."""
+        return cls(horizon, delta_dims=delta_dims_of(meta["action_kinds"]), **kwargs)
 
     def __init__(
         self,

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 
 import torch
@@ -16,6 +17,7 @@ from autospeed_rl.keys import CANDIDATES_IS_PAD_KEY, CANDIDATES_KEY, FEASIBLE_KE
 from autospeed_rl.retiming import (
     check_finite,
     check_ratios,
+    delta_dims_of,
     dims_mask,
     retime,
     unit_ratio_index,
@@ -106,6 +108,31 @@ class SpeedCandidates(Transform):
         tensor([[False, False, False],
                 [False, False,  True]])
     """
+
+    @classmethod
+    def from_meta(
+        cls, meta: dict, ratios: Sequence[float] | torch.Tensor, horizon: int, **kwargs
+    ) -> SpeedCandidates:
+        """The transform for a dataset's ``meta.json`` (see :mod:`autospeed_rl.data`).
+
+        Its ``action_kinds`` give the delta dims; its ``action_low`` / ``action_high``
+        bound the delta dims, whose faster candidates move further per step. Absolute
+        dims are left unbounded: their candidates resample the demonstrated positions,
+        and the interpolant's overshoot of a toggled gripper (Meta-World's, say, which
+        the env clips) must not make a candidate infeasible.
+        """
+        delta_dims = delta_dims_of(meta["action_kinds"])
+        low = [
+            meta["action_low"][d] if d in delta_dims else -math.inf
+            for d in range(meta["action_dim"])
+        ]
+        high = [
+            meta["action_high"][d] if d in delta_dims else math.inf
+            for d in range(meta["action_dim"])
+        ]
+        return cls(
+            ratios, horizon, delta_dims=delta_dims, action_low=low, action_high=high, **kwargs
+        )
 
     def __init__(
         self,
