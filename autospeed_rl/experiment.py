@@ -191,6 +191,8 @@ def train(cfg: DictConfig, method: str, rows: TensorDict, meta: dict, out_dir: s
 
     Resumable: a checkpoint already in ``out_dir`` is continued from its step (and returned
     as it is when complete). Metrics go to a torchrl CSV logger under ``out_dir/logs``.
+    ``train.init_from`` (a checkpoint path) starts a new run from that run's policy weights
+    (e.g. AutoSpeed fine-tuned from vanilla) with a fresh ratio head and optimiser.
     """
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -222,9 +224,15 @@ def train(cfg: DictConfig, method: str, rows: TensorDict, meta: dict, out_dir: s
         # fine-tuning: the policy's weights of another run (e.g. vanilla), a fresh ratio head
         weights = torch.load(init_from, weights_only=True)["loss"]
         policy_weights = {k: v for k, v in weights.items() if k.startswith("policy_params.")}
-        missing, _ = loss_fn.load_state_dict(policy_weights, strict=False)
-        if any(k.startswith("policy_params.") for k in missing):
-            raise ValueError(f"train.init_from={init_from}: not a checkpoint of this policy.")
+        try:
+            missing, _ = loss_fn.load_state_dict(policy_weights, strict=False)
+        except RuntimeError as error:  # a tensor of another shape
+            missing = [str(error)]
+        if any(not k.startswith("ratio_head_params.") and k != "ratios" for k in missing):
+            raise ValueError(
+                f"train.init_from={init_from}: its policy does not match this config's "
+                f"(model.*): {missing[:3]}"
+            )
     if checkpoint_path.exists():
         state = torch.load(checkpoint_path, weights_only=True)
         loss_fn.load_state_dict(state["loss"])

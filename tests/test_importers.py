@@ -461,3 +461,24 @@ def test_oversample_against_the_dct_interpolant():
         oversample(episode.set(("next", "reward"), torch.ones(length, 1)), 2)
     with pytest.raises(ValueError, match="factor must be an integer >= 1"):
         oversample(episode, 1.5)
+
+
+def test_init_from_fine_tunes_another_runs_policy(tmp_path):
+    episodes = make_episodes([60, 64])
+    src = write_act_hdf5(tmp_path / "act", episodes, images=False)
+    rows, meta = load_demonstrations(import_act_hdf5(src, tmp_path / "data", DECLARED))
+    cfg = OmegaConf.load(ROOT / "recipes/configs/metaworld_quick.yaml")
+    cfg.merge_with({"train": {"steps": 2, "batch_size": 16}, "progress": False})
+    vanilla = train(cfg, "vanilla", rows, meta, tmp_path / "vanilla")
+    # lr 0: one step leaves the copied weights as they were
+    tuned = OmegaConf.merge(cfg, {"train": {"init_from": str(vanilla), "steps": 1, "lr": 0.0}})
+    autospeed = train(tuned, "autospeed", rows, meta, tmp_path / "autospeed")
+    before = torch.load(vanilla, weights_only=True)["loss"]
+    after = torch.load(autospeed, weights_only=True)["loss"]
+    policy_keys = [k for k in before if k.startswith("policy_params.")]
+    assert policy_keys and any(k.startswith("ratio_head_params.") for k in after)
+    for key in policy_keys:
+        torch.testing.assert_close(after[key], before[key], rtol=0, atol=0)
+    wider = OmegaConf.merge(tuned, {"model": {"hidden": 64}})
+    with pytest.raises(ValueError, match="its policy does not match this config's"):
+        train(wider, "autospeed", rows, meta, tmp_path / "wider")
