@@ -104,7 +104,7 @@ with torch.no_grad():
             start = time.perf_counter()
             errors = score(td, candidates, pad)
             timing[name] += time.perf_counter() - start
-            cost = composite_cost(errors, ratios, horizon)
+            cost = composite_cost(errors, ratios, horizon, cfg.autospeed.w)
             index = select_candidates(cost, feasible, ratios=ratios)
             stats[name].append((errors, index))
 

@@ -40,7 +40,7 @@ model:
 autospeed:
   ratios: [0.8, 1.0, 1.2, 1.4, 1.6, 1.8, 2.0, 2.2]
   w: 0.0
-  ratio_coef: 1.0
+  ratio_coef: 0.01       # the ratio loss reaches the decoder: at 1.0 it swamps ACT's L1 (see the note)
   error_space: action    # every ALOHA dim is an absolute joint target
   average: 0.0           # ACT is not generative: "select" throughout
   follow: 0.0
