@@ -40,9 +40,8 @@ import numpy as np
 import torch
 from omegaconf import OmegaConf
 from tensordict import TensorDict
-from tqdm import tqdm
 
-from autospeed_rl.data.oversample import oversample
+from autospeed_rl.data.scripted import collect_successes
 from autospeed_rl.data.storage import settings_match, write_demonstrations
 from autospeed_rl.envs.aloha import ALOHA_TASKS, AlohaEnv, sample_object_poses
 
@@ -406,38 +405,17 @@ def collect_aloha(
     out_dir = Path(out_dir)
     if settings_match(out_dir, settings.to_dict()):
         return out_dir
-    rows, counts, episode = [], {}, 0
-    for task_id, task in enumerate(settings.tasks):
-        ee_model = _end_effector_physics(task)
-        attempts = successes = 0
-        bar = tqdm(total=settings.num_demos, desc=f"collect {task}", disable=not progress)
-        while successes < settings.num_demos:
-            if attempts >= 3 * settings.num_demos:
-                raise RuntimeError(
-                    f"{task}: only {successes} of {attempts} scripted attempts succeeded "
-                    f"(pace_model={settings.pace_model!r})."
-                )
-            seed = settings.seed * 1_000_003 + task_id * 10_007 + attempts
-            attempts += 1
-            demo = record_episode(task, seed, settings, task_id=task_id, ee_model=ee_model)
-            if demo is None:
-                continue
-            demo["episode"] = torch.full((demo.shape[0],), episode)
-            rows.append(oversample(demo, settings.oversample))
-            episode += 1
-            successes += 1
-            bar.update()
-        bar.close()
-        counts[task] = {"attempts": attempts, "successes": successes}
 
-    data = torch.cat(rows)
+    def make_recorder(task_id: int, task: str):
+        ee_model = _end_effector_physics(task)
+        return lambda seed: record_episode(task, seed, settings, task_id=task_id, ee_model=ee_model)
+
+    data, counts = collect_successes(settings, make_recorder, progress=progress)
     spec = AlohaEnv(settings.tasks[0]).action_spec
     meta = {
         "source": "aloha",
         "settings": settings.to_dict(),
-        "counts": counts,
-        "attempts": sum(c["attempts"] for c in counts.values()),
-        "successes": sum(c["successes"] for c in counts.values()),
+        **counts,
         "tasks": list(settings.tasks),
         "action_kinds": ["absolute"] * 14,
         "action_low": spec.space.low.tolist(),

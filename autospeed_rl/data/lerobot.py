@@ -18,15 +18,13 @@ data file per episode (``data/chunk-*/episode_*.parquet``). Column names follow 
 from __future__ import annotations
 
 import json
-import shutil
-import tempfile
 from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
 
 from autospeed_rl.data.importing import ImportSettings, RecordedEpisode, write_imported
-from autospeed_rl.data.storage import load_demonstrations
+from autospeed_rl.data.storage import load_demonstrations, staged
 
 __all__ = ["export_lerobot", "import_lerobot"]
 
@@ -165,9 +163,7 @@ def export_lerobot(
         "action": rows["action"].numpy(),
         "task_index": rows["task"][:, 0].numpy().astype(np.int64),
     }
-    dst.parent.mkdir(parents=True, exist_ok=True)
-    staging = Path(tempfile.mkdtemp(prefix=f".{dst.name}-", dir=dst.parent))
-    try:
+    with staged(dst) as staging:
         episode_rows = []
         for file_index, first in enumerate(range(0, len(starts), episodes_per_file)):
             chosen = range(first, min(first + episodes_per_file, len(starts)))
@@ -247,12 +243,6 @@ def export_lerobot(
             )
         }
         (staging / "meta/stats.json").write_text(json.dumps(stats, indent=2))
-        if dst.exists():
-            shutil.rmtree(dst)
-        staging.rename(dst)
-    except BaseException:
-        shutil.rmtree(staging, ignore_errors=True)
-        raise
     return dst
 
 

@@ -30,9 +30,8 @@ import numpy as np
 import torch
 from omegaconf import OmegaConf
 from tensordict import TensorDict
-from tqdm import tqdm
 
-from autospeed_rl.data.oversample import oversample
+from autospeed_rl.data.scripted import collect_successes
 from autospeed_rl.data.storage import delta_dims_of, settings_match, write_demonstrations
 
 __all__ = [
@@ -156,40 +155,22 @@ def collect_metaworld(
     out_dir = Path(out_dir)
     if settings_match(out_dir, settings.to_dict()):
         return out_dir
-    rows, counts, episode = [], {}, 0
-    for task_id, task in enumerate(settings.tasks):
-        if task not in ENV_POLICY_MAP:
-            raise ValueError(f"no scripted expert for task {task!r} in metaworld.policies.")
+    unknown = [task for task in settings.tasks if task not in ENV_POLICY_MAP]
+    if unknown:
+        raise ValueError(f"no scripted expert for task {unknown[0]!r} in metaworld.policies.")
+
+    def make_recorder(task_id: int, task: str):
         env = MetaWorldEnv(task, task_id=task_id, max_steps=settings.max_steps)
         expert = ENV_POLICY_MAP[task]()
-        attempts = successes = 0
-        bar = tqdm(total=settings.num_demos, desc=f"collect {task}", disable=not progress)
-        while successes < settings.num_demos:
-            if attempts >= 3 * settings.num_demos:
-                raise RuntimeError(
-                    f"{task}: only {successes} of {attempts} attempts succeeded "
-                    f"(pace_model={settings.pace_model!r}, pace_min={settings.pace_min})."
-                )
-            seed = settings.seed * 1_000_003 + task_id * 10_007 + attempts
-            attempts += 1
-            demo = _run_episode(env, expert, settings, seed)
-            if demo is None:
-                continue
-            demo["episode"] = torch.full((demo.shape[0],), episode)
-            rows.append(oversample(demo, settings.oversample, delta_dims=METAWORLD_DELTA_DIMS))
-            episode += 1
-            successes += 1
-            bar.update()
-        bar.close()
-        counts[task] = {"attempts": attempts, "successes": successes}
+        return lambda seed: _run_episode(env, expert, settings, seed)
 
-    data = torch.cat(rows)
+    data, counts = collect_successes(
+        settings, make_recorder, delta_dims=METAWORLD_DELTA_DIMS, progress=progress
+    )
     meta = {
         "source": "metaworld",
         "settings": settings.to_dict(),
-        "counts": counts,
-        "attempts": sum(c["attempts"] for c in counts.values()),
-        "successes": sum(c["successes"] for c in counts.values()),
+        **counts,
         "tasks": list(settings.tasks),
         "action_kinds": METAWORLD_ACTION_KINDS,
         "action_low": [-1.0] * 4,

@@ -18,10 +18,11 @@ nothing is unpickled.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import shutil
 import tempfile
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 
 import torch
@@ -38,6 +39,7 @@ __all__ = [
     "episode_ends",
     "load_demonstrations",
     "settings_match",
+    "staged",
     "write_demonstrations",
 ]
 
@@ -93,22 +95,32 @@ def write_demonstrations(rows: TensorDict, meta: dict, out_dir: str | Path) -> P
     absent = [key for key in REQUIRED_META if key not in meta]
     if absent:
         raise KeyError(f"meta.json would lack {absent}.")
-    out_dir = Path(out_dir)
-    out_dir.parent.mkdir(parents=True, exist_ok=True)
-    staging = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}-", dir=out_dir.parent))
-    try:
+    with staged(out_dir) as staging:
         buffer = TensorDictReplayBuffer(
             storage=LazyMemmapStorage(rows.shape[0], scratch_dir=staging / "buffer")
         )
         buffer.extend(rows)
         (staging / "meta.json").write_text(json.dumps(meta, indent=2))
+    return Path(out_dir)
+
+
+@contextlib.contextmanager
+def staged(out_dir: str | Path) -> Iterator[Path]:
+    """A staging folder beside ``out_dir`` that replaces it once the block completes.
+
+    On any error the staging folder is removed and ``out_dir`` is left as it was.
+    """
+    out_dir = Path(out_dir)
+    out_dir.parent.mkdir(parents=True, exist_ok=True)
+    staging = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}-", dir=out_dir.parent))
+    try:
+        yield staging
         if out_dir.exists():
             shutil.rmtree(out_dir)
         staging.rename(out_dir)
     except BaseException:
         shutil.rmtree(staging, ignore_errors=True)
         raise
-    return out_dir
 
 
 def settings_match(out_dir: str | Path, settings: dict) -> bool:

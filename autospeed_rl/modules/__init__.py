@@ -5,6 +5,7 @@ from autospeed_rl.modules.chunk_policy import (
     ChunkPolicy,
     RegressionHead,
     StateEncoder,
+    StateNormalizer,
     observation_stats,
 )
 from autospeed_rl.modules.denoisers import DiTDenoiser, MLPDenoiser, TimeEmbedding
@@ -23,6 +24,7 @@ __all__ = [
     "RatioHead",
     "RegressionHead",
     "StateEncoder",
+    "StateNormalizer",
     "TimeEmbedding",
     "beta_schedule",
     "make_chunk_policy",

@@ -11,6 +11,7 @@ from torchrl.data.vla import ACTION_CHUNK_KEY, OBSERVATION_KEY
 from torchrl.modules.models import ACTModel
 
 from autospeed_rl.keys import FEATURES_KEY, TASK_KEY
+from autospeed_rl.modules.chunk_policy import StateNormalizer, read_state
 
 __all__ = ["ACTChunkPolicy"]
 
@@ -104,17 +105,15 @@ class ACTChunkPolicy(TensorDictModuleBase):
         self.kl_weight = float(kl_weight)
         self.observation_key, self.task_key = observation_key, task_key
         self.chunk_key, self.features_key = chunk_key, features_key
-        loc = torch.zeros(obs_dim) if obs_loc is None else torch.as_tensor(obs_loc).float()
-        scale = torch.ones(obs_dim) if obs_scale is None else torch.as_tensor(obs_scale).float()
-        if loc.shape != (obs_dim,) or scale.shape != (obs_dim,) or (scale <= 0).any():
-            raise ValueError(
-                f"obs_loc and obs_scale must be shaped ({obs_dim},) with obs_scale > 0, got "
-                f"{tuple(loc.shape)} and {tuple(scale.shape)}."
-            )
-        self.register_buffer("obs_loc", loc)
-        self.register_buffer("obs_scale", scale)
+        self.normalizer = StateNormalizer(
+            obs_dim,
+            task_count=self.task_count,
+            task_encoding="onehot",
+            obs_loc=obs_loc,
+            obs_scale=obs_scale,
+        )
         self.model = ACTModel(
-            obs_dim + self.task_count,
+            self.normalizer.out_features,
             action_dim,
             horizon,
             hidden_dim=hidden_dim,
@@ -168,29 +167,4 @@ class ACTChunkPolicy(TensorDictModuleBase):
         return reconstruction + self.kl_weight * kl
 
     def _model_input(self, tensordict: TensorDictBase) -> torch.Tensor:
-        observation = tensordict.get(self.observation_key, default=None)
-        if observation is None:
-            raise KeyError(
-                f"{type(self).__name__}: the observation {self.observation_key!r} is missing."
-            )
-        if observation.shape[-1:] != (self.obs_dim,):
-            raise ValueError(
-                f"{type(self).__name__}: {self.observation_key!r} must be shaped "
-                f"[*B, {self.obs_dim}], got {tuple(observation.shape)}."
-            )
-        x = (observation - self.obs_loc) / self.obs_scale
-        if not self.task_count:
-            return x
-        task = tensordict.get(self.task_key, default=None)
-        if task is None:
-            raise KeyError(
-                f"{type(self).__name__}: the task id {self.task_key!r} is missing "
-                f"(the policy was built with task_count={self.task_count})."
-            )
-        task = task.squeeze(-1) if task.dim() == observation.dim() else task
-        if task.numel() and (task.min() < 0 or task.max() >= self.task_count):
-            raise ValueError(
-                f"task ids must lie in [0, {self.task_count}), got range "
-                f"[{int(task.min())}, {int(task.max())}]."
-            )
-        return torch.cat([x, F.one_hot(task.long(), self.task_count).to(x.dtype)], dim=-1)
+        return self.normalizer(*read_state(self, tensordict))

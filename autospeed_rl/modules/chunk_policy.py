@@ -15,7 +15,14 @@ from torchrl.modules import MLP
 
 from autospeed_rl.keys import FEATURES_KEY, TASK_KEY
 
-__all__ = ["ChunkPolicy", "RegressionHead", "StateEncoder", "observation_stats"]
+__all__ = [
+    "ChunkPolicy",
+    "RegressionHead",
+    "StateEncoder",
+    "StateNormalizer",
+    "observation_stats",
+    "read_state",
+]
 
 
 def observation_stats(
@@ -33,12 +40,11 @@ def observation_stats(
     return loc.float(), scale.float()
 
 
-class StateEncoder(nn.Module):
-    """Normalises a state ``[*B, obs_dim]``, appends the task encoding, and embeds it.
+class StateNormalizer(nn.Module):
+    """Normalises a state ``[*B, obs_dim]`` and appends the task encoding: ``[*B, out_features]``.
 
     Args:
         obs_dim: the state size.
-        hidden: the output size.
 
     Keyword Args:
         task_count: number of tasks (0: single task, no task input).
@@ -51,7 +57,6 @@ class StateEncoder(nn.Module):
     def __init__(
         self,
         obs_dim: int,
-        hidden: int,
         *,
         task_count: int = 0,
         task_encoding: str = "learned",
@@ -80,13 +85,7 @@ class StateEncoder(nn.Module):
             task_features = task_dim
         elif self.task_count:
             task_features = self.task_count
-        self.mlp = MLP(
-            in_features=obs_dim + task_features,
-            out_features=hidden,
-            num_cells=[hidden],
-            activation_class=nn.ReLU,
-            activate_last_layer=True,
-        )
+        self.out_features = self.obs_dim + task_features
 
     def forward(self, observation: torch.Tensor, task: torch.Tensor | None = None) -> torch.Tensor:
         x = (observation - self.obs_loc) / self.obs_scale
@@ -109,7 +108,55 @@ class StateEncoder(nn.Module):
             else:
                 encoding = F.one_hot(task, self.task_count).to(x.dtype)
             x = torch.cat([x, encoding], dim=-1)
-        return self.mlp(x)
+        return x
+
+
+class StateEncoder(StateNormalizer):
+    """:class:`StateNormalizer` followed by an MLP embedding: ``[*B, hidden]``.
+
+    Args:
+        obs_dim: the state size.
+        hidden: the output size.
+
+    Keyword Args:
+        task_count, task_encoding, task_dim, obs_loc, obs_scale: see :class:`StateNormalizer`.
+    """
+
+    def __init__(self, obs_dim: int, hidden: int, **kwargs) -> None:
+        super().__init__(obs_dim, **kwargs)
+        self.mlp = MLP(
+            in_features=self.out_features,
+            out_features=hidden,
+            num_cells=[hidden],
+            activation_class=nn.ReLU,
+            activate_last_layer=True,
+        )
+
+    def forward(self, observation: torch.Tensor, task: torch.Tensor | None = None) -> torch.Tensor:
+        return self.mlp(super().forward(observation, task))
+
+
+def read_state(module, tensordict: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """A state policy's ``(observation, task)``: its ``observation_key`` checked against its
+    ``obs_dim``, and its ``task_key`` when it has a ``task_count`` (else None)."""
+    owner = type(module).__name__
+    observation = tensordict.get(module.observation_key, default=None)
+    if observation is None:
+        raise KeyError(f"{owner}: the observation {module.observation_key!r} is missing.")
+    if observation.shape[-1:] != (module.obs_dim,):
+        raise ValueError(
+            f"{owner}: {module.observation_key!r} must be shaped [*B, {module.obs_dim}], got "
+            f"{tuple(observation.shape)}."
+        )
+    if not module.task_count:
+        return observation, None
+    task = tensordict.get(module.task_key, default=None)
+    if task is None:
+        raise KeyError(
+            f"{owner}: the task id {module.task_key!r} is missing (the policy was built with "
+            f"task_count={module.task_count})."
+        )
+    return observation, task
 
 
 class RegressionHead(nn.Module):
@@ -240,25 +287,7 @@ class ChunkPolicy(TensorDictModuleBase):
 
     def features(self, tensordict: TensorDictBase) -> torch.Tensor:
         """The latent features ``[*B, feature_dim]`` of the observations in ``tensordict``."""
-        observation = tensordict.get(self.observation_key, default=None)
-        if observation is None:
-            raise KeyError(
-                f"{type(self).__name__}: the observation {self.observation_key!r} is missing."
-            )
-        if observation.shape[-1:] != (self.obs_dim,):
-            raise ValueError(
-                f"{type(self).__name__}: {self.observation_key!r} must be shaped "
-                f"[*B, {self.obs_dim}], got {tuple(observation.shape)}."
-            )
-        task = None
-        if self.task_count:
-            task = tensordict.get(self.task_key, default=None)
-            if task is None:
-                raise KeyError(
-                    f"{type(self).__name__}: the task id {self.task_key!r} is missing "
-                    f"(the policy was built with task_count={self.task_count})."
-                )
-        return self.trunk(self.encoder(observation, task))
+        return self.trunk(self.encoder(*read_state(self, tensordict)))
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         features = self.features(tensordict)
