@@ -48,6 +48,7 @@ __all__ = [
     "load_checkpoint",
     "make_eval_env",
     "method_ratios",
+    "observation_dims",
     "prepare_demonstrations",
     "train",
     "training_buffer",
@@ -149,14 +150,40 @@ def training_buffer(
     )
 
 
+def observation_dims(cfg: DictConfig, obs_dim: int) -> list[int] | None:
+    """The state dims the policy reads: ``model.observation_ranges`` expanded (None: all).
+
+    ``model.observation_ranges`` is a list of half-open ``[start, stop)`` ranges of the
+    ``obs_dim`` state dims, e.g. ``[[0, 14], [28, 48]]``: ALOHA's state without its joint
+    velocities.
+    """
+    ranges = OmegaConf.select(cfg, "model.observation_ranges", default=None)
+    if ranges is None:
+        return None
+    dims = []
+    for item in ranges:
+        pair = list(item) if OmegaConf.is_list(item) or isinstance(item, list) else None
+        if pair is None or len(pair) != 2 or not 0 <= pair[0] < pair[1] <= obs_dim:
+            raise ValueError(
+                f"model.observation_ranges: each entry must be [start, stop) with "
+                f"0 <= start < stop <= obs_dim={obs_dim}, got {item!r}."
+            )
+        dims.extend(range(int(pair[0]), int(pair[1])))
+    if len(set(dims)) != len(dims):
+        raise ValueError(f"model.observation_ranges overlap: {OmegaConf.to_container(ranges)}.")
+    return dims
+
+
 def build_policy(
     cfg: DictConfig, meta: dict, ratios: list[float], obs_loc=None, obs_scale=None
 ) -> tuple[torch.nn.Module, RatioHead | None]:
     """The chunk policy of ``cfg.model`` and, for more than one ratio, its ratio head.
 
     ``model.head``: ``"mlp"``, ``"diffusion"`` or ``"flow"`` (a :class:`ChunkPolicy`), or
-    ``"act"`` (an :class:`ACTChunkPolicy` of the sizes in ``model.act``).
+    ``"act"`` (an :class:`ACTChunkPolicy` of the sizes in ``model.act``). Either reads the
+    state dims of :func:`observation_dims`.
     """
+    obs_dims = observation_dims(cfg, meta["obs_dim"])
     if cfg.model.head == "act":
         policy = ACTChunkPolicy(
             meta["obs_dim"],
@@ -165,6 +192,7 @@ def build_policy(
             task_count=len(meta["tasks"]),
             obs_loc=obs_loc,
             obs_scale=obs_scale,
+            obs_dims=obs_dims,
             **OmegaConf.to_container(cfg.model.act),
         )
         ratio_head = RatioHead(policy.feature_dim, ratios) if len(ratios) > 1 else None
@@ -181,6 +209,7 @@ def build_policy(
         trunk_cells=tuple(cfg.model.trunk_cells),
         obs_loc=obs_loc,
         obs_scale=obs_scale,
+        obs_dims=obs_dims,
     )
     ratio_head = RatioHead(policy.feature_dim, ratios) if len(ratios) > 1 else None
     return policy, ratio_head

@@ -152,3 +152,13 @@ def test_act_rejects_the_average_stage_and_bad_input():
         TensorDict({"observation": torch.randn(2, OBS), "task": torch.tensor([[0], [2]])}, [2])
     )
     assert out["vla_action", "chunk"].shape == (2, H, ACTION)
+
+
+def test_act_reads_only_the_chosen_dims():
+    loc, scale = torch.randn(OBS), torch.rand(OBS) + 0.5
+    dims = [0, 1, 2, 7, 8]
+    policy = make_policy(obs_loc=loc, obs_scale=scale, obs_dims=dims).eval()
+    observation = torch.randn(5, OBS)
+    out = policy(TensorDict({"observation": observation}, [5]))
+    expected, _, _ = policy.model(((observation - loc) / scale)[:, dims])
+    torch.testing.assert_close(out["vla_action", "chunk"], expected)

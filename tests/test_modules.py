@@ -1,11 +1,11 @@
-"""RatioHead and ChunkPolicy: shapes, normalisation, task conditioning, bad input."""
+"""RatioHead, StateNormalizer and ChunkPolicy: shapes, normalisation, tasks, bad input."""
 
 import numpy as np
 import pytest
 import torch
 from tensordict import TensorDict
 
-from autospeed_rl.modules import ChunkPolicy, RatioHead, observation_stats
+from autospeed_rl.modules import ChunkPolicy, RatioHead, StateNormalizer, observation_stats
 
 
 def test_ratio_head_writes_the_ratio_of_the_argmax_class():
@@ -65,3 +65,39 @@ def test_policy_bad_observation():
         policy(TensorDict({"observation": torch.randn(2, 4)}, [2]))
     with pytest.raises(ValueError, match="obs_scale"):
         ChunkPolicy(3, 2, 4, obs_scale=torch.tensor([1.0, 0.0, 1.0]))
+
+
+def test_normalizer_reads_only_the_chosen_dims():
+    loc, scale = torch.randn(6), torch.rand(6) + 0.5
+    dims = [4, 0, 1]  # in the order given
+    normalizer = StateNormalizer(
+        6, task_count=2, task_encoding="onehot", obs_loc=loc, obs_scale=scale, obs_dims=dims
+    )
+    assert normalizer.out_features == 3 + 2
+    obs, task = torch.randn(5, 6), torch.tensor([0, 1, 1, 0, 1])
+    out = normalizer(obs, task)
+    for b in range(5):
+        expected = [(obs[b, i] - loc[i]) / scale[i] for i in dims] + [
+            float(task[b] == t) for t in range(2)
+        ]
+        torch.testing.assert_close(out[b], torch.stack([torch.as_tensor(e) for e in expected]))
+    # the unread dims do not reach the policy; a read one does
+    policy = ChunkPolicy(6, 2, 4, obs_dims=dims).eval()
+    moved = obs.clone()
+    moved[:, [2, 3, 5]] += 10.0
+    chunk = policy(TensorDict({"observation": obs}, [5]))["vla_action", "chunk"]
+    same = policy(TensorDict({"observation": moved}, [5]))["vla_action", "chunk"]
+    torch.testing.assert_close(chunk, same)
+    moved[:, 4] += 1.0
+    assert not torch.allclose(chunk, policy(TensorDict({"observation": moved}, [5]))[
+        "vla_action", "chunk"
+    ])
+
+
+def test_normalizer_bad_obs_dims():
+    with pytest.raises(ValueError, match=r"obs_dims must lie in \[0, 4\).*\[4\]"):
+        StateNormalizer(4, obs_dims=[0, 4])
+    with pytest.raises(ValueError, match="distinct"):
+        StateNormalizer(4, obs_dims=[1, 1])
+    with pytest.raises(ValueError, match="distinct"):
+        StateNormalizer(4, obs_dims=[])

@@ -109,3 +109,29 @@ def test_evaluation_needs_a_simulator(tmp_path):
         make_eval_env(cfg, meta, 0)
     with pytest.raises(ValueError, match="env.name must be one of"):
         make_eval_env(OmegaConf.merge(cfg, {"env": {"name": "gazebo"}}), meta, 0)
+
+
+def test_observation_ranges_select_the_policy_inputs():
+    from omegaconf import OmegaConf
+
+    from autospeed_rl.experiment import build_policy, observation_dims
+
+    cfg = OmegaConf.create({"model": {"observation_ranges": [[0, 3], [5, 7]]}})
+    assert observation_dims(cfg, 8) == [0, 1, 2, 5, 6]
+    assert observation_dims(OmegaConf.create({"model": {}}), 8) is None
+    for bad in ([[0, 9]], [[3, 3]], [[0, 1, 2]], [4], [[0, 4], [2, 6]]):
+        with pytest.raises(ValueError, match="model.observation_ranges"):
+            observation_dims(OmegaConf.create({"model": {"observation_ranges": bad}}), 8)
+    act = OmegaConf.create(
+        {
+            "model": {
+                "head": "act",
+                "horizon": 4,
+                "observation_ranges": [[0, 3], [5, 7]],
+                "act": {"hidden_dim": 16, "nheads": 2, "num_encoder_layers": 1},
+            }
+        }
+    )
+    policy, _ = build_policy(act, {"obs_dim": 8, "action_dim": 2, "tasks": ["t"]}, [1.0])
+    assert policy.normalizer.obs_dims == [0, 1, 2, 5, 6]
+    assert policy.model.obs_proj.in_features == 5

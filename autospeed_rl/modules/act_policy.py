@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import torch
 import torch.nn.functional as F
 from tensordict import TensorDictBase
@@ -60,6 +62,8 @@ class ACTChunkPolicy(TensorDictModuleBase):
         kl_weight: ``beta`` of the KL term. Defaults to 10 (ACT's).
         task_count: tasks of a multi-task policy (0 or 1: single task).
         obs_loc, obs_scale: ``[obs_dim]`` normalisation statistics. Defaults: 0 and 1.
+        obs_dims: the state dims the policy reads (None: all); see
+            :class:`~autospeed_rl.modules.StateNormalizer`.
         observation_key, task_key, chunk_key, features_key: the keys.
 
     Examples:
@@ -93,6 +97,7 @@ class ACTChunkPolicy(TensorDictModuleBase):
         task_count: int = 0,
         obs_loc: torch.Tensor | None = None,
         obs_scale: torch.Tensor | None = None,
+        obs_dims: Sequence[int] | None = None,
         observation_key: NestedKey = OBSERVATION_KEY,
         task_key: NestedKey = TASK_KEY,
         chunk_key: NestedKey = ACTION_CHUNK_KEY,
@@ -111,6 +116,7 @@ class ACTChunkPolicy(TensorDictModuleBase):
             task_encoding="onehot",
             obs_loc=obs_loc,
             obs_scale=obs_scale,
+            obs_dims=obs_dims,
         )
         self.model = ACTModel(
             self.normalizer.out_features,

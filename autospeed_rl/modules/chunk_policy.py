@@ -52,6 +52,10 @@ class StateNormalizer(nn.Module):
         task_dim: size of a learned task embedding.
         obs_loc, obs_scale: ``[obs_dim]`` normalisation statistics (buffers; see
             :func:`observation_stats`). Defaults: 0 and 1.
+        obs_dims: the indices of the state dims the policy reads, in that order (None: all).
+            ALOHA's state holds joint velocities: they read back the last command's
+            tracking error, and a policy executed faster than its demonstrations sees
+            them out of distribution; ACT's own policy reads joint positions only.
     """
 
     def __init__(
@@ -63,6 +67,7 @@ class StateNormalizer(nn.Module):
         task_dim: int = 32,
         obs_loc: torch.Tensor | None = None,
         obs_scale: torch.Tensor | None = None,
+        obs_dims: Sequence[int] | None = None,
     ) -> None:
         super().__init__()
         if task_encoding not in ("learned", "onehot"):
@@ -79,16 +84,32 @@ class StateNormalizer(nn.Module):
             raise ValueError("obs_scale must be > 0 everywhere.")
         self.register_buffer("obs_loc", loc)
         self.register_buffer("obs_scale", scale)
+        self.obs_dims = None if obs_dims is None else [int(i) for i in obs_dims]
+        if self.obs_dims is not None:
+            if not self.obs_dims or len(set(self.obs_dims)) != len(self.obs_dims):
+                raise ValueError(
+                    f"obs_dims must list distinct state dims, got {list(obs_dims)}."
+                )
+            outside = [i for i in self.obs_dims if not 0 <= i < obs_dim]
+            if outside:
+                raise ValueError(
+                    f"obs_dims must lie in [0, {obs_dim}) (obs_dim={obs_dim}), got {outside}."
+                )
+            # not saved: the policy's constructor arguments say which dims it reads
+            self.register_buffer("obs_index", torch.tensor(self.obs_dims), persistent=False)
         task_features = 0
         if self.task_count and task_encoding == "learned":
             self.task_embedding = nn.Embedding(self.task_count, task_dim)
             task_features = task_dim
         elif self.task_count:
             task_features = self.task_count
-        self.out_features = self.obs_dim + task_features
+        read = self.obs_dim if self.obs_dims is None else len(self.obs_dims)
+        self.out_features = read + task_features
 
     def forward(self, observation: torch.Tensor, task: torch.Tensor | None = None) -> torch.Tensor:
         x = (observation - self.obs_loc) / self.obs_scale
+        if self.obs_dims is not None:
+            x = x.index_select(-1, self.obs_index)
         if self.task_count:
             if task.shape[-1:] == (1,) and task.dim() == observation.dim():
                 task = task.squeeze(-1)
@@ -119,7 +140,8 @@ class StateEncoder(StateNormalizer):
         hidden: the output size.
 
     Keyword Args:
-        task_count, task_encoding, task_dim, obs_loc, obs_scale: see :class:`StateNormalizer`.
+        task_count, task_encoding, task_dim, obs_loc, obs_scale, obs_dims: see
+            :class:`StateNormalizer`.
     """
 
     def __init__(self, obs_dim: int, hidden: int, **kwargs) -> None:
@@ -203,7 +225,8 @@ class ChunkPolicy(TensorDictModuleBase):
         hidden: encoder width. Defaults to 256.
         feature_dim: trunk output size. Defaults to 256.
         trunk_cells: trunk hidden sizes. Defaults to ``(256,)``.
-        task_count, task_encoding, task_dim, obs_loc, obs_scale: see :class:`StateEncoder`.
+        task_count, task_encoding, task_dim, obs_loc, obs_scale, obs_dims: see
+            :class:`StateNormalizer`.
         observation_key, task_key, chunk_key, features_key: the keys.
 
     Examples:
@@ -231,6 +254,7 @@ class ChunkPolicy(TensorDictModuleBase):
         task_dim: int = 32,
         obs_loc: torch.Tensor | None = None,
         obs_scale: torch.Tensor | None = None,
+        obs_dims: Sequence[int] | None = None,
         observation_key: NestedKey = OBSERVATION_KEY,
         task_key: NestedKey = TASK_KEY,
         chunk_key: NestedKey = ACTION_CHUNK_KEY,
@@ -249,6 +273,7 @@ class ChunkPolicy(TensorDictModuleBase):
             task_dim=task_dim,
             obs_loc=obs_loc,
             obs_scale=obs_scale,
+            obs_dims=obs_dims,
         )
         self.trunk = MLP(
             in_features=hidden,

@@ -28,6 +28,10 @@ model:
   head: act
   horizon: 32
   num_steps: 10          # unused by ACT
+  # the state dims the policy reads: joint positions, pinch points, object poses. Not the
+  # joint velocities (14:28): they read back the last command's tracking error, and a
+  # policy run faster than its demonstrations sees them out of distribution
+  observation_ranges: [[0, 14], [28, 48]]
   act:
     hidden_dim: 128
     nheads: 4
