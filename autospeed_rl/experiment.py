@@ -162,13 +162,17 @@ def observation_dims(cfg: DictConfig, obs_dim: int) -> list[int] | None:
         return None
     dims = []
     for item in ranges:
-        pair = list(item) if OmegaConf.is_list(item) or isinstance(item, list) else None
-        if pair is None or len(pair) != 2 or not 0 <= pair[0] < pair[1] <= obs_dim:
+        pair = list(item) if OmegaConf.is_list(item) or isinstance(item, list) else []
+        if (
+            len(pair) != 2
+            or not all(isinstance(i, int) and not isinstance(i, bool) for i in pair)
+            or not 0 <= pair[0] < pair[1] <= obs_dim
+        ):
             raise ValueError(
                 f"model.observation_ranges: each entry must be [start, stop) with "
                 f"0 <= start < stop <= obs_dim={obs_dim}, got {item!r}."
             )
-        dims.extend(range(int(pair[0]), int(pair[1])))
+        dims.extend(range(pair[0], pair[1]))
     if len(set(dims)) != len(dims):
         raise ValueError(f"model.observation_ranges overlap: {OmegaConf.to_container(ranges)}.")
     return dims

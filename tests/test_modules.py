@@ -89,9 +89,9 @@ def test_normalizer_reads_only_the_chosen_dims():
     same = policy(TensorDict({"observation": moved}, [5]))["vla_action", "chunk"]
     torch.testing.assert_close(chunk, same)
     moved[:, 4] += 1.0
-    assert not torch.allclose(chunk, policy(TensorDict({"observation": moved}, [5]))[
-        "vla_action", "chunk"
-    ])
+    assert not torch.allclose(
+        chunk, policy(TensorDict({"observation": moved}, [5]))["vla_action", "chunk"]
+    )
 
 
 def test_normalizer_bad_obs_dims():

@@ -119,7 +119,7 @@ def test_observation_ranges_select_the_policy_inputs():
     cfg = OmegaConf.create({"model": {"observation_ranges": [[0, 3], [5, 7]]}})
     assert observation_dims(cfg, 8) == [0, 1, 2, 5, 6]
     assert observation_dims(OmegaConf.create({"model": {}}), 8) is None
-    for bad in ([[0, 9]], [[3, 3]], [[0, 1, 2]], [4], [[0, 4], [2, 6]]):
+    for bad in ([[0, 9]], [[3, 3]], [[0, 1, 2]], [4], [[0.5, 3]], [[0, 4], [2, 6]]):
         with pytest.raises(ValueError, match="model.observation_ranges"):
             observation_dims(OmegaConf.create({"model": {"observation_ranges": bad}}), 8)
     act = OmegaConf.create(

@@ -87,9 +87,7 @@ class StateNormalizer(nn.Module):
         self.obs_dims = None if obs_dims is None else [int(i) for i in obs_dims]
         if self.obs_dims is not None:
             if not self.obs_dims or len(set(self.obs_dims)) != len(self.obs_dims):
-                raise ValueError(
-                    f"obs_dims must list distinct state dims, got {list(obs_dims)}."
-                )
+                raise ValueError(f"obs_dims must list distinct state dims, got {list(obs_dims)}.")
             outside = [i for i in self.obs_dims if not 0 <= i < obs_dim]
             if outside:
                 raise ValueError(
