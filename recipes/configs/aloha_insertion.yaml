@@ -42,7 +42,7 @@ model:
     kl_weight: 10.0
 
 autospeed:
-  ratios: [0.8, 1.0, 1.2, 1.4, 1.6, 1.8, 2.0, 2.2]
+  ratios: [1.0, 1.5, 2.0, 2.5, 3.0, 3.5, 4.0]   # the paper's [1x, 4x] ablation range
   w: 0.0
   ratio_coef: 0.01       # the ratio loss reaches the decoder: at 1.0 it swamps ACT's L1 (see the note)
   error_space: action    # every ALOHA dim is an absolute joint target
