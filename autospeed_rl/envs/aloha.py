@@ -110,6 +110,11 @@ class AlohaEnv(EnvBase):
       ``41:48``    insertion: the socket (xyz, wxyz quaternion); transfer cube: zeros
       ===========  ===================================================================
 
+      The recipes' policies leave qvel out (``model.observation_ranges``, see
+      :class:`~autospeed_rl.modules.StateNormalizer`): under position servos it reads back
+      the last command's tracking error, out of distribution as soon as a policy errs or runs
+      faster than its demonstrations.
+
     - ``("next", "reward")`` ``[1]``: ACT's staged reward in ``{0, ..., 4}`` (gym_aloha's
       ``get_reward``; transfer cube: 1 right gripper touches the cube, 2 lifted, 3 left
       touches it, 4 left holds it off the table; insertion: 1 both grippers touch peg and
