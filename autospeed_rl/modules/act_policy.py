@@ -43,8 +43,8 @@ class ACTChunkPolicy(TensorDictModuleBase):
     demonstrations, ``H = 32``, the small size of ``aloha_transfer_cube.yaml``, then reading
     the joint velocities too) AutoSpeed's training loss after 1000 steps was 0.076 with
     dropout 0.1 and 0.032 without, its ratio head's accuracy 0.39 and 0.77; but vanilla
-    ACT needs the dropout to generalise (20
-    episodes: 85% success with 0.1, 5% without), so the configs keep ACT's 0.1.
+    ACT needs the dropout to generalise (20 episodes: 85% success with 0.1, 5% without), so
+    the configs keep ACT's 0.1.
 
     Observations are normalised by ``obs_loc`` / ``obs_scale``; a multi-task policy
     appends the task's one-hot code to the observation. Actions are not normalised (ACT's
