@@ -84,29 +84,36 @@ class StateNormalizer(nn.Module):
             raise ValueError("obs_scale must be > 0 everywhere.")
         self.register_buffer("obs_loc", loc)
         self.register_buffer("obs_scale", scale)
-        self.obs_dims = None if obs_dims is None else [int(i) for i in obs_dims]
-        if self.obs_dims is not None:
-            if not self.obs_dims or len(set(self.obs_dims)) != len(self.obs_dims):
+        index = None
+        if obs_dims is not None:
+            dims = [int(i) for i in obs_dims]
+            if not dims or len(set(dims)) != len(dims):
                 raise ValueError(f"obs_dims must list distinct state dims, got {list(obs_dims)}.")
-            outside = [i for i in self.obs_dims if not 0 <= i < obs_dim]
+            outside = [i for i in dims if not 0 <= i < obs_dim]
             if outside:
                 raise ValueError(
                     f"obs_dims must lie in [0, {obs_dim}) (obs_dim={obs_dim}), got {outside}."
                 )
-            # not saved: the policy's constructor arguments say which dims it reads
-            self.register_buffer("obs_index", torch.tensor(self.obs_dims), persistent=False)
+            index = torch.tensor(dims)
+        # not saved: the policy's constructor arguments say which dims it reads
+        self.register_buffer("obs_index", index, persistent=False)
         task_features = 0
         if self.task_count and task_encoding == "learned":
             self.task_embedding = nn.Embedding(self.task_count, task_dim)
             task_features = task_dim
         elif self.task_count:
             task_features = self.task_count
-        read = self.obs_dim if self.obs_dims is None else len(self.obs_dims)
+        read = self.obs_dim if index is None else len(index)
         self.out_features = read + task_features
+
+    @property
+    def obs_dims(self) -> list[int] | None:
+        """The state dims read, in order (None: all)."""
+        return None if self.obs_index is None else self.obs_index.tolist()
 
     def forward(self, observation: torch.Tensor, task: torch.Tensor | None = None) -> torch.Tensor:
         x = (observation - self.obs_loc) / self.obs_scale
-        if self.obs_dims is not None:
+        if self.obs_index is not None:
             x = x.index_select(-1, self.obs_index)
         if self.task_count:
             if task.shape[-1:] == (1,) and task.dim() == observation.dim():
