@@ -45,6 +45,8 @@ class EpisodeResult:
         ratio_trace: the executed speed of each step (the progress clock's increments
             under NonlinearTemporalAggregation; empty when the env has no progress clock).
         stage_trace: the task stage of each step, when a ``stage_fn`` was given.
+        speed_trace: the hand's speed at each step (distance moved, in the env's length
+            unit per control step), when a ``hand_fn`` was given.
     """
 
     seed: int
@@ -53,6 +55,7 @@ class EpisodeResult:
     steps: int
     ratio_trace: list[float] = field(default_factory=list)
     stage_trace: list[int] = field(default_factory=list)
+    speed_trace: list[float] = field(default_factory=list)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -67,13 +70,17 @@ def run_episode(
     success_key: NestedKey = "success",
     progress_key: NestedKey | None = PROGRESS_KEY,
     stage_fn: Callable[[TensorDictBase], list[int]] | None = None,
+    hand_fn: Callable[[TensorDictBase], torch.Tensor] | None = None,
 ) -> EpisodeResult:
     """Runs one episode of ``policy`` in ``env`` (unbatched) from the given seed.
 
     ``env.set_seed(seed)`` and ``torch.manual_seed(seed)`` come first, so that the initial
     state and any sampling in the policy are reproducible. The episode runs until done or
     ``max_steps``; it succeeds if ``("next", success_key)`` is ever True. ``stage_fn`` maps
-    the rollout ``[T]`` to the stage of each step.
+    the rollout ``[T]`` to the stage of each step; ``hand_fn`` maps a tensordict ``[T]`` of
+    observations to the hand positions ``[T, 3]`` (or ``[T, k, 3]`` for ``k`` hands), and
+    the speed of step ``t`` is the distance from its hand positions to those of
+    ``("next", ...)`` (the mean over the hands).
     """
     if env.batch_size:
         raise ValueError(
@@ -96,7 +103,11 @@ def run_episode(
         after = rollout.get(("next", progress_key)).reshape(len(rollout))
         trace = (after - now).tolist()
     stages = [] if stage_fn is None else [int(s) for s in stage_fn(rollout)]
-    return EpisodeResult(int(seed), first is not None, first, len(rollout), trace, stages)
+    speeds = []
+    if hand_fn is not None:
+        moved = hand_fn(rollout.get("next")) - hand_fn(rollout)
+        speeds = moved.norm(dim=-1).reshape(len(rollout), -1).mean(-1).tolist()
+    return EpisodeResult(int(seed), first is not None, first, len(rollout), trace, stages, speeds)
 
 
 def evaluate(
@@ -108,6 +119,7 @@ def evaluate(
     success_key: NestedKey = "success",
     progress_key: NestedKey | None = PROGRESS_KEY,
     stage_fn: Callable[[TensorDictBase], list[int]] | None = None,
+    hand_fn: Callable[[TensorDictBase], torch.Tensor] | None = None,
     progress_bar: bool = True,
     description: str = "eval",
 ) -> list[EpisodeResult]:
@@ -124,6 +136,7 @@ def evaluate(
                 success_key=success_key,
                 progress_key=progress_key,
                 stage_fn=stage_fn,
+                hand_fn=hand_fn,
             )
         )
         bar.set_postfix(sr=f"{np.mean([r.success for r in results]):.2f}")

@@ -44,7 +44,10 @@ __all__ = [
     "ENVS",
     "METHODS",
     "build_policy",
+    "episode_probes",
+    "eval_seeds",
     "evaluate_checkpoint",
+    "evaluate_expert",
     "load_checkpoint",
     "make_eval_env",
     "method_ratios",
@@ -75,34 +78,31 @@ def prepare_demonstrations(cfg: DictConfig) -> tuple[TensorDict, dict]:
     return load_demonstrations(cfg.data.dir)
 
 
-def make_eval_env(cfg: DictConfig, meta: dict, task_id: int):
-    """The simulator of ``env.name`` for task ``task_id`` of ``meta``, and its stage function.
+def episode_probes(cfg: DictConfig, task: str) -> dict:
+    """What traces an episode of ``task`` in the simulator of ``env.name``.
 
-    The stage function maps a rollout to the stage (0 free motion, 1 near contact) of each
-    step. The env must run at the data's rate and observe what the data recorded: a
-    policy trained on 2x-oversampled demonstrations, say, would otherwise move at half
-    speed, so a mismatch is an error rather than a quietly wrong evaluation.
+    The keyword arguments of :func:`~autospeed_rl.eval.evaluate`: ``stage_fn`` maps a rollout
+    to the stage (0 free motion, 1 near contact) of each step, ``hand_fn`` a tensordict of
+    observations to the hand positions (Meta-World's hand, ALOHA's two pinch points).
     """
     name = OmegaConf.select(cfg, "env.name", default="metaworld")
-    task = meta["tasks"][task_id]
     if name == "metaworld":
-        from autospeed_rl.data.metaworld_demos import contact_stage
-        from autospeed_rl.envs.metaworld import MetaWorldEnv
-
-        env, fps = MetaWorldEnv(task, task_id=task_id, max_steps=cfg.eval.max_steps), 80
+        from autospeed_rl.data.metaworld_demos import contact_stage, hand_position
 
         def stage_fn(rollout):
             return contact_stage(rollout["observation"]).tolist()
 
-    elif name == "aloha":
-        from autospeed_rl.envs.aloha import AlohaEnv, aloha_stage
+        def hand_fn(td):
+            return hand_position(td["observation"])
 
-        high_gain = bool(OmegaConf.select(cfg, "env.high_gain", default=False))
-        env = AlohaEnv(task, task_id=task_id, max_steps=cfg.eval.max_steps, high_gain=high_gain)
-        fps = 50
+    elif name == "aloha":
+        from autospeed_rl.envs.aloha import aloha_stage, pinch_positions
 
         def stage_fn(rollout):
             return aloha_stage(task, rollout["observation"]).tolist()
+
+        def hand_fn(td):
+            return pinch_positions(td["observation"])
 
     elif name == "none":
         raise ValueError(
@@ -111,6 +111,30 @@ def make_eval_env(cfg: DictConfig, meta: dict, task_id: int):
         )
     else:
         raise ValueError(f"env.name must be one of {ENVS}, got {name!r}.")
+    return {"stage_fn": stage_fn, "hand_fn": hand_fn}
+
+
+def make_eval_env(cfg: DictConfig, meta: dict, task_id: int):
+    """The simulator of ``env.name`` for task ``task_id`` of ``meta``, and its probes.
+
+    The probes are :func:`episode_probes`. The env must run at the data's rate and observe
+    what the data recorded: a policy trained on 2x-oversampled demonstrations, say, would
+    otherwise move at half speed, so a mismatch is an error rather than a quietly wrong
+    evaluation.
+    """
+    name = OmegaConf.select(cfg, "env.name", default="metaworld")
+    task = meta["tasks"][task_id]
+    probes = episode_probes(cfg, task)
+    if name == "metaworld":
+        from autospeed_rl.envs.metaworld import MetaWorldEnv
+
+        env, fps = MetaWorldEnv(task, task_id=task_id, max_steps=cfg.eval.max_steps), 80
+    else:
+        from autospeed_rl.envs.aloha import AlohaEnv
+
+        high_gain = bool(OmegaConf.select(cfg, "env.high_gain", default=False))
+        env = AlohaEnv(task, task_id=task_id, max_steps=cfg.eval.max_steps, high_gain=high_gain)
+        fps = 50
     obs_dim = env.observation_spec["observation"].shape[-1]
     if obs_dim != meta["obs_dim"] or fps != meta["fps"]:
         raise ValueError(
@@ -118,7 +142,7 @@ def make_eval_env(cfg: DictConfig, meta: dict, task_id: int):
             f"demonstrations recorded {meta['obs_dim']} dims at {meta['fps']} Hz "
             f"(oversample={meta.get('oversample', 1)})."
         )
-    return env, stage_fn
+    return env, probes
 
 
 def method_ratios(cfg: DictConfig, method: str) -> list[float]:
@@ -241,6 +265,7 @@ def train(cfg: DictConfig, method: str, rows: TensorDict, meta: dict, out_dir: s
         horizon=cfg.model.horizon,
         w=cfg.autospeed.w,
         ratio_coef=cfg.autospeed.ratio_coef,
+        ratio_detach=bool(OmegaConf.select(cfg, "autospeed.ratio_detach", default=False)),
         error_space=cfg.autospeed.error_space if not policy.is_generative else "action",
         delta_dims=delta_dims_of(meta["action_kinds"]),
     )
@@ -329,6 +354,41 @@ def load_checkpoint(path: str | Path) -> tuple[torch.nn.Module, RatioHead | None
     return policy, ratio_head, state
 
 
+def eval_seeds(cfg: DictConfig, task_id: int) -> list[int]:
+    """Task ``task_id``'s episode seeds: ``eval.seed + 1000 task_id + i``, ``i < eval.episodes``.
+
+    The same for every method, and distinct across tasks, so that episodes pair up by seed.
+    """
+    return [cfg.eval.seed + 1000 * task_id + i for i in range(cfg.eval.episodes)]
+
+
+def evaluate_expert(
+    cfg: DictConfig, meta: dict, *, progress: bool = True
+) -> dict[str, list[EpisodeResult]] | None:
+    """The scripted expert at full speed on the evaluation seeds: the limit of the speed-up.
+
+    Meta-World only (:class:`~autospeed_rl.data.metaworld_demos.ScriptedExpert`); None for
+    the other simulators, whose experts are not closed-loop policies.
+    """
+    if OmegaConf.select(cfg, "env.name", default="metaworld") != "metaworld":
+        return None
+    from autospeed_rl.data.metaworld_demos import ScriptedExpert
+
+    results = {}
+    for task_id, task in enumerate(meta["tasks"]):
+        env, probes = make_eval_env(cfg, meta, task_id)
+        results[task] = evaluate(
+            env,
+            ScriptedExpert(task),
+            eval_seeds(cfg, task_id),
+            max_steps=cfg.eval.max_steps,
+            progress_bar=progress,
+            description=f"eval expert {task}",
+            **probes,
+        )
+    return results
+
+
 def evaluate_checkpoint(
     cfg: DictConfig, checkpoint: str | Path, *, progress: bool = True
 ) -> dict[str, list[EpisodeResult]]:
@@ -337,18 +397,26 @@ def evaluate_checkpoint(
     ``execution.window`` (None: every chunk that covers the step) bounds how many control
     steps of chunks are aggregated; 1 executes the newest chunk's first step alone (for
     vanilla, the first action of each chunk; for AutoSpeed, its first ``r``-step increment).
-    Task ``t`` runs seeds ``eval.seed + 1000 t + i`` for ``i < eval.episodes``: the same for
-    every method, and distinct across tasks so that episodes pair up by seed. The env is
-    :func:`make_eval_env`'s.
+    Each task runs the seeds of :func:`eval_seeds`; the env is :func:`make_eval_env`'s.
+    AutoSpeed's execution options: ``execution.ratio_rule`` (``"argmax"``, the paper's;
+    ``"expected"``; ``"quantile"`` with ``execution.ratio_quantile``: how the ratio head's
+    output is read, see :func:`~autospeed_rl.modules.ratio_from_logits`) and
+    ``execution.max_speed_change`` (NTA's bound on the executed speed's change per step;
+    null: unbounded).
     """
     policy, ratio_head, state = load_checkpoint(checkpoint)
     meta, method = state["meta"], state["method"]
+    if ratio_head is not None:
+        ratio_head.set_rule(
+            OmegaConf.select(cfg, "execution.ratio_rule", default="argmax"),
+            OmegaConf.select(cfg, "execution.ratio_quantile", default=0.5),
+        )
     actor = TensorDictSequential(policy, ratio_head) if ratio_head is not None else policy
     actor.eval()
     results = {}
     for task_id, task in enumerate(meta["tasks"]):
-        seeds = [cfg.eval.seed + 1000 * task_id + i for i in range(cfg.eval.episodes)]
-        base, stage_fn = make_eval_env(cfg, meta, task_id)
+        seeds = eval_seeds(cfg, task_id)
+        base, probes = make_eval_env(cfg, meta, task_id)
         window = OmegaConf.select(cfg, "execution.window", default=None)
         if method == "vanilla" and window is None:
             execution = TemporalEnsemble(cfg.model.horizon, decay=cfg.execution.decay)
@@ -359,6 +427,7 @@ def evaluate_checkpoint(
                 decay=cfg.execution.decay,
                 window=window,
                 ratio_key=None if method == "vanilla" else RATIO_KEY,
+                max_speed_change=OmegaConf.select(cfg, "execution.max_speed_change", default=None),
             )
         env = TransformedEnv(base, execution)
         results[task] = evaluate(
@@ -366,8 +435,8 @@ def evaluate_checkpoint(
             actor,
             seeds,
             max_steps=cfg.eval.max_steps,
-            stage_fn=stage_fn,
             progress_bar=progress,
             description=f"eval {method} {task}",
+            **probes,
         )
     return results

@@ -4,9 +4,11 @@
 
 Collects (or reuses) the demonstrations, trains vanilla (ratios [1.0], executed with ACT's
 temporal ensembling) and AutoSpeed (executed with NTA), evaluates both on the same episode
-seeds and writes into ``out_dir``: results.json, episodes.json, report.md, ratio_traces.png
-and sr_len.png. Prints the report. ``eval.high_gain=true`` (ALOHA) evaluates both once more
-with the stiffer position controller (``env.high_gain``) and reports that too.
+seeds, and the scripted expert at full speed on them too where the simulator has one
+(Meta-World): the reference of how fast the task can be done. Writes into ``out_dir``:
+results.json, episodes.json, report.md, ratio_traces.png, hand_speed.png and sr_len.png.
+Prints the report. ``eval.high_gain=true`` (ALOHA) evaluates both once more with the
+stiffer position controller (``env.high_gain``) and reports that too.
 """
 
 from pathlib import Path
@@ -14,8 +16,15 @@ from pathlib import Path
 from omegaconf import OmegaConf
 
 from autospeed_rl.config import load_config
-from autospeed_rl.experiment import METHODS, evaluate_checkpoint, prepare_demonstrations, train
-from autospeed_rl.report import write_report
+from autospeed_rl.experiment import (
+    METHODS,
+    episode_probes,
+    evaluate_checkpoint,
+    evaluate_expert,
+    prepare_demonstrations,
+    train,
+)
+from autospeed_rl.report import demonstration_stage_speed, write_report
 
 # ---- config ----------------------------------------------------------------------------
 cfg = load_config(description=__doc__.splitlines()[0])
@@ -23,6 +32,8 @@ out_dir = Path(cfg.out_dir)
 
 # ---- data --------------------------------------------------------------------------------
 rows, meta = prepare_demonstrations(cfg)
+hand_fn = episode_probes(cfg, meta["tasks"][0])["hand_fn"]
+demonstrations = demonstration_stage_speed(rows, meta["tasks"], hand_fn)
 
 # ---- train both, then evaluate both on the same seeds -------------------------------------
 high_gain = OmegaConf.merge(cfg, {"env": {"high_gain": True}})
@@ -35,6 +46,12 @@ for method in METHODS:
             high_gain, checkpoint, progress=cfg.progress
         )
 
+# ---- the limit: the scripted expert at full speed on the same seeds -----------------------
+expert = evaluate_expert(cfg, meta, progress=cfg.progress)
+if expert is not None:
+    results["expert"] = expert
+
 # ---- report ------------------------------------------------------------------------------
-write_report(out_dir, OmegaConf.to_container(cfg, resolve=True), results)
+config = OmegaConf.to_container(cfg, resolve=True)
+write_report(out_dir, config, results, demonstrations=demonstrations)
 print((out_dir / "report.md").read_text())

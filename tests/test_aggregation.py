@@ -300,3 +300,46 @@ def test_a_window_of_one_executes_the_newest_chunks_first_step(delta):
     first_steps = torch.stack([policy.issued[t][0] for t in range(12)])
     torch.testing.assert_close(rollout["next", "executed_action"], first_steps, atol=1e-6, rtol=0)
     torch.testing.assert_close(rollout[PROGRESS][:, 0], 1.7 * torch.arange(12.0))
+
+
+def test_max_speed_change_ramps_the_executed_speed_as_a_clip_loop_does():
+    ratios = [1.0, 3.0, 3.0, 3.0, 0.5, 0.5, 0.5, 2.0, 1.0, 1.0]
+    change = 0.4
+    transform = NonlinearTemporalAggregation(H, window=1, max_speed_change=change)
+    env = make_env(transform)
+    step = [0]
+
+    def policy(td):
+        td.set(CHUNK, torch.randn(H, D) * 0.1)
+        td.set(RATIO, torch.tensor([ratios[step[0]]]))
+        step[0] += 1
+        return td
+
+    rollout = env.rollout(len(ratios), policy, break_when_any_done=False)
+    speed = (rollout["next", "autospeed", "progress"] - rollout[PROGRESS])[:, 0].double()
+    expected = [ratios[0]]  # the first step of an episode is not bounded
+    for r in ratios[1:]:
+        expected.append(min(max(r, expected[-1] - change), expected[-1] + change))
+    np.testing.assert_allclose(speed.numpy(), expected, atol=1e-6)
+    td = env.reset()  # a reset forgets the last speed: the first step is free again
+    step[0] = 1
+    td = env.step(policy(td))
+    assert td["next", "autospeed", "progress"].item() == pytest.approx(3.0, abs=1e-6)
+    with pytest.raises(ValueError, match="max_speed_change"):
+        NonlinearTemporalAggregation(H, max_speed_change=0.0)
+
+
+def test_a_bounded_speed_executes_delta_chunks_slower_along_their_path():
+    transform = NonlinearTemporalAggregation(H, delta_dims=list(range(D)), max_speed_change=0.05)
+    env = make_env(transform, control="delta")
+    rollout = env.rollout(60, path_policy(varying_ratio, delta=True), break_when_any_done=False)
+    tau = torch.cat(
+        [rollout[PROGRESS][:, 0], rollout["next", "autospeed", "progress"][-1:, 0]]
+    ).double()
+    speed = tau.diff()
+    assert speed.diff().abs().max().item() <= 0.05 + 1e-5  # the clock is observed in float32
+    ratios = torch.tensor([varying_ratio(s) for s in range(60)])
+    assert (speed - ratios).abs().max().item() > 0.2  # the bound did hold the speed back
+    increments = path(tau[1:]) - path(tau[:-1])  # still on the path, at the executed speed
+    error = (rollout["next", "executed_action"].double() - increments).abs().max().item()
+    assert error < 2e-3, error

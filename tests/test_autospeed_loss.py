@@ -210,3 +210,61 @@ def test_ratio_head_learns_fast_where_the_future_is_predictable_and_slow_where_n
     slow_in_b = (picked["B"] == 0.5).float().mean().item()
     print(f"ratio head: r=2.0 in A {fast_in_a:.3f}, r=0.5 in B {slow_in_b:.3f}")
     assert fast_in_a > 0.8 and slow_in_b > 0.8
+
+
+@pytest.mark.parametrize("space", ["action", "unit", "path"])
+def test_the_error_space_selects_and_the_policy_trains_on_plain_mse(space):
+    td = data(batch=(16,), seed=3)
+    gen = torch.Generator().manual_seed(4)
+    prediction = torch.randn(16, H, D, generator=gen)
+    pad = torch.zeros(16, len(RATIOS), H, dtype=torch.bool)
+    pad[:4, :, H - 2 :] = True
+    td.set(("autospeed", "candidates_is_pad"), pad)
+    loss_fn = AutoSpeedLoss(
+        StubPolicy(prediction), ratios=RATIOS, horizon=H, error_space=space, delta_dims=[0, 1]
+    )
+    out = loss_fn(td)
+    candidates = td["autospeed", "candidates"]
+    for b in range(16):
+        costs, plain = [], []
+        for m, r in enumerate(RATIOS):
+            valid = ~pad[b, m]
+            error = prediction[b] - candidates[b, m]
+            if space == "unit":
+                error = error * torch.tensor([1 / r, 1 / r, 1.0])
+            elif space == "path":  # positions of the delta dims, over the valid prefix
+                error = torch.cat([error[:, :2].cumsum(0), error[:, 2:]], dim=-1)
+            costs.append(error[valid].pow(2).mean().item() / torch.log(torch.tensor(H * r)))
+            plain.append((prediction[b] - candidates[b, m])[valid].pow(2).mean().item())
+        chosen = int(torch.tensor(costs).argmin())
+        assert out["selected_index"][b].item() == chosen
+        out_b = loss_fn.__class__(
+            StubPolicy(prediction[b : b + 1]),
+            ratios=RATIOS,
+            horizon=H,
+            error_space=space,
+            delta_dims=[0, 1],
+            reduction="none",
+        )(td[b : b + 1])
+        assert out_b["loss_policy"].item() == pytest.approx(plain[chosen], rel=1e-5)
+
+
+def test_a_detached_ratio_head_trains_itself_and_leaves_the_policy_alone():
+    td = data(batch=(8,), seed=5)
+    policy = ChunkPolicy(obs_dim=4, action_dim=D, horizon=H)
+
+    def gradients(**kwargs):
+        loss_fn = AutoSpeedLoss(
+            policy, RatioHead(policy.feature_dim, RATIOS), ratios=RATIOS, horizon=H, **kwargs
+        )
+        loss_fn.zero_grad()
+        loss_fn(td)["loss_ratio"].backward()
+        policy_grad = [p.grad for p in loss_fn.policy_params.values(True, True)]
+        head_grad = [p.grad for p in loss_fn.ratio_head_params.values(True, True)]
+        return policy_grad, head_grad
+
+    policy_grad, head_grad = gradients(ratio_detach=True)
+    assert all(g is None or (g == 0).all() for g in policy_grad)
+    assert any(g is not None and g.abs().sum() > 0 for g in head_grad)
+    policy_grad, _ = gradients()  # attached: the classifier's loss reaches the features
+    assert any(g is not None and g.abs().sum() > 0 for g in policy_grad)

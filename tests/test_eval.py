@@ -73,13 +73,30 @@ def initial_distance(seed):
 @pytest.mark.parametrize("ratio", [1.0, 2.0])
 def test_episodes_match_the_closed_form(ratio):
     seeds = [0, 1, 2, 3]
-    results = evaluate(make_env(), straight_line_policy(ratio), seeds, max_steps=300)
+
+    def far_half(rollout):  # a stage: 1 while the point is more than 0.1 from the target
+        observation = rollout["observation"]
+        return ((observation[:, D:] - observation[:, :D]).norm(dim=-1) > 0.1).long().tolist()
+
+    results = evaluate(
+        make_env(),
+        straight_line_policy(ratio),
+        seeds,
+        max_steps=300,
+        stage_fn=far_half,
+        hand_fn=lambda td: td["observation"][..., :D],
+    )
     for result in results:
         # step n leaves the point at distance - SPEED r n from the target
         distance = initial_distance(result.seed)
         steps = math.floor((distance - TOLERANCE) / (SPEED * ratio)) + 1
         assert result.success and result.steps_to_success == steps == result.steps
         assert result.ratio_trace == pytest.approx([ratio] * steps, abs=1e-5)
+        # the hand covers SPEED r per step; the last step stops within the tolerance
+        assert result.speed_trace[:-1] == pytest.approx([SPEED * ratio] * (steps - 1), abs=1e-5)
+        assert 0 < result.speed_trace[-1] <= SPEED * ratio + 1e-6
+        expected = [int(distance - SPEED * ratio * n > 0.1) for n in range(steps)]
+        assert result.stage_trace == expected
     summary = summarize(results)
     assert summary["sr"] == 1.0 and summary["episodes"] == 4
     assert summary["len"] == pytest.approx(np.mean([r.steps_to_success for r in results]))

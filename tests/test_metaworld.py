@@ -12,7 +12,7 @@ from torchrl.envs.utils import check_env_specs
 pytest.importorskip("metaworld")
 
 from autospeed_rl.data import DemoSettings, HumanPace, collect_metaworld, load_demonstrations  # noqa: E402
-from autospeed_rl.data.metaworld_demos import contact_stage  # noqa: E402
+from autospeed_rl.data.metaworld_demos import PaceStep, contact_stage  # noqa: E402
 from autospeed_rl.envs.metaworld import MetaWorldEnv  # noqa: E402
 from autospeed_rl.experiment import make_eval_env, training_buffer  # noqa: E402
 
@@ -78,17 +78,20 @@ def test_human_pace_models():
     halfway = observation_at([0, 0, 0], [0.06, 0, 0], [0, 1, 0])
     contact = HumanPace(DemoSettings(("reach-v3",), 1, "contact", 0.4), np.random.default_rng(0))
     for step in range(0, 300, 7):
-        assert contact(touching, step) == (pytest.approx(0.4), 1)
-        pace, stage = contact(far, step)
-        assert 0.4 + 0.6 * 0.8 - 1e-9 <= pace <= 1.0 and stage == 0
-        pace, stage = contact(halfway, step)  # half-way between the radii, times [0.8, 1]
-        assert 0.4 + 0.6 * 0.5 * 0.8 - 1e-9 <= pace <= 0.4 + 0.6 * 0.5 + 1e-9 and stage == 1
+        operator = contact(touching, step)
+        assert (operator.pace, operator.stage, operator.pause) == (pytest.approx(0.4), 1, False)
+        operator = contact(far, step)
+        assert 0.4 + 0.6 * 0.8 - 1e-9 <= operator.pace <= 1.0 and operator.stage == 0
+        operator = contact(halfway, step)  # half-way between the radii, times [0.8, 1]
+        pace = operator.pace
+        assert 0.4 + 0.6 * 0.5 * 0.8 - 1e-9 <= pace <= 0.4 + 0.6 * 0.5 + 1e-9
+        assert operator.stage == 1
     random_pace = HumanPace(DemoSettings(("reach-v3",), 1, "random", 0.3), np.random.default_rng(1))
-    paces = [random_pace(far, step)[0] for step in range(300)]
+    paces = [random_pace(far, step).pace for step in range(300)]
     assert min(paces) >= 0.3 and max(paces) <= 1.0 and np.std(paces) > 0.05
     assert max(abs(a - b) for a, b in zip(paces, paces[1:], strict=False)) < 0.05  # smooth
     none = HumanPace(DemoSettings(("reach-v3",), 1), np.random.default_rng(2))
-    assert none(touching, 0) == (1.0, 1)
+    assert none(touching, 0) == PaceStep(1.0, 1, False)
     stages = contact_stage(np.stack([far, touching, halfway]))
     assert stages.tolist() == [0, 1, 1]
     with pytest.raises(ValueError, match="pace_model"):
@@ -97,9 +100,62 @@ def test_human_pace_models():
         DemoSettings(("reach-v3",), 1, "random", 0.0)
 
 
+def test_human_pace_cruise_slowdown_pauses_and_corrections():
+    settings = DemoSettings(("reach-v3",), 1, "human", 0.15)
+    far = observation_at([0.0, 0.6, 0.2], [0.3, 0.6, 0.0], [0.3, 0.8, 0.2])
+    near = observation_at([0.0, 0.6, 0.2], [0.0, 0.6, 0.21], [0.3, 0.8, 0.2])  # within 2 cm
+    halfway = observation_at([0.0, 0.6, 0.2], [0.0, 0.6, 0.26], [0.3, 0.8, 0.2])  # c = 0.5
+    cruises = []
+    for seed in range(40):
+        human = HumanPace(settings, np.random.default_rng(seed))
+        cruises.append(human.cruise)
+        for step in range(100):
+            # free motion: steady around the episode's cruise pace, no pause, no drift
+            operator = human(far, step)
+            assert operator.stage == 0 and not operator.pause
+            assert operator.drift == (0.0, 0.0, 0.0)
+            assert 0.9 * human.cruise - 1e-9 <= operator.pace <= 1.1 * human.cruise + 1e-9
+    assert 0.35 <= min(cruises) and max(cruises) <= 0.55 and np.std(cruises) > 0.03
+    # near contact: pace_min times a jitter in [0.5, 1.5], pauses of 2 to 6 steps, drifts
+    human = HumanPace(settings, np.random.default_rng(0))
+    steps = [human(near, step) for step in range(4000)]
+    moving = [o for o in steps if not o.pause]
+    assert all(o.stage == 1 for o in steps) and all(o.pace == 0 for o in steps if o.pause)
+    paces = np.array([o.pace for o in moving])
+    assert paces.min() >= 0.075 - 1e-9 and paces.max() <= 0.225 + 1e-9
+    assert paces.mean() == pytest.approx(0.15, rel=0.05) and paces.std() > 0.03
+    runs, run = [], 0
+    for o in steps:
+        if o.pause:
+            run += 1
+        elif run:
+            runs, run = [*runs, run], 0
+    # 2 to 6 steps each; one may follow another at once (a longer run, rarely)
+    assert min(runs) == 2 and np.mean([2 <= n <= 6 for n in runs]) > 0.9
+    assert set(range(2, 7)) <= set(runs)
+    # a pause starts with probability pause_rate at each moving step (binomial: 3 sigma)
+    expected = settings.pause_rate * len(moving)
+    starts = len(runs) + sum(n > 6 for n in runs)
+    assert abs(starts - expected) < 3 * np.sqrt(expected) + 1
+    drifts = [o.drift for o in moving if o.drift != (0.0, 0.0, 0.0)]
+    expected = settings.correction_rate * len(moving)
+    assert abs(len(drifts) - expected) < 3 * np.sqrt(expected) + 1
+    np.testing.assert_allclose(np.linalg.norm(drifts, axis=-1), settings.correction)
+    # half-way in: the mean of the cruise and the contact pace
+    human = HumanPace(settings, np.random.default_rng(1))
+    paces = [o.pace for o in (human(halfway, step) for step in range(3000)) if not o.pause]
+    expected = 0.5 * human.cruise * (0.9 + 0.2 * 0.5) + 0.5 * 0.15
+    assert np.mean(paces) == pytest.approx(expected, rel=0.08)
+    # an episode is a pure function of its seed
+    again = HumanPace(settings, np.random.default_rng(0))
+    assert [again(near, step) for step in range(4000)] == steps
+    with pytest.raises(ValueError, match="cruise_range"):
+        DemoSettings(("reach-v3",), 1, "human", 0.5, cruise_range=(0.35, 0.55))
+
+
 @pytest.fixture(scope="module")
 def demos(tmp_path_factory):
-    settings = DemoSettings(("reach-v3", "drawer-close-v3"), 2, "contact", 0.4)
+    settings = DemoSettings(("reach-v3", "drawer-close-v3"), 2, "human", 0.15)
     out = tmp_path_factory.mktemp("demos") / "data"
     return settings, collect_metaworld(settings, out, progress=False)
 
@@ -110,7 +166,7 @@ def test_collected_demonstrations(demos):
     assert meta["episodes"] == 4 and meta["successes"] == 4 and meta["attempts"] >= 4
     assert set(meta["counts"]) == {"reach-v3", "drawer-close-v3"}
     assert meta["action_kinds"] == ["delta", "delta", "delta", "absolute"]
-    assert meta["settings"]["pace_model"] == "contact" and meta["steps"] == rows.shape[0]
+    assert meta["settings"]["pace_model"] == "human" and meta["steps"] == rows.shape[0]
     episodes = rows["episode"]
     assert episodes.unique().tolist() == [0, 1, 2, 3]
     for e in range(4):
@@ -124,9 +180,13 @@ def test_collected_demonstrations(demos):
         rows["task"][:, 0][episodes < 2].eq(0).all()
         and rows["task"][:, 0][episodes >= 2].eq(1).all()
     )
-    # the arm is slowed by the recorded pace, the gripper is not
-    assert (rows["action"][:, :3].abs() <= rows["pace"][:, None] + 1e-6).all()
-    assert rows["pace"].min() < 0.6 and rows["stage"].unique().tolist() == [0, 1]
+    # the arm is slowed by the recorded pace (plus a drift near contact), the gripper is not;
+    # it holds still in a pause
+    pause, free = rows["pause"], rows["stage"] == 0
+    assert (rows["action"][free][:, :3].abs() <= rows["pace"][free][:, None] + 1e-6).all()
+    assert (rows["action"][pause][:, :3] == 0).all() and pause.any()
+    assert (rows["pace"][pause] == 0).all() and rows["stage"].unique().tolist() == [0, 1]
+    assert rows["pace"][~pause].max() <= 0.55 * 1.3 + 1e-6
     # each row's stage is the one of the observation its action was taken at
     recomputed = contact_stage(rows["observation"].double().numpy())
     np.testing.assert_array_equal(rows["stage"].numpy(), recomputed)
@@ -171,3 +231,39 @@ def test_oversampled_collection_records_the_finer_rate(tmp_path):
     cfg = OmegaConf.create({"env": {"name": "metaworld"}, "eval": {"max_steps": 10}})
     with pytest.raises(ValueError, match=r"at 80 Hz but the demonstrations recorded .* 160"):
         make_eval_env(cfg, meta2, 0)
+
+
+def test_the_expert_reference_runs_the_evaluation_seeds_at_full_speed():
+    from autospeed_rl.data.metaworld_demos import ScriptedExpert
+    from autospeed_rl.experiment import eval_seeds, evaluate_expert
+
+    cfg = OmegaConf.create(
+        {"env": {"name": "metaworld"}, "eval": {"seed": 7, "episodes": 2, "max_steps": 200}}
+    )
+    meta = {"tasks": ["reach-v3", "drawer-close-v3"], "obs_dim": 39, "fps": 80}
+    results = evaluate_expert(cfg, meta, progress=False)
+    for task_id, task in enumerate(meta["tasks"]):
+        assert (
+            [r.seed for r in results[task]]
+            == eval_seeds(cfg, task_id)
+            == [
+                7 + 1000 * task_id,
+                8 + 1000 * task_id,
+            ]
+        )
+        for r in results[task]:
+            # a hand-written loop of the clipped expert from the same seed
+            env = MetaWorldEnv(task, task_id=task_id, max_steps=200)
+            env.set_seed(r.seed)
+            td, steps, expert = env.reset(), 0, ScriptedExpert(task)
+            while not td.get("success", torch.zeros(1, dtype=torch.bool)).item():
+                action = np.clip(
+                    expert.policy.get_action(td["observation"].double().numpy()), -1, 1
+                )
+                td = env.step(td.set("action", torch.as_tensor(action).float()))["next"]
+                steps += 1
+            assert r.success and r.steps_to_success == steps
+            assert len(r.speed_trace) == len(r.stage_trace) == r.steps
+            assert 0 < max(r.speed_trace) < 0.02  # the mocap moves <= 1 cm per step
+    aloha = OmegaConf.merge(cfg, {"env": {"name": "aloha"}})
+    assert evaluate_expert(aloha, meta, progress=False) is None

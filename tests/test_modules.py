@@ -101,3 +101,33 @@ def test_normalizer_bad_obs_dims():
         StateNormalizer(4, obs_dims=[1, 1])
     with pytest.raises(ValueError, match="distinct"):
         StateNormalizer(4, obs_dims=[])
+
+
+@pytest.mark.parametrize("rule", ["argmax", "expected", "quantile"])
+@pytest.mark.parametrize("quantile", [0.1, 0.5, 0.9])
+def test_ratio_rules_match_a_loop_over_the_distribution(rule, quantile):
+    ratios = [1.4, 0.8, 2.0, 1.0]  # not sorted: the quantile walks them in increasing order
+    head = RatioHead(5, ratios, rule=rule, quantile=quantile)
+    with torch.no_grad():
+        td = head(TensorDict({"features": torch.randn(64, 5)}, [64]))
+    probabilities = td["autospeed", "ratio_logits"].double().softmax(-1).numpy()
+    for p, ratio in zip(probabilities, td["autospeed", "ratio"][:, 0].tolist(), strict=True):
+        if rule == "argmax":
+            expected = ratios[int(np.argmax(p))]
+        elif rule == "expected":
+            expected = sum(pm * r for pm, r in zip(p, ratios, strict=True))
+        else:
+            total, expected = 0.0, None
+            for r, pm in sorted(zip(ratios, p, strict=True)):
+                total += pm
+                if total >= quantile - 1e-6:
+                    expected = r
+                    break
+        assert ratio == pytest.approx(expected, abs=1e-5)
+    head.set_rule("argmax")
+    expected = [ratios[i] for i in td["autospeed", "ratio_logits"].argmax(-1).tolist()]
+    assert head(td)["autospeed", "ratio"][:, 0].tolist() == pytest.approx(expected)
+    with pytest.raises(ValueError, match="rule must be one of"):
+        head.set_rule("median")
+    with pytest.raises(ValueError, match="quantile"):
+        RatioHead(5, ratios, rule="quantile", quantile=0.0)

@@ -59,11 +59,16 @@ def test_collect_train_evaluate_compare(tmp_path):
     report = run("compare.py", out, "train.steps=30")
     assert "| **all** |" in report
     results = json.loads((out / "results.json").read_text())
-    assert set(results["methods"]) == {"vanilla", "autospeed"}
+    assert set(results["methods"]) == {"vanilla", "autospeed", "expert"}
     for method in results["methods"].values():
         assert {"sr", "sr_ci", "len", "len_ci", "episodes", "per_task"} <= set(method)
     assert "len_ratio" in results and results["config"]["train"]["steps"] == 30
-    for name in ("report.md", "ratio_traces.png", "sr_len.png", "episodes.json"):
+    assert results["methods"]["expert"]["sr"] == 1.0  # the scripted expert at full speed
+    speeds = results["stage_speed"]
+    assert set(speeds["demonstrations"]["per_task"]) == {"reach-v3", "drawer-close-v3"}
+    assert speeds["demonstrations"]["free"] > speeds["demonstrations"]["contact"] > 0
+    assert "## Hand speed by stage" in report and "| expert |" in report
+    for name in ("report.md", "ratio_traces.png", "sr_len.png", "hand_speed.png", "episodes.json"):
         assert (out / name).stat().st_size > 0
 
 

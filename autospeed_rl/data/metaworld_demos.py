@@ -1,23 +1,44 @@
 """Meta-World demonstrations from the scripted experts, at full speed or human-paced, on disk.
 
 Human teleoperators are slow and uneven, and slowest near contact; AutoSpeed's promise is to
-learn from such demonstrations where speeding up is safe. The human-paced mode emulates them
-by scaling the arm displacement of each expert step by a pace in ``[pace_min, 1]``, executed
-in the simulator so that the observations stay consistent (the expert, closed loop, simply
-takes more steps); the gripper command is not slowed. Pace models:
+learn from such demonstrations where speeding up is safe. The human-paced modes emulate them
+by scaling the arm displacement of each expert step by a pace, executed in the simulator so
+that the observations stay consistent (the expert, closed loop, simply takes more steps); the
+gripper command is not slowed. ``s(t)`` below is a smooth random signal in ``[0, 1]`` (a sum
+of two slow sinusoids of random period, 40 to 120 steps, and phase) and ``c`` the closeness
+to contact: 0 beyond ``free_radius`` of the object or the goal, rising linearly to 1 at
+``contact_radius``. Pace models:
 
-- ``"none"``: pace 1 (the expert as it is);
-- ``"random"``: a smooth random pace, ``pace_min + (1 - pace_min) s(t)`` with ``s`` a sum of
-  two slow sinusoids of random period (40 to 120 steps) and phase;
-- ``"contact"``: the pace drops to ``pace_min`` as the hand comes within ``contact_radius``
-  of the object or the goal (linearly from ``free_radius``), times a smooth random
-  variation in ``[0.8, 1]``.
+- ``"none"``: pace 1 (the expert as it is). The scripted experts saturate the ``[-1, 1]``
+  bound in free motion, so no faster demonstration exists there;
+- ``"random"``: ``pace_min + (1 - pace_min) s(t)``;
+- ``"contact"``: ``pace_min + (1 - pace_min)(1 - c)(0.8 + 0.2 s(t))``: a deterministic
+  slow-down near contact;
+- ``"human"`` (the Meta-World configs' default), what a teleoperator does:
+
+  - in free motion, a *cruise pace* ``v`` drawn per episode in ``cruise_range`` (0.35 to
+    0.55 of the expert's step): an operator moves well below the robot's limit, steadily
+    (``v (0.9 + 0.2 s(t))``), and operators differ;
+  - near contact, slower and uneven: the pace slides to ``pace_min`` (0.15) times a jitter
+    ``u`` drawn each step in ``[0.5, 1.5]``, ``pace = (1 - c) v (0.9 + 0.2 s(t)) + c
+    pace_min u``;
+  - *hesitations* near contact: a pause of 2 to 6 steps (no arm motion) starts with
+    probability ``pause_rate`` per step, where an operator stops to look;
+  - *corrective motions* near contact: with probability ``correction_rate`` per step the
+    hand drifts by ``correction`` (in action units, 0.1 = 1 mm) in a random direction,
+    which the closed-loop expert then corrects: the small, unpredictable motions of fine
+    positioning.
+
+  So the demonstrations are slow and steady where speeding up is safe, and slow and
+  unpredictable where precision matters: the property AutoSpeed's composite cost reads
+  (a future that stays predictable over a longer horizon can be executed faster).
 
 Each step records its stage, ``1`` near contact (hand within ``free_radius`` of the object
-or goal) and ``0`` in free motion, so that the ratios a policy predicts can be scored
-against it. ``oversample`` > 1 resamples each demonstration that many times as finely
-(:func:`~autospeed_rl.data.oversample`); a policy trained on it needs an env stepping at that
-rate, which ``MetaWorldEnv`` (80 Hz) is not, so evaluation refuses such data.
+or goal) and ``0`` in free motion, its pace and whether it is a pause, so that the ratios
+and speeds a policy executes can be scored against them. ``oversample`` > 1 resamples each
+demonstration that many times as finely (:func:`~autospeed_rl.data.oversample`); a policy
+trained on it needs an env stepping at that rate, which ``MetaWorldEnv`` (80 Hz) is not, so
+evaluation refuses such data.
 """
 
 from __future__ import annotations
@@ -29,7 +50,7 @@ from pathlib import Path
 import numpy as np
 import torch
 from omegaconf import OmegaConf
-from tensordict import TensorDict
+from tensordict import TensorDict, TensorDictBase
 
 from autospeed_rl.data.scripted import collect_successes
 from autospeed_rl.data.storage import delta_dims_of, settings_match, write_demonstrations
@@ -37,11 +58,14 @@ from autospeed_rl.data.storage import delta_dims_of, settings_match, write_demon
 __all__ = [
     "DemoSettings",
     "HumanPace",
+    "PaceStep",
+    "ScriptedExpert",
     "collect_metaworld",
     "contact_stage",
+    "hand_position",
 ]
 
-PACE_MODELS = ("none", "random", "contact")
+PACE_MODELS = ("none", "random", "contact", "human")
 #: Meta-World's action: an xyz hand displacement (delta dims) and the gripper (absolute).
 METAWORLD_ACTION_KINDS = ["delta", "delta", "delta", "absolute"]
 METAWORLD_DELTA_DIMS = delta_dims_of(METAWORLD_ACTION_KINDS)
@@ -61,6 +85,10 @@ class DemoSettings:
     max_steps: int = 500
     contact_radius: float = 0.02
     free_radius: float = 0.10
+    cruise_range: tuple[float, float] = (0.35, 0.55)
+    pause_rate: float = 0.03
+    correction_rate: float = 0.05
+    correction: float = 0.3
     oversample: int = 1
 
     def __post_init__(self) -> None:
@@ -74,10 +102,23 @@ class DemoSettings:
             raise ValueError("need 0 <= contact_radius < free_radius.")
         if int(self.oversample) != self.oversample or self.oversample < 1:
             raise ValueError(f"oversample must be an integer >= 1, got {self.oversample}.")
+        low, high = self.cruise_range
+        if self.pace_model == "human" and not self.pace_min <= low <= high <= 1:
+            raise ValueError(
+                f"cruise_range must satisfy pace_min={self.pace_min} <= low <= high <= 1, got "
+                f"{tuple(self.cruise_range)}."
+            )
+        if not (0 <= self.pause_rate < 1 and 0 <= self.correction_rate < 1):
+            raise ValueError(
+                "need 0 <= pause_rate < 1 and 0 <= correction_rate < 1, got "
+                f"{self.pause_rate}, {self.correction_rate}."
+            )
+        if not 0 <= self.correction <= 1:
+            raise ValueError(f"correction must lie in [0, 1], got {self.correction}.")
 
     def to_dict(self) -> dict:
         """The settings as recorded in meta.json."""
-        return {**asdict(self), "tasks": list(self.tasks)}
+        return {**asdict(self), "tasks": list(self.tasks), "cruise_range": list(self.cruise_range)}
 
     @classmethod
     def from_config(cls, cfg) -> DemoSettings:
@@ -91,6 +132,11 @@ class DemoSettings:
             max_steps=cfg.data.max_steps,
             oversample=OmegaConf.select(cfg, "data.oversample", default=1),
         )
+
+
+def hand_position(observation: np.ndarray | torch.Tensor):
+    """``[..., 3]``: the hand position of Meta-World states ``[..., 39]`` (metres)."""
+    return observation[..., _HAND]
 
 
 def contact_distance(observation: np.ndarray | torch.Tensor):
@@ -107,30 +153,104 @@ def contact_stage(observation: np.ndarray | torch.Tensor, free_radius: float = 0
     return (contact_distance(observation) < free_radius) * 1
 
 
+@dataclass(frozen=True)
+class PaceStep:
+    """What the operator does at one step: the arm's pace, the stage, a pause, a drift.
+
+    Attributes:
+        pace: the fraction of the expert's arm displacement executed (0 during a pause).
+        stage: 1 near contact, 0 in free motion (:func:`contact_stage`).
+        pause: whether the arm holds still (a hesitation).
+        drift: ``[3]`` a displacement added to the arm command (a corrective motion's cause).
+    """
+
+    pace: float
+    stage: int
+    pause: bool
+    drift: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+
 class HumanPace:
-    """The pace and stage of each step of one episode (see the module docstring)."""
+    """The operator of one episode: a :class:`PaceStep` per step (see the module docstring)."""
 
     def __init__(self, settings: DemoSettings, rng: np.random.Generator) -> None:
-        self.settings = settings
+        self.settings, self.rng = settings, rng
         self.periods = rng.uniform(40, 120, size=2)
         self.phases = rng.uniform(0, 2 * math.pi, size=2)
+        self.cruise = float(rng.uniform(*settings.cruise_range))
+        self._paused_until = -1
 
     def smooth(self, step: int) -> float:
         """A smooth random signal in ``[0, 1]``."""
         waves = np.sin(2 * math.pi * step / self.periods + self.phases)
         return float(0.5 + 0.25 * waves.sum())
 
-    def __call__(self, observation: np.ndarray, step: int) -> tuple[float, int]:
+    def closeness(self, observation: np.ndarray) -> float:
+        """0 beyond ``free_radius`` of the object or goal, 1 within ``contact_radius``."""
         s = self.settings
         distance = float(contact_distance(observation))
+        return float(np.clip((s.free_radius - distance) / (s.free_radius - s.contact_radius), 0, 1))
+
+    def __call__(self, observation: np.ndarray, step: int) -> PaceStep:
+        s = self.settings
         stage = int(contact_stage(observation, s.free_radius))
         if s.pace_model == "none":
-            return 1.0, stage
+            return PaceStep(1.0, stage, False)
         if s.pace_model == "random":
-            return s.pace_min + (1 - s.pace_min) * self.smooth(step), stage
-        closeness = (distance - s.contact_radius) / (s.free_radius - s.contact_radius)
-        variation = 0.8 + 0.2 * self.smooth(step)
-        return s.pace_min + (1 - s.pace_min) * float(np.clip(closeness, 0, 1)) * variation, stage
+            return PaceStep(s.pace_min + (1 - s.pace_min) * self.smooth(step), stage, False)
+        closeness = self.closeness(observation)
+        if s.pace_model == "contact":
+            variation = 0.8 + 0.2 * self.smooth(step)
+            pace = s.pace_min + (1 - s.pace_min) * (1 - closeness) * variation
+            return PaceStep(pace, stage, False)
+        # human: the draws happen every step in a fixed order, so that an episode is a pure
+        # function of its seed
+        pause_draw, length = self.rng.random(), int(self.rng.integers(2, 7))
+        jitter, drift_draw = self.rng.uniform(0.5, 1.5), self.rng.random()
+        direction = self.rng.normal(size=3)
+        near = closeness > 0
+        if near and step > self._paused_until and pause_draw < s.pause_rate:
+            self._paused_until = step + length - 1
+        if step <= self._paused_until:
+            return PaceStep(0.0, stage, True)
+        free_pace = self.cruise * (0.9 + 0.2 * self.smooth(step))
+        pace = (1 - closeness) * free_pace + closeness * s.pace_min * jitter
+        drift = (0.0, 0.0, 0.0)
+        if near and drift_draw < s.correction_rate:
+            drift = tuple(s.correction * direction / np.linalg.norm(direction))
+        return PaceStep(float(pace), stage, False, drift)
+
+
+class ScriptedExpert:
+    """Meta-World's scripted expert for ``task`` at full speed, as a policy.
+
+    Reads ``"observation"`` ``[39]`` and writes ``"action"`` ``[4]``: the expert's action
+    clipped to ``[-1, 1]`` (its gains overshoot the bound, which Meta-World clips anyway).
+    The collectors slow it down; evaluated as it is, it is the fastest demonstrated motion,
+    the reference that a sped-up policy's Len is measured against.
+
+    Examples:
+        >>> from autospeed_rl.envs.metaworld import MetaWorldEnv
+        >>> env = MetaWorldEnv("reach-v3")
+        >>> env.set_seed(0)
+        >>> env.rollout(200, ScriptedExpert("reach-v3"))["next", "success"][-1].item()
+        True
+    """
+
+    def __init__(self, task: str) -> None:
+        from metaworld.policies import ENV_POLICY_MAP
+
+        if task not in ENV_POLICY_MAP:
+            raise ValueError(f"no scripted expert for task {task!r} in metaworld.policies.")
+        self.task, self.policy = task, ENV_POLICY_MAP[task]()
+
+    def action(self, observation: np.ndarray) -> np.ndarray:
+        """``[4]`` float64: the clipped expert action at a state ``[39]``."""
+        return np.clip(np.asarray(self.policy.get_action(observation), dtype=np.float64), -1, 1)
+
+    def __call__(self, tensordict: TensorDictBase) -> TensorDictBase:
+        observation = tensordict.get("observation").detach().cpu().numpy().astype(np.float64)
+        return tensordict.set("action", torch.as_tensor(self.action(observation)).float())
 
 
 def collect_metaworld(
@@ -140,7 +260,8 @@ def collect_metaworld(
 
     ``out_dir/buffer`` is a replay buffer on disk (``LazyMemmapStorage``), one row per step:
     ``observation`` [39], ``action`` [4] (what was executed), ``task`` [1], ``episode``,
-    ``step``, ``stage``, ``pace``, ``("next", "done")`` [1] (True on each episode's last step)
+    ``step``, ``stage``, ``pace``, ``pause``, ``("next", "done")`` [1] (True on each
+    episode's last step)
     and ``("next", "success")``. ``out_dir/meta.json`` holds the settings, ``attempts`` and
     ``successes`` per task, the action kinds (xyz delta, gripper absolute), the action
     bounds and the counts. Only successful episodes are kept; a task whose expert cannot
@@ -148,21 +269,16 @@ def collect_metaworld(
     written to a temporary folder first and moved into place at the end, so an interrupted
     run leaves nothing half-written; a rerun with the same settings returns the existing data.
     """
-    from metaworld.policies import ENV_POLICY_MAP
-
     from autospeed_rl.envs.metaworld import MetaWorldEnv
 
     out_dir = Path(out_dir)
     if settings_match(out_dir, settings.to_dict()):
         return out_dir
-    unknown = [task for task in settings.tasks if task not in ENV_POLICY_MAP]
-    if unknown:
-        raise ValueError(f"no scripted expert for task {unknown[0]!r} in metaworld.policies.")
+    experts = [ScriptedExpert(task) for task in settings.tasks]  # unknown tasks fail first
 
     def make_recorder(task_id: int, task: str):
         env = MetaWorldEnv(task, task_id=task_id, max_steps=settings.max_steps)
-        expert = ENV_POLICY_MAP[task]()
-        return lambda seed: _run_episode(env, expert, settings, seed)
+        return lambda seed: _run_episode(env, experts[task_id], settings, seed)
 
     data, counts = collect_successes(
         settings, make_recorder, delta_dims=METAWORLD_DELTA_DIMS, progress=progress
@@ -181,22 +297,25 @@ def collect_metaworld(
     return write_demonstrations(data, meta, out_dir)
 
 
-def _run_episode(env, expert, settings: DemoSettings, seed: int) -> TensorDict | None:
+def _run_episode(
+    env, expert: ScriptedExpert, settings: DemoSettings, seed: int
+) -> TensorDict | None:
     """One expert episode at the human pace; None if it does not succeed."""
     pace = HumanPace(settings, np.random.default_rng(seed))
     env.set_seed(seed)
     td = env.reset()
-    columns = {"observation": [], "action": [], "stage": [], "pace": []}
+    columns = {"observation": [], "action": [], "stage": [], "pace": [], "pause": []}
     for step in range(settings.max_steps):
         observation = td["observation"].numpy().astype(np.float64)
-        # The experts' gains overshoot [-1, 1], which Meta-World clips: clip first (what the
-        # arm would do), then slow the displacement down, or the pace would often be lost.
-        action = np.clip(np.asarray(expert.get_action(observation), dtype=np.float64), -1, 1)
-        speed, stage = pace(observation, step)
-        action[:3] *= speed
+        # clipped first (what the arm would do), then slowed down: slowing the unclipped
+        # command would often lose the pace to the clip
+        action = expert.action(observation)
+        operator = pace(observation, step)
+        action[:3] = np.clip(action[:3] * operator.pace + operator.drift, -1, 1)
         td["action"] = torch.as_tensor(action, dtype=torch.float32)
         td = env.step(td)
-        for key, value in zip(columns, (observation, action, stage, speed), strict=True):
+        values = (observation, action, operator.stage, operator.pace, operator.pause)
+        for key, value in zip(columns, values, strict=True):
             columns[key].append(value)
         if td["next", "success"].item():
             length = step + 1
@@ -210,6 +329,7 @@ def _run_episode(env, expert, settings: DemoSettings, seed: int) -> TensorDict |
                     "step": torch.arange(length),
                     "stage": torch.as_tensor(columns["stage"]),
                     "pace": torch.as_tensor(columns["pace"]).float(),
+                    "pause": torch.as_tensor(columns["pause"]),
                     ("next", "done"): done,
                     ("next", "success"): done.clone(),
                 },

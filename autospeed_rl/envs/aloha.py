@@ -19,6 +19,7 @@ __all__ = [
     "OBS_DIM",
     "AlohaEnv",
     "aloha_stage",
+    "pinch_positions",
     "sample_object_poses",
 ]
 
@@ -282,6 +283,11 @@ class AlohaEnv(EnvBase):
             },
             batch_size=[],
         )
+
+
+def pinch_positions(observation: torch.Tensor) -> torch.Tensor:
+    """``[..., 2, 3]``: the left and the right pinch point of ALOHA states ``[..., 48]``."""
+    return torch.stack([observation[..., LEFT_PINCH], observation[..., RIGHT_PINCH]], dim=-2)
 
 
 def aloha_stage(task: str, observation: torch.Tensor) -> torch.Tensor:

@@ -11,9 +11,15 @@ from autospeed_rl.modules.chunk_policy import (
 from autospeed_rl.modules.denoisers import DiTDenoiser, MLPDenoiser, TimeEmbedding
 from autospeed_rl.modules.factory import make_chunk_policy
 from autospeed_rl.modules.generative_heads import DiffusionHead, FlowMatchingHead, beta_schedule
-from autospeed_rl.modules.ratio_head import RatioClassifier, RatioHead
+from autospeed_rl.modules.ratio_head import (
+    RATIO_RULES,
+    RatioClassifier,
+    RatioHead,
+    ratio_from_logits,
+)
 
 __all__ = [
+    "RATIO_RULES",
     "ACTChunkPolicy",
     "ChunkPolicy",
     "DiTDenoiser",
@@ -29,4 +35,5 @@ __all__ = [
     "beta_schedule",
     "make_chunk_policy",
     "observation_stats",
+    "ratio_from_logits",
 ]

@@ -13,14 +13,63 @@ from torchrl.modules import MLP
 from autospeed_rl.keys import FEATURES_KEY, RATIO_KEY, RATIO_LOGITS_KEY
 from autospeed_rl.retiming import check_ratios
 
-__all__ = ["RatioClassifier", "RatioHead"]
+__all__ = ["RATIO_RULES", "RatioClassifier", "RatioHead", "ratio_from_logits"]
+
+#: How the executed ratio is read off the classifier (see :func:`ratio_from_logits`).
+RATIO_RULES = ("argmax", "expected", "quantile")
+
+
+def ratio_from_logits(
+    logits: torch.Tensor, ratios: torch.Tensor, rule: str = "argmax", quantile: float = 0.5
+) -> torch.Tensor:
+    r"""The ratio ``[*B, 1]`` that logits ``[*B, M]`` over the ``M`` ratios call for.
+
+    - ``"argmax"``: the most likely ratio (the paper's);
+    - ``"expected"``: ``sum_m p_m r_m`` with ``p = softmax(logits)``: a regression policy
+      trained on selections that vary between similar states predicts about their mean
+      speed, which this matches;
+    - ``"quantile"``: the smallest ratio whose cumulative probability, over the ratios in
+      increasing order, reaches ``quantile``: a conservative speed for ``quantile < 0.5``.
+
+    Examples:
+        >>> import torch
+        >>> logits = torch.log(torch.tensor([[0.2, 0.3, 0.5]]))
+        >>> ratios = torch.tensor([1.0, 2.0, 3.0])
+        >>> [round(ratio_from_logits(logits, ratios, rule).item(), 4) for rule in RATIO_RULES]
+        [3.0, 2.3, 2.0]
+        >>> ratio_from_logits(logits, ratios, "quantile", quantile=0.2).item()
+        1.0
+    """
+    if rule == "argmax":
+        return ratios[logits.argmax(-1)].unsqueeze(-1)
+    probabilities = logits.softmax(-1)
+    if rule == "expected":
+        return (probabilities * ratios).sum(-1, keepdim=True)
+    if rule == "quantile":
+        order = ratios.argsort()
+        cumulative = probabilities.index_select(-1, order).cumsum(-1)
+        # rounding may leave the total a hair below 1: the last ratio always qualifies
+        cumulative[..., -1] = 1.0
+        first = (cumulative < quantile - 1e-6).sum(-1, keepdim=True)
+        return ratios[order][first]
+    raise ValueError(f"rule must be one of {RATIO_RULES}, got {rule!r}.")
 
 
 class RatioClassifier(nn.Module):
-    """An MLP from features ``[*B, F]`` to logits ``[*B, M]`` and the arg-max ratio ``[*B, 1]``."""
+    """An MLP from features ``[*B, F]`` to logits ``[*B, M]`` and a ratio ``[*B, 1]``.
+
+    ``rule`` and ``quantile`` say how the ratio is read off the logits
+    (:func:`ratio_from_logits`); they are execution settings, free to change after training.
+    """
 
     def __init__(
-        self, in_features: int, ratios: Sequence[float], *, num_cells: Sequence[int] = (128,)
+        self,
+        in_features: int,
+        ratios: Sequence[float],
+        *,
+        num_cells: Sequence[int] = (128,),
+        rule: str = "argmax",
+        quantile: float = 0.5,
     ) -> None:
         super().__init__()
         ratios = check_ratios(ratios)
@@ -31,11 +80,20 @@ class RatioClassifier(nn.Module):
             activation_class=nn.ReLU,
         )
         self.register_buffer("ratios", torch.tensor(ratios))
+        self.set_rule(rule, quantile)
+
+    def set_rule(self, rule: str, quantile: float = 0.5) -> None:
+        """Chooses how the executed ratio is read off the logits (checked here)."""
+        if rule not in RATIO_RULES:
+            raise ValueError(f"rule must be one of {RATIO_RULES}, got {rule!r}.")
+        if not 0 < quantile <= 1:
+            raise ValueError(f"quantile must lie in (0, 1], got {quantile}.")
+        self.rule, self.quantile = rule, float(quantile)
 
     def forward(self, features: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         logits = self.mlp(features)
-        ratio = self.ratios[logits.argmax(-1)].unsqueeze(-1).to(features.dtype)
-        return logits, ratio
+        ratio = ratio_from_logits(logits, self.ratios, self.rule, self.quantile)
+        return logits, ratio.to(features.dtype)
 
 
 class RatioHead(TensorDictModule):
@@ -44,10 +102,12 @@ class RatioHead(TensorDictModule):
     A lightweight classifier over the ``M`` speed ratios of the training set,
     reading a chunk policy's latent features. :class:`~autospeed_rl.objectives.AutoSpeedLoss`
     trains it with cross-entropy towards the selected candidate ``m*``; at execution its
-    arg-max ratio tells :class:`NonlinearTemporalAggregation` how fast the chunk runs.
+    ratio tells :class:`NonlinearTemporalAggregation` how fast the chunk runs: the arg-max
+    class as in the paper, or the expectation or a quantile of the predicted distribution
+    (``rule``, see :func:`ratio_from_logits`; :meth:`set_rule` changes it after training).
 
     Reads ``in_key`` ``[*B, F]``; writes ``logits_key`` ``[*B, M]`` and ``ratio_key``
-    ``[*B, 1]`` (the ratio of the arg-max class, in the features' dtype).
+    ``[*B, 1]`` (in the features' dtype).
 
     Args:
         in_features: the feature size ``F``.
@@ -55,6 +115,8 @@ class RatioHead(TensorDictModule):
 
     Keyword Args:
         num_cells: hidden layer sizes. Defaults to ``(128,)``.
+        rule: ``"argmax"`` (default), ``"expected"`` or ``"quantile"``.
+        quantile: the quantile of ``rule="quantile"``. Defaults to 0.5.
         in_key: defaults to ``"features"``.
         logits_key: defaults to ``("autospeed", "ratio_logits")``.
         ratio_key: defaults to ``("autospeed", "ratio")``.
@@ -74,12 +136,14 @@ class RatioHead(TensorDictModule):
         ratios: Sequence[float],
         *,
         num_cells: Sequence[int] = (128,),
+        rule: str = "argmax",
+        quantile: float = 0.5,
         in_key: NestedKey = FEATURES_KEY,
         logits_key: NestedKey = RATIO_LOGITS_KEY,
         ratio_key: NestedKey = RATIO_KEY,
     ) -> None:
         super().__init__(
-            RatioClassifier(in_features, ratios, num_cells=num_cells),
+            RatioClassifier(in_features, ratios, num_cells=num_cells, rule=rule, quantile=quantile),
             in_keys=[in_key],
             out_keys=[logits_key, ratio_key],
         )
@@ -87,3 +151,7 @@ class RatioHead(TensorDictModule):
     @property
     def ratios(self) -> torch.Tensor:
         return self.module.ratios
+
+    def set_rule(self, rule: str, quantile: float = 0.5) -> None:
+        """Chooses how the executed ratio is read off the logits (:func:`ratio_from_logits`)."""
+        self.module.set_rule(rule, quantile)

@@ -52,8 +52,9 @@ class AutoSpeedLoss(LossModule):
         J_m = \frac{E_m}{w + \log(H r_m)}, \qquad
         m^\star = \arg\min_{m \text{ feasible}} J_m,
 
-    and the policy trains on candidate ``m*`` alone: ``loss_policy = E_{m*}``. The choice
-    carries no gradient. The ratio head, when given, learns to predict ``m*`` from the
+    and the policy trains on candidate ``m*`` alone: ``loss_policy`` is the plain MSE to it
+    over its valid steps (``E_{m*}`` when ``error_space="action"``). The choice carries no
+    gradient. The ratio head, when given, learns to predict ``m*`` from the
     policy's features: ``loss_ratio = ratio_coef * CE(logits, m*)``. With ``ratios=[1.0]``
     this is exactly MSE behaviour cloning on the demonstration: the vanilla baseline
     runs the same code path.
@@ -108,9 +109,18 @@ class AutoSpeedLoss(LossModule):
         horizon: ``H``.
         w: the style constant of the cost (smaller: more aggressive). ``w + log(H r_min)``
             must be > 0.
-        ratio_coef: weight of ``loss_ratio``.
+        ratio_coef: weight of ``loss_ratio``. Its gradient reaches the policy's features: a
+            cross-entropy of about 1 against a policy MSE of about 1e-3 (small action units)
+            then shapes the features for the classifier rather than for the chunk; scale it
+            down, or set ``ratio_detach``.
+        ratio_detach: the ratio head reads the policy's features without passing gradient
+            back (a probe): ``loss_ratio`` then trains the head alone, whatever its scale.
         error_space: ``"action"`` (the paper's raw MSE), ``"unit"`` or ``"path"``: how delta
-            dims are compared, see :func:`~autospeed_rl.objectives.chunk_errors`.
+            dims are compared when selecting, see :func:`~autospeed_rl.objectives.chunk_errors`.
+            The policy then trains on the selected candidate's plain MSE whatever the space
+            (so ``ratios=[1.0]`` is plain behaviour cloning in every space). ``"path"``
+            compares the positions a delta arm reaches, as the paper's MSE compares the
+            absolute positions of a joint-position arm.
         delta_dims: indices of the delta action dims.
         reduction: ``"none"`` | ``"mean"`` | ``"sum"`` over the batch.
         stage: ``"average"`` | ``"select"`` | ``"follow"``. Defaults to ``"select"``.
@@ -175,6 +185,7 @@ class AutoSpeedLoss(LossModule):
         horizon: int,
         w: float = 0.0,
         ratio_coef: float = 1.0,
+        ratio_detach: bool = False,
         error_space: str = "action",
         delta_dims: Sequence[int] | None = None,
         reduction: str = "mean",
@@ -205,6 +216,7 @@ class AutoSpeedLoss(LossModule):
         self.horizon = int(horizon)
         self.w = float(w)
         self.ratio_coef = float(ratio_coef)
+        self.ratio_detach = bool(ratio_detach)
         self.error_space = error_space
         self.delta_dims = None if delta_dims is None else [int(d) for d in delta_dims]
         self.reduction = reduction
@@ -320,7 +332,7 @@ class AutoSpeedLoss(LossModule):
                     )
                 else:
                     loss_policy = score(
-                        chosen, chosen_pad, self.ratios[index].unsqueeze(-1)
+                        chosen, chosen_pad, self.ratios[index].unsqueeze(-1), "action"
                     ).squeeze(-1)
 
         num = len(self._ratio_values)
@@ -348,10 +360,11 @@ class AutoSpeedLoss(LossModule):
 
     def _scorer(
         self, policy_input: TensorDictBase, candidates: torch.Tensor
-    ) -> Callable[[torch.Tensor, torch.Tensor | None, torch.Tensor], torch.Tensor]:
+    ) -> Callable[..., torch.Tensor]:
         """Runs the policy's shared part once and returns ``(candidates, pad, ratios) -> E``.
 
-        Regression: the policy predicts one chunk, compared with each candidate. Generative:
+        Regression: the policy predicts one chunk, compared with each candidate in
+        ``error_space`` (or in the space given as a fourth argument). Generative:
         the features and ONE draw (noise and step / time) per sample, under which the head
         scores any subset of the candidates. Either way the policy's features end up in
         ``policy_input`` for the ratio head.
@@ -362,7 +375,7 @@ class AutoSpeedLoss(LossModule):
             policy_input.set(self.policy.features_key, features)
             noise, step = self.policy.draw(features)
 
-            def generative(chunks, pad, ratios):
+            def generative(chunks, pad, ratios, space=None):
                 return self.policy.candidate_errors(features, chunks, pad, noise, step)
 
             return generative
@@ -376,14 +389,14 @@ class AutoSpeedLoss(LossModule):
                 f"{tuple(candidates.shape[:-3] + candidates.shape[-2:])}."
             )
 
-        def regression(chunks, pad, ratios):
+        def regression(chunks, pad, ratios, space=None):
             return chunk_errors(
                 prediction,
                 chunks,
                 pad,
                 ratios=ratios,
                 delta_dims=self.delta_dims,
-                error_space=self.error_space,
+                error_space=self.error_space if space is None else space,
             )
 
         return regression
@@ -394,6 +407,8 @@ class AutoSpeedLoss(LossModule):
         """The ratio head's logits; frozen (no gradient) in the follow stage."""
         if self.ratio_head is None:
             return None
+        if self.ratio_detach:
+            policy_output = policy_output.detach()
         frozen = torch.no_grad() if self.stage == "follow" else contextlib.nullcontext()
         with self.ratio_head_params.to_module(self.ratio_head), frozen:
             logits = self.ratio_head(policy_output).get(self.tensor_keys.ratio_logits)

@@ -37,6 +37,7 @@ def aggregate_step(
     order: torch.Tensor | tuple[torch.Tensor, torch.Tensor] | None = None,
     path_coefficients: torch.Tensor | None = None,
     is_delta: torch.Tensor | None = None,
+    speed_limits: tuple[torch.Tensor, torch.Tensor] | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     r"""One control step of NTA over ``K`` stored chunks of ``N`` independent envs.
 
@@ -46,9 +47,11 @@ def aggregate_step(
     ``exp(-decay * i_c)``, ``i_c`` its rank among the contributing chunks, oldest first
     (ACT's weighting). Absolute dims execute the weighted mean of ``C_c(k_c)``, the DCT
     interpolant of the chunk at ``k_c``; the executed speed is the weighted mean ratio
-    ``rho``; delta dims execute the weighted mean of the path increments
-    ``X_c(k_c + rho / r_c) - X_c(k_c)`` of the chunks whose increment stays on their path
-    (``k_c + rho / r_c <= H``), ``X_c`` being the DCT interpolant of ``[0, cumsum(C_c)]``.
+    ``rho`` (clamped to ``speed_limits`` when given); delta dims execute the weighted mean of
+    the path increments ``X_c(k_c + rho / r_c) - X_c(k_c)`` of the chunks whose increment
+    stays on their path (``k_c + rho / r_c <= H``), ``X_c`` being the DCT interpolant of
+    ``[0, cumsum(C_c)]``. A ``rho`` below the chunks' ratios executes them slower than they
+    were predicted: each covers less of its path per step.
 
     Args:
         coefficients: ``[N, K, H, D]`` DCT-II coefficients of each chunk along time
@@ -64,6 +67,7 @@ def aggregate_step(
         path_coefficients: ``[N, K, H + 1, D]`` DCT-II coefficients of each chunk's path
             ``[0, cumsum(chunk)]`` (needed with delta dims).
         is_delta: ``[D]`` bool, the delta dims.
+        speed_limits: ``([N], [N])`` the lowest and highest executed speed of each env.
 
     All floating inputs share one dtype (NTA uses float64).
 
@@ -90,6 +94,8 @@ def aggregate_step(
     covered = total[..., 0] > 0
     weights = weights / total.clamp_min(torch.finfo(weights.dtype).tiny)
     speed = (weights * ratios).sum(-1)
+    if speed_limits is not None:
+        speed = torch.minimum(torch.maximum(speed, speed_limits[0]), speed_limits[1])
 
     index = index.clamp(0, horizon - 1)  # uncovered slots have zero weight: keep them in range
     # sum_c w_c B(k_c) C_c as one [N, 1, K H] x [N, K H, D] product
@@ -173,6 +179,10 @@ class NonlinearTemporalAggregation(Transform):
         action_key: the base env's action. Defaults to ``"action"``.
         ratio_range: the bounds of the ratio spec (what ``rand_action`` draws). Defaults
             to ``(0.25, 4.0)``.
+        max_speed_change: the most the executed speed ``rho`` may change from one control
+            step to the next (None: unbounded, the paper's NTA). A ratio head that jumps
+            between far-apart ratios then ramps the robot's speed instead of jerking it;
+            the first step of an episode is not bounded.
 
     Examples:
         >>> import torch
@@ -211,6 +221,7 @@ class NonlinearTemporalAggregation(Transform):
         progress_key: NestedKey | None = PROGRESS_KEY,
         action_key: NestedKey = ACTION_KEY,
         ratio_range: tuple[float, float] = (0.25, 4.0),
+        max_speed_change: float | None = None,
     ) -> None:
         if int(horizon) != horizon or horizon < 1:
             raise ValueError(f"horizon must be an integer >= 1, got {horizon}.")
@@ -221,6 +232,8 @@ class NonlinearTemporalAggregation(Transform):
             raise ValueError(f"window must be >= 1, got {window}.")
         if not 0 < ratio_range[0] < ratio_range[1]:
             raise ValueError(f"ratio_range must satisfy 0 < low < high, got {ratio_range}.")
+        if max_speed_change is not None and not max_speed_change > 0:
+            raise ValueError(f"max_speed_change must be > 0 or None, got {max_speed_change}.")
         in_keys_inv = [chunk_key] + ([ratio_key] if ratio_key is not None else [])
         super().__init__(
             in_keys=[], out_keys=[], in_keys_inv=in_keys_inv, out_keys_inv=[action_key]
@@ -230,6 +243,7 @@ class NonlinearTemporalAggregation(Transform):
         self.chunk_key, self.ratio_key = chunk_key, ratio_key
         self.progress_key, self.action_key = progress_key, action_key
         self.ratio_range = (float(ratio_range[0]), float(ratio_range[1]))
+        self.max_speed_change = None if max_speed_change is None else float(max_speed_change)
         self._history: _History | None = None
 
     # ---- specs -------------------------------------------------------------------------
@@ -317,6 +331,7 @@ class NonlinearTemporalAggregation(Transform):
             order=history.order(),
             path_coefficients=history.path_coefficients,
             is_delta=history.is_delta if history.path_coefficients is not None else None,
+            speed_limits=history.speed_limits(self.max_speed_change),
         )
         history.advance(action, speed, covered)
         tensordict.set(
@@ -400,7 +415,8 @@ class NonlinearTemporalAggregation(Transform):
     def __repr__(self) -> str:
         return (
             f"{type(self).__name__}(horizon={self.horizon}, decay={self.decay}, "
-            f"window={self.window}, delta_dims={self.delta_dims})"
+            f"window={self.window}, delta_dims={self.delta_dims}, "
+            f"max_speed_change={self.max_speed_change})"
         )
 
 
@@ -440,6 +456,7 @@ class _History:
         self._orders: dict[int, tuple[torch.Tensor, torch.Tensor]] = {}
         self.progress = torch.zeros(num, dtype=f64, device=device)
         self.last = torch.zeros(num, dims, dtype=f64, device=device)
+        self.speed = torch.zeros(num, dtype=f64, device=device)  # the last executed speed
         self.has_last = torch.zeros(num, dtype=torch.bool, device=device)
         # The newest chunk and ratio of each env, to recognise them when a rollout carries
         # them over (NaN: none yet). Kept across resets, so that a chunk from before a reset
@@ -494,6 +511,14 @@ class _History:
             self.newest = torch.where(fresh[:, None, None], chunk, self.newest)
             self.newest_ratio = torch.where(fresh, ratio, self.newest_ratio)
 
+    def speed_limits(self, change: float | None) -> tuple[torch.Tensor, torch.Tensor] | None:
+        """``([N], [N])``: the last executed speed ``-+ change`` (unbounded before a step)."""
+        if change is None:
+            return None
+        unbounded = torch.full_like(self.speed, math.inf)
+        low = torch.where(self.has_last, self.speed - change, -unbounded)
+        return low, torch.where(self.has_last, self.speed + change, unbounded)
+
     def order(self) -> tuple[torch.Tensor, torch.Tensor]:
         """``[K]`` slot indices oldest first (the cursor's slot is the oldest), and inverse."""
         order = self._orders.get(self.cursor)
@@ -506,10 +531,11 @@ class _History:
     def advance(self, action: torch.Tensor, speed: torch.Tensor, covered: torch.Tensor) -> None:
         """Executes a step: uncovered envs hold (absolute dims) or stay still (delta dims)."""
         if covered.all():  # the usual case, without the masking
-            self.last = action
+            self.last, self.speed = action, speed
             self.progress += speed
         else:
             held = torch.where(self.is_delta, 0.0, self.last)
             self.last = torch.where(covered.unsqueeze(-1), action, held)
+            self.speed = torch.where(covered, speed, self.speed)
             self.progress += torch.where(covered, speed, 0.0)
         self.has_last.fill_(True)

@@ -12,8 +12,8 @@ data:
   source: metaworld     # metaworld | aloha (scripted experts) | imported (data.dir as is)
   dir: ${out_dir}/data
   num_demos: 20          # per task
-  pace_model: contact    # none | random | contact
-  pace_min: 0.4
+  pace_model: human      # none | random | contact | human
+  pace_min: 0.15         # the pace near contact (human, contact) or the lowest (random)
   max_steps: 500
 
 model:
@@ -28,6 +28,7 @@ autospeed:
   ratios: [0.8, 1.0, 1.2, 1.4, 1.6, 1.8, 2.0, 2.2]
   w: 0.0
   ratio_coef: 1.0
+  ratio_detach: true     # the ratio head reads the features without reshaping them (README)
   error_space: unit      # Meta-World's xyz are delta dims: compare them at unit speed
   average: 0.2           # three-stage schedule, generative heads only
   follow: 0.2
@@ -42,6 +43,9 @@ train:
 execution:
   window: null           # control steps of chunks aggregated (null: all that cover; 1: newest only)
   decay: 0.01            # ACT's m in exp(-m i)
+  ratio_rule: argmax     # argmax (the paper's) | expected | quantile (ratio_quantile)
+  ratio_quantile: 0.5
+  max_speed_change: null # NTA's bound on the executed speed's change per step (null: none)
 
 eval:
   episodes: 10           # per task

@@ -1,0 +1,80 @@
+"""The report's speed statistics against loops over the steps, and its files."""
+
+import json
+import math
+
+import numpy as np
+import pytest
+import torch
+from tensordict import TensorDict
+
+from autospeed_rl.eval import EpisodeResult
+from autospeed_rl.report import demonstration_stage_speed, stage_speed, write_report
+
+
+def test_stage_speed_is_the_mean_over_each_stage():
+    speeds = [0.1, 0.3, 0.2, 0.6, 0.5]
+    stages = [0, 0, 1, 1, 1]
+    assert stage_speed(speeds, stages) == pytest.approx({"free": 0.2, "contact": 13 / 30})
+    only_free = stage_speed([1.0, 2.0], [0, 0])
+    assert only_free["free"] == 1.5 and math.isnan(only_free["contact"])
+    with pytest.raises(ValueError, match="must match"):
+        stage_speed([1.0], [0, 1])
+
+
+def test_demonstration_stage_speed_matches_a_loop_over_episodes():
+    generator = torch.Generator().manual_seed(0)
+    lengths, tasks = [5, 3, 7], [0, 1, 1]
+    observation = torch.randn(sum(lengths), 6, generator=generator)
+    stage = torch.randint(0, 2, (sum(lengths),), generator=generator)
+    episode = torch.cat([torch.full((n,), e) for e, n in enumerate(lengths)])
+    task = torch.cat([torch.full((n, 1), t) for t, n in zip(tasks, lengths, strict=True)])
+    rows = TensorDict(
+        {"observation": observation, "stage": stage, "episode": episode, "task": task},
+        [sum(lengths)],
+    )
+    summary = demonstration_stage_speed(rows, ["a", "b"], lambda td: td["observation"][..., :3])
+    by_task = {0: {0: [], 1: []}, 1: {0: [], 1: []}}
+    start = 0
+    for e, n in enumerate(lengths):
+        for t in range(start, start + n - 1):  # the last step has no successor
+            moved = float(np.linalg.norm(observation[t + 1, :3] - observation[t, :3]))
+            by_task[tasks[e]][int(stage[t])].append(moved)
+        start += n
+    for i, name in enumerate(["a", "b"]):
+        assert summary["per_task"][name]["free"] == pytest.approx(np.mean(by_task[i][0]))
+        assert summary["per_task"][name]["contact"] == pytest.approx(np.mean(by_task[i][1]))
+    everything = {s: by_task[0][s] + by_task[1][s] for s in (0, 1)}
+    assert summary["free"] == pytest.approx(np.mean(everything[0]))
+    assert summary["contact"] == pytest.approx(np.mean(everything[1]))
+    assert demonstration_stage_speed(rows.exclude("stage"), ["a", "b"], lambda td: td) is None
+
+
+def episode(seed, success, steps, speed_free, speed_contact):
+    stages = [0] * (steps // 2) + [1] * (steps - steps // 2)
+    speeds = [speed_free if s == 0 else speed_contact for s in stages]
+    return EpisodeResult(
+        seed, success, steps if success else None, steps, [1.0] * steps, stages, speeds
+    )
+
+
+def test_report_speeds_the_claim_and_the_expert_row(tmp_path):
+    results = {
+        "vanilla": {"t": [episode(0, True, 10, 0.01, 0.005), episode(1, True, 12, 0.01, 0.005)]},
+        "autospeed": {"t": [episode(0, True, 6, 0.02, 0.006), episode(1, False, 40, 0.0, 0.0)]},
+        "expert": {"t": [episode(0, True, 4, 0.04, 0.01), episode(1, True, 4, 0.04, 0.01)]},
+    }
+    demonstrations = {"free": 0.01, "contact": 0.004, "per_task": {}}
+    summary = write_report(tmp_path, {}, results, demonstrations=demonstrations)
+    speeds = summary["stage_speed"]
+    # over the successful episodes only: the failed AutoSpeed episode does not count
+    assert speeds["autospeed"] == pytest.approx({"free": 0.02, "contact": 0.006})
+    assert speeds["speedup"] == pytest.approx({"free": 2.0, "contact": 1.2})
+    assert speeds["claim_holds"] is True and speeds["demonstrations"] == demonstrations
+    assert summary["methods"]["expert"]["len"] == 4
+    report = (tmp_path / "report.md").read_text()
+    assert "| expert | 0.0400 | 0.0100 | 4.00 |" in report
+    assert "2.00x in free motion, 1.20x near contact" in report and "claim" in report
+    assert json.loads((tmp_path / "results.json").read_text())["stage_speed"]["claim_holds"]
+    for name in ("hand_speed.png", "ratio_traces.png", "sr_len.png"):
+        assert (tmp_path / name).stat().st_size > 0
