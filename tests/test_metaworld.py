@@ -267,3 +267,19 @@ def test_the_expert_reference_runs_the_evaluation_seeds_at_full_speed():
             assert 0 < max(r.speed_trace) < 0.02  # the mocap moves <= 1 cm per step
     aloha = OmegaConf.merge(cfg, {"env": {"name": "aloha"}})
     assert evaluate_expert(aloha, meta, progress=False) is None
+
+
+def test_the_human_gripper_lags_the_expert_at_the_pace(tmp_path):
+    from autospeed_rl.data.metaworld_demos import ScriptedExpert
+
+    settings = DemoSettings(("push-v3",), 1, "human", 0.15)
+    rows, _ = load_demonstrations(collect_metaworld(settings, tmp_path / "push", progress=False))
+    expert = ScriptedExpert("push-v3")
+    commands = [expert.action(o)[3] for o in rows["observation"].double().numpy()]
+    executed, pace = rows["action"][:, 3].double().numpy(), rows["pace"].double().numpy()
+    gripper = commands[0]
+    for t in range(len(rows)):
+        if t:
+            gripper = gripper + settings.gripper_rate * pace[t] * (commands[t] - gripper)
+        assert executed[t] == pytest.approx(gripper, abs=1e-6)
+    assert len(set(np.round(commands, 3))) > 1  # the expert did close the gripper

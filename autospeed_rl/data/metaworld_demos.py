@@ -4,10 +4,10 @@ Human teleoperators are slow and uneven, and slowest near contact; AutoSpeed's p
 learn from such demonstrations where speeding up is safe. The human-paced modes emulate them
 by scaling the arm displacement of each expert step by a pace, executed in the simulator so
 that the observations stay consistent (the expert, closed loop, simply takes more steps); the
-gripper command is not slowed. ``s(t)`` below is a smooth random signal in ``[0, 1]`` (a sum
-of two slow sinusoids of random period, 40 to 120 steps, and phase) and ``c`` the closeness
-to contact: 0 beyond ``free_radius`` of the object or the goal, rising linearly to 1 at
-``contact_radius``. Pace models:
+gripper command is not slowed but in the ``"human"`` model. ``s(t)`` below is a smooth random
+signal in ``[0, 1]`` (a sum of two slow sinusoids of random period, 40 to 120 steps, and
+phase) and ``c`` the closeness to contact: 0 beyond ``free_radius`` of the object or the
+goal, rising linearly to 1 at ``contact_radius``. Pace models:
 
 - ``"none"``: pace 1 (the expert as it is). The scripted experts saturate the ``[-1, 1]``
   bound in free motion, so no faster demonstration exists there;
@@ -27,7 +27,13 @@ to contact: 0 beyond ``free_radius`` of the object or the goal, rising linearly 
   - *corrective motions* near contact: with probability ``correction_rate`` per step the
     hand drifts by ``correction`` (in action units, 0.1 = 1 mm) in a random direction,
     which the closed-loop expert then corrects: the small, unpredictable motions of fine
-    positioning.
+    positioning;
+  - the gripper at the same pace: its command follows the expert's with a first-order lag,
+    ``g_t = g_{t-1} + gripper_rate pace (e_t - g_{t-1})`` (held in a pause; ``gripper_rate``
+    0.1: the fingers close over about ten steps at full speed). The experts time the
+    gripper for their own full-speed arm: push-v3's starts closing 10 cm above the puck,
+    and with a slowed arm and a full-speed gripper it closed on top of it (4 of 12
+    attempts succeeded; 12 of 12 with the lag).
 
   So the demonstrations are slow and steady where speeding up is safe, and slow and
   unpredictable where precision matters: the property AutoSpeed's composite cost reads
@@ -75,7 +81,12 @@ _HAND, _OBJECT, _GOAL = slice(0, 3), slice(4, 7), slice(36, 39)
 
 @dataclass(frozen=True)
 class DemoSettings:
-    """Everything that determines a demonstration set (a rerun with equal settings reuses it)."""
+    """Everything that determines a demonstration set (a rerun with equal settings reuses it).
+
+    ``pace_model``, ``pace_min``, the radii and the ``"human"`` model's ``cruise_range``,
+    ``pause_rate``, ``correction_rate``, ``correction`` and ``gripper_rate`` are described in
+    the module docstring; ``seed`` seeds both the initial states and the operator of each episode.
+    """
 
     tasks: tuple[str, ...]
     num_demos: int
@@ -89,6 +100,7 @@ class DemoSettings:
     pause_rate: float = 0.03
     correction_rate: float = 0.05
     correction: float = 0.3
+    gripper_rate: float = 0.1
     oversample: int = 1
 
     def __post_init__(self) -> None:
@@ -115,6 +127,8 @@ class DemoSettings:
             )
         if not 0 <= self.correction <= 1:
             raise ValueError(f"correction must lie in [0, 1], got {self.correction}.")
+        if not 0 < self.gripper_rate <= 1:
+            raise ValueError(f"gripper_rate must lie in (0, 1], got {self.gripper_rate}.")
 
     def to_dict(self) -> dict:
         """The settings as recorded in meta.json."""
@@ -305,6 +319,7 @@ def _run_episode(
     env.set_seed(seed)
     td = env.reset()
     columns = {"observation": [], "action": [], "stage": [], "pace": [], "pause": []}
+    gripper = None  # the human operator's gripper command, lagging the expert's
     for step in range(settings.max_steps):
         observation = td["observation"].numpy().astype(np.float64)
         # clipped first (what the arm would do), then slowed down: slowing the unclipped
@@ -312,6 +327,10 @@ def _run_episode(
         action = expert.action(observation)
         operator = pace(observation, step)
         action[:3] = np.clip(action[:3] * operator.pace + operator.drift, -1, 1)
+        if settings.pace_model == "human":
+            rate = settings.gripper_rate * operator.pace
+            gripper = action[3] if gripper is None else gripper + rate * (action[3] - gripper)
+            action[3] = gripper
         td["action"] = torch.as_tensor(action, dtype=torch.float32)
         td = env.step(td)
         values = (observation, action, operator.stage, operator.pace, operator.pause)
