@@ -246,7 +246,7 @@ class ScriptedExpert:
     Examples:
         >>> from autospeed_rl.envs.metaworld import MetaWorldEnv
         >>> env = MetaWorldEnv("reach-v3")
-        >>> env.set_seed(0)
+        >>> _ = env.set_seed(0)
         >>> env.rollout(200, ScriptedExpert("reach-v3"))["next", "success"][-1].item()
         True
     """
