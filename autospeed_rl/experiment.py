@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import json
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import torch
@@ -22,7 +23,7 @@ from tensordict import TensorDict
 from tensordict.nn import TensorDictSequential
 from torchrl.data import RandomSampler, TensorDictReplayBuffer, TensorStorage
 from torchrl.envs import TransformedEnv
-from torchrl.envs.transforms import ActionChunkTransform
+from torchrl.envs.transforms import ActionChunkTransform, Transform
 from torchrl.record.loggers import CSVLogger
 from tqdm import tqdm
 
@@ -265,7 +266,7 @@ def train(cfg: DictConfig, method: str, rows: TensorDict, meta: dict, out_dir: s
         horizon=cfg.model.horizon,
         w=cfg.autospeed.w,
         ratio_coef=cfg.autospeed.ratio_coef,
-        ratio_detach=bool(OmegaConf.select(cfg, "autospeed.ratio_detach", default=False)),
+        ratio_detach=OmegaConf.select(cfg, "autospeed.ratio_detach", default=False),
         error_space=cfg.autospeed.error_space if not policy.is_generative else "action",
         delta_dims=delta_dims_of(meta["action_kinds"]),
     )
@@ -374,19 +375,7 @@ def evaluate_expert(
         return None
     from autospeed_rl.data.metaworld_demos import ScriptedExpert
 
-    results = {}
-    for task_id, task in enumerate(meta["tasks"]):
-        env, probes = make_eval_env(cfg, meta, task_id)
-        results[task] = evaluate(
-            env,
-            ScriptedExpert(task),
-            eval_seeds(cfg, task_id),
-            max_steps=cfg.eval.max_steps,
-            progress_bar=progress,
-            description=f"eval expert {task}",
-            **probes,
-        )
-    return results
+    return _evaluate_tasks(cfg, meta, "expert", ScriptedExpert, progress=progress)
 
 
 def evaluate_checkpoint(
@@ -413,30 +402,48 @@ def evaluate_checkpoint(
         )
     actor = TensorDictSequential(policy, ratio_head) if ratio_head is not None else policy
     actor.eval()
+    window = OmegaConf.select(cfg, "execution.window", default=None)
+
+    def execution():
+        if method == "vanilla" and window is None:
+            return TemporalEnsemble(cfg.model.horizon, decay=cfg.execution.decay)
+        return NonlinearTemporalAggregation.from_meta(
+            meta,
+            cfg.model.horizon,
+            decay=cfg.execution.decay,
+            window=window,
+            ratio_key=None if method == "vanilla" else RATIO_KEY,
+            max_speed_change=OmegaConf.select(cfg, "execution.max_speed_change", default=None),
+        )
+
+    return _evaluate_tasks(
+        cfg, meta, method, lambda task: actor, execution=execution, progress=progress
+    )
+
+
+def _evaluate_tasks(
+    cfg: DictConfig,
+    meta: dict,
+    label: str,
+    policy_for: Callable[[str], Callable],
+    *,
+    execution: Callable[[], Transform] | None = None,
+    progress: bool,
+) -> dict[str, list[EpisodeResult]]:
+    """``{task: episodes}``: ``policy_for(task)`` on :func:`eval_seeds` in :func:`make_eval_env`,
+    through a fresh ``execution()`` transform per task when given."""
     results = {}
     for task_id, task in enumerate(meta["tasks"]):
-        seeds = eval_seeds(cfg, task_id)
-        base, probes = make_eval_env(cfg, meta, task_id)
-        window = OmegaConf.select(cfg, "execution.window", default=None)
-        if method == "vanilla" and window is None:
-            execution = TemporalEnsemble(cfg.model.horizon, decay=cfg.execution.decay)
-        else:
-            execution = NonlinearTemporalAggregation.from_meta(
-                meta,
-                cfg.model.horizon,
-                decay=cfg.execution.decay,
-                window=window,
-                ratio_key=None if method == "vanilla" else RATIO_KEY,
-                max_speed_change=OmegaConf.select(cfg, "execution.max_speed_change", default=None),
-            )
-        env = TransformedEnv(base, execution)
+        env, probes = make_eval_env(cfg, meta, task_id)
+        if execution is not None:
+            env = TransformedEnv(env, execution())
         results[task] = evaluate(
             env,
-            actor,
-            seeds,
+            policy_for(task),
+            eval_seeds(cfg, task_id),
             max_steps=cfg.eval.max_steps,
             progress_bar=progress,
-            description=f"eval {method} {task}",
+            description=f"eval {label} {task}",
             **probes,
         )
     return results

@@ -238,7 +238,7 @@ def test_the_error_space_selects_and_the_policy_trains_on_plain_mse(space):
             plain.append((prediction[b] - candidates[b, m])[valid].pow(2).mean().item())
         chosen = int(torch.tensor(costs).argmin())
         assert out["selected_index"][b].item() == chosen
-        out_b = loss_fn.__class__(
+        out_b = AutoSpeedLoss(
             StubPolicy(prediction[b : b + 1]),
             ratios=RATIOS,
             horizon=H,
@@ -268,3 +268,5 @@ def test_a_detached_ratio_head_trains_itself_and_leaves_the_policy_alone():
     assert any(g is not None and g.abs().sum() > 0 for g in head_grad)
     policy_grad, _ = gradients()  # attached: the classifier's loss reaches the features
     assert any(g is not None and g.abs().sum() > 0 for g in policy_grad)
+    with pytest.raises(ValueError, match="ratio_detach"):
+        AutoSpeedLoss(policy, ratios=RATIOS, horizon=H, ratio_detach="yes")

@@ -14,7 +14,7 @@ goal, rising linearly to 1 at ``contact_radius``. Pace models:
 - ``"random"``: ``pace_min + (1 - pace_min) s(t)``;
 - ``"contact"``: ``pace_min + (1 - pace_min)(1 - c)(0.8 + 0.2 s(t))``: a deterministic
   slow-down near contact;
-- ``"human"`` (the Meta-World configs' default), what a teleoperator does:
+- ``"human"`` (make demo's default), what a teleoperator does:
 
   - in free motion, a *cruise pace* ``v`` drawn per episode in ``cruise_range`` (0.35 to
     0.55 of the expert's step): an operator moves well below the robot's limit, steadily
@@ -32,8 +32,7 @@ goal, rising linearly to 1 at ``contact_radius``. Pace models:
     ``g_t = g_{t-1} + gripper_rate pace (e_t - g_{t-1})`` (held in a pause; ``gripper_rate``
     0.1: the fingers close over about ten steps at full speed). The experts time the
     gripper for their own full-speed arm: push-v3's starts closing 10 cm above the puck,
-    and with a slowed arm and a full-speed gripper it closed on top of it (4 of 12
-    attempts succeeded; 12 of 12 with the lag).
+    and with a slowed arm and a full-speed gripper it closes on top of it.
 
   So the demonstrations are slow and steady where speeding up is safe, and slow and
   unpredictable where precision matters: the property AutoSpeed's composite cost reads
@@ -193,6 +192,7 @@ class HumanPace:
         self.phases = rng.uniform(0, 2 * math.pi, size=2)
         self.cruise = float(rng.uniform(*settings.cruise_range))
         self._paused_until = -1
+        self._gripper: float | None = None
 
     def smooth(self, step: int) -> float:
         """A smooth random signal in ``[0, 1]``."""
@@ -233,6 +233,20 @@ class HumanPace:
         if near and drift_draw < s.correction_rate:
             drift = tuple(s.correction * direction / np.linalg.norm(direction))
         return PaceStep(float(pace), stage, False, drift)
+
+    def gripper(self, command: float, operator: PaceStep) -> float:
+        """The gripper command the operator issues for the expert's ``command`` this step.
+
+        ``"human"``: a first-order lag at the step's pace (see the module docstring); the
+        other models issue the expert's command.
+        """
+        if self.settings.pace_model != "human":
+            return command
+        if self._gripper is None:
+            self._gripper = command
+        rate = self.settings.gripper_rate * operator.pace
+        self._gripper += rate * (command - self._gripper)
+        return self._gripper
 
 
 class ScriptedExpert:
@@ -319,7 +333,6 @@ def _run_episode(
     env.set_seed(seed)
     td = env.reset()
     columns = {"observation": [], "action": [], "stage": [], "pace": [], "pause": []}
-    gripper = None  # the human operator's gripper command, lagging the expert's
     for step in range(settings.max_steps):
         observation = td["observation"].numpy().astype(np.float64)
         # clipped first (what the arm would do), then slowed down: slowing the unclipped
@@ -327,10 +340,7 @@ def _run_episode(
         action = expert.action(observation)
         operator = pace(observation, step)
         action[:3] = np.clip(action[:3] * operator.pace + operator.drift, -1, 1)
-        if settings.pace_model == "human":
-            rate = settings.gripper_rate * operator.pace
-            gripper = action[3] if gripper is None else gripper + rate * (action[3] - gripper)
-            action[3] = gripper
+        action[3] = pace.gripper(action[3], operator)
         td["action"] = torch.as_tensor(action, dtype=torch.float32)
         td = env.step(td)
         values = (observation, action, operator.stage, operator.pace, operator.pause)

@@ -110,9 +110,9 @@ class AutoSpeedLoss(LossModule):
         w: the style constant of the cost (smaller: more aggressive). ``w + log(H r_min)``
             must be > 0.
         ratio_coef: weight of ``loss_ratio``. Its gradient reaches the policy's features: a
-            cross-entropy of about 1 against a policy MSE of about 1e-3 (small action units)
-            then shapes the features for the classifier rather than for the chunk; scale it
-            down, or set ``ratio_detach``.
+            cross-entropy of order 1 beside a policy MSE orders of magnitude smaller (small
+            action units) then shapes the features for the classifier rather than for the
+            chunk; scale it down, or set ``ratio_detach``.
         ratio_detach: the ratio head reads the policy's features without passing gradient
             back (a probe): ``loss_ratio`` then trains the head alone, whatever its scale.
         error_space: ``"action"`` (the paper's raw MSE), ``"unit"`` or ``"path"``: how delta
@@ -216,7 +216,9 @@ class AutoSpeedLoss(LossModule):
         self.horizon = int(horizon)
         self.w = float(w)
         self.ratio_coef = float(ratio_coef)
-        self.ratio_detach = bool(ratio_detach)
+        if not isinstance(ratio_detach, bool):
+            raise ValueError(f"ratio_detach must be True or False, got {ratio_detach!r}.")
+        self.ratio_detach = ratio_detach
         self.error_space = error_space
         self.delta_dims = None if delta_dims is None else [int(d) for d in delta_dims]
         self.reduction = reduction
