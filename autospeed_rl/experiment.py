@@ -259,6 +259,12 @@ def train(cfg: DictConfig, method: str, rows: TensorDict, meta: dict, out_dir: s
     torch.manual_seed(cfg.seed)
     loc, scale = observation_stats(rows["observation"])
     policy, ratio_head = build_policy(cfg, meta, ratios, loc, scale)
+    if policy.is_generative and cfg.autospeed.error_space != "action":
+        raise ValueError(
+            f"model.head={cfg.model.head!r} scores candidates on its noise or velocity "
+            f"prediction, which autospeed.error_space={cfg.autospeed.error_space!r} does "
+            "not apply to: set autospeed.error_space=action."
+        )
     loss_fn = AutoSpeedLoss(
         policy,
         ratio_head,
@@ -267,7 +273,7 @@ def train(cfg: DictConfig, method: str, rows: TensorDict, meta: dict, out_dir: s
         w=cfg.autospeed.w,
         ratio_coef=cfg.autospeed.ratio_coef,
         ratio_detach=OmegaConf.select(cfg, "autospeed.ratio_detach", default=False),
-        error_space=cfg.autospeed.error_space if not policy.is_generative else "action",
+        error_space=cfg.autospeed.error_space,
         delta_dims=delta_dims_of(meta["action_kinds"]),
     )
     optimizer = torch.optim.AdamW(loss_fn.parameters(), lr=cfg.train.lr, weight_decay=1e-4)
@@ -391,10 +397,17 @@ def evaluate_checkpoint(
     ``"expected"``; ``"quantile"`` with ``execution.ratio_quantile``: how the ratio head's
     output is read, see :func:`~autospeed_rl.modules.ratio_from_logits`) and
     ``execution.max_speed_change`` (NTA's bound on the executed speed's change per step;
-    null: unbounded).
+    null: unbounded). ``model.horizon`` must be the checkpoint's: the aggregation runs the
+    chunks the policy was trained to predict.
     """
     policy, ratio_head, state = load_checkpoint(checkpoint)
     meta, method = state["meta"], state["method"]
+    horizon = int(state["config"]["model"]["horizon"])
+    if cfg.model.horizon != horizon:
+        raise ValueError(
+            f"model.horizon={cfg.model.horizon} but {checkpoint} was trained with "
+            f"model.horizon={horizon}: evaluate it with its own."
+        )
     if ratio_head is not None:
         ratio_head.set_rule(
             OmegaConf.select(cfg, "execution.ratio_rule", default="argmax"),
@@ -406,10 +419,10 @@ def evaluate_checkpoint(
 
     def execution():
         if method == "vanilla" and window is None:
-            return TemporalEnsemble(cfg.model.horizon, decay=cfg.execution.decay)
+            return TemporalEnsemble(horizon, decay=cfg.execution.decay)
         return NonlinearTemporalAggregation.from_meta(
             meta,
-            cfg.model.horizon,
+            horizon,
             decay=cfg.execution.decay,
             window=window,
             ratio_key=None if method == "vanilla" else RATIO_KEY,

@@ -48,6 +48,9 @@ def test_prior_chunk_and_decoder_features():
     tokens = model.transformer_decoder(queries, memory)
     torch.testing.assert_close(out["features"], tokens.mean(1))
     torch.testing.assert_close(model.action_head(tokens), expected)
+    # the hook that caught the tokens lives for one pass: no state, no graph held after it
+    assert not model.transformer_decoder._forward_hooks
+    assert not any(torch.is_tensor(v) for v in vars(policy).values())
 
 
 def test_conditional_loss_is_torchrl_act_loss():

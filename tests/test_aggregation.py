@@ -14,6 +14,7 @@ from autospeed_rl.transforms import NonlinearTemporalAggregation, TemporalEnsemb
 
 H, D = 8, 3
 CHUNK, RATIO, PROGRESS = ("vla_action", "chunk"), ("autospeed", "ratio"), ("autospeed", "progress")
+CHUNK_ID = ("autospeed", "chunk_id")
 
 
 def make_env(transform, *, control="absolute", batch_size=(), max_steps=1000):
@@ -31,7 +32,11 @@ def path(t: torch.Tensor) -> torch.Tensor:
 
 
 class RandomChunks:
-    """A policy emitting random chunks every `every` steps, remembering what it emitted."""
+    """A policy emitting random chunks every `every` steps, remembering what it emitted.
+
+    It numbers its chunks (1, 2, ...): the rollout carries the last one, with its number,
+    into the steps it skips.
+    """
 
     def __init__(self, batch=(), every=1, ratio=None, seed=0):
         self.batch, self.every, self.ratio = tuple(batch), every, ratio
@@ -42,6 +47,7 @@ class RandomChunks:
         if self.step % self.every == 0:
             chunk = 0.5 * torch.randn(*self.batch, H, D, generator=self.gen)
             td.set(CHUNK, chunk)
+            td.set(CHUNK_ID, torch.full((*self.batch, 1), len(self.issued) + 1))
             if self.ratio is not None:
                 td.set(RATIO, torch.full((*self.batch, 1), self.ratio))
             self.issued[self.step] = chunk
@@ -343,3 +349,49 @@ def test_a_bounded_speed_executes_delta_chunks_slower_along_their_path():
     increments = path(tau[1:]) - path(tau[:-1])  # still on the path, at the executed speed
     error = (rollout["next", "executed_action"].double() - increments).abs().max().item()
     assert error < 2e-3, error
+
+
+@pytest.mark.parametrize("numbered", [False, True])
+def test_a_chunk_reissued_by_a_deterministic_policy_is_stored_each_time(numbered):
+    # the same values every step (an unchanged observation): each is a new chunk, whether
+    # unnumbered or numbered 1, 2, ...; only a carried-over number marks a repeat
+    chunk = torch.linspace(-0.5, 0.5, H * D).view(H, D)
+    env = make_env(TemporalEnsemble(H, decay=0.1))
+    count = iter(range(1, 100))
+
+    def same_chunk(td):
+        td.set(CHUNK, chunk.clone())
+        return td.set(CHUNK_ID, torch.tensor([next(count)])) if numbered else td
+
+    rollout = env.rollout(12, same_chunk, break_when_any_done=False)
+    expected = act_temporal_ensemble(dict.fromkeys(range(12), chunk.numpy()), 12, 0.1)
+    np.testing.assert_allclose(rollout["next", "executed_action"].numpy(), expected, atol=1e-6)
+
+
+def test_bad_chunk_numbers_are_named():
+    env = make_env(NonlinearTemporalAggregation(H))
+    good = {"vla_action/chunk": torch.zeros(H, D), "autospeed/ratio": torch.ones(1)}
+    for bad in (torch.tensor([-1]), torch.tensor([1.0])):
+        with pytest.raises(ValueError, match="chunk_id.*integers >= 0"):
+            bad_step(env, **good, **{"autospeed/chunk_id": bad})
+    with pytest.raises(ValueError, match=r"chunk_id.*\(1,\), got \(2,\)"):
+        bad_step(env, **good, **{"autospeed/chunk_id": torch.tensor([1, 2])})
+
+
+def test_the_history_is_buffers_and_a_clone_starts_fresh():
+    transform = NonlinearTemporalAggregation(H, delta_dims=[0])
+    env = make_env(transform, batch_size=[2])
+    env.rollout(5, RandomChunks(batch=[2], ratio=1.5, seed=1), break_when_any_done=False)
+    buffers = dict(transform.named_buffers())
+    assert buffers and all(name.startswith("_history.") for name in buffers)
+    assert transform.state_dict() == {}  # run-time state, never saved
+    before = {name: value.clone() for name, value in buffers.items()}
+
+    # the clone runs on another batch size, and the original's history stays as it was
+    clone = transform.clone()
+    assert not dict(clone.named_buffers())
+    other = make_env(clone, batch_size=[3])
+    rollout = other.rollout(4, RandomChunks(batch=[3], ratio=1.0, seed=2))
+    assert rollout["next", "executed_action"].shape == (3, 4, D)
+    for name, value in transform.named_buffers():
+        torch.testing.assert_close(value, before[name], rtol=0, atol=0)

@@ -270,3 +270,25 @@ def test_a_detached_ratio_head_trains_itself_and_leaves_the_policy_alone():
     assert any(g is not None and g.abs().sum() > 0 for g in policy_grad)
     with pytest.raises(ValueError, match="ratio_detach"):
         AutoSpeedLoss(policy, ratios=RATIOS, horizon=H, ratio_detach="yes")
+
+
+def test_the_candidates_and_the_ratio_head_must_share_the_loss_ratio_set():
+    window = torch.randn(5, SpeedCandidates(RATIOS, H).window_length, D)
+    td = SpeedCandidates(RATIOS, H)(TensorDict({"vla_action": {"chunk": window}}, [5]))
+    torch.testing.assert_close(td["autospeed", "candidate_ratios"], torch.tensor([RATIOS] * 5))
+    td["observation"] = torch.randn(5, 4)
+    policy = StubPolicy(torch.zeros(5, H, D))
+    AutoSpeedLoss(policy, RatioHead(4, RATIOS), ratios=RATIOS, horizon=H)(td)  # one set: fine
+
+    # the same set in another order: the candidates' index m would mean another ratio
+    shuffled = [RATIOS[i] for i in (1, 0, 3, 2)]
+    with pytest.raises(ValueError, match=r"made at the ratios \[1.0, 0.8, 2.0, 1.5\]"):
+        AutoSpeedLoss(policy, ratios=RATIOS, horizon=H)(
+            SpeedCandidates(shuffled, H)(td.exclude("autospeed"))
+        )
+    with pytest.raises(ValueError, match=r"ratio head classifies over the ratios \[1.0, 0.8"):
+        AutoSpeedLoss(policy, RatioHead(4, shuffled), ratios=RATIOS, horizon=H)
+    with pytest.raises(ValueError, match="candidate_ratios.*must be shaped"):
+        AutoSpeedLoss(policy, ratios=RATIOS, horizon=H)(
+            td.clone().set(("autospeed", "candidate_ratios"), torch.ones(5, 1).expand(5, 1))
+        )

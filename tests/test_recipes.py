@@ -51,6 +51,14 @@ def test_collect_train_evaluate_compare(tmp_path):
     assert torch.load(checkpoint, weights_only=True)["step"] == 30
     assert list((out / "autospeed" / "logs").rglob("*.csv"))
 
+    from omegaconf import OmegaConf
+
+    from autospeed_rl.experiment import evaluate_checkpoint
+
+    other_horizon = OmegaConf.merge(OmegaConf.load(CONFIG), {"model": {"horizon": 8}})
+    with pytest.raises(ValueError, match="model.horizon=8 but .* trained with model.horizon=16"):
+        evaluate_checkpoint(other_horizon, checkpoint)
+
     printed = run("evaluate.py", out, "method=autospeed", "train.steps=30")
     assert "SR" in printed
     summary = json.loads((out / "autospeed" / "eval.json").read_text())
@@ -140,3 +148,18 @@ def test_observation_ranges_select_the_policy_inputs():
     policy, _ = build_policy(act, {"obs_dim": 8, "action_dim": 2, "tasks": ["t"]}, [1.0])
     assert policy.normalizer.obs_dims == [0, 1, 2, 5, 6]
     assert policy.model.obs_proj.in_features == 5
+
+
+def test_a_generative_head_refuses_a_delta_error_space(tmp_path):
+    from omegaconf import OmegaConf
+    from tensordict import TensorDict
+
+    from autospeed_rl.experiment import train
+
+    cfg = OmegaConf.load(CONFIG)
+    cfg.model.head = "flow"
+    meta = {"obs_dim": 39, "action_dim": 4, "tasks": ["reach-v3"], "action_kinds": ["delta"] * 3}
+    rows = TensorDict({"observation": torch.randn(8, 39)}, [8])
+    with pytest.raises(ValueError, match="autospeed.error_space=action"):
+        train(cfg, "autospeed", rows, meta, tmp_path)
+    assert not (tmp_path / "checkpoint.pt").exists()

@@ -39,12 +39,8 @@ class ACTChunkPolicy(TensorDictModuleBase):
     otherwise never trains directly.
 
     Dropout: the loss scores the candidates with the training-mode prior chunk, so ACT's
-    dropout perturbs the selection itself. On ALOHA Transfer Cube (50 human-paced
-    demonstrations, ``H = 32``, the small size of ``aloha_transfer_cube.yaml``, then reading
-    the joint velocities too) AutoSpeed's training loss after 1000 steps was 0.076 with
-    dropout 0.1 and 0.032 without, its ratio head's accuracy 0.39 and 0.77; but vanilla
-    ACT needs the dropout to generalise (20 episodes: 85% success with 0.1, 5% without), so
-    the configs keep ACT's 0.1.
+    dropout perturbs the selection itself (a noisier choice, a lower ratio-head accuracy);
+    vanilla ACT needs the dropout to generalise, so the configs keep ACT's 0.1.
 
     Observations are normalised by ``obs_loc`` / ``obs_scale``; a multi-task policy
     appends the task's one-hot code to the observation. Actions are not normalised (ACT's
@@ -131,20 +127,22 @@ class ACTChunkPolicy(TensorDictModuleBase):
             dropout=dropout,
             dim_feedforward=dim_feedforward,
         )
-        # ACTModel returns the chunk, not the decoder's tokens the ratio head reads: a hook
-        # keeps them from the very forward pass that made the chunk.
-        self._decoded: torch.Tensor | None = None
-        self.model.transformer_decoder.register_forward_hook(self._keep_decoded)
         self.in_keys = [observation_key] + ([task_key] if self.task_count else [])
         self.out_keys = [chunk_key, features_key]
 
-    def _keep_decoded(self, module, args, output: torch.Tensor) -> None:
-        self._decoded = output
-
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         observation = self._model_input(tensordict)
-        chunk, _, _ = self.model(observation)
-        features = self._decoded.mean(-2).reshape(*observation.shape[:-1], self.feature_dim)
+        # ACTModel returns the chunk, not the decoder's tokens the ratio head reads: a hook
+        # held for this one pass catches them (nothing outlives the call)
+        decoded: list[torch.Tensor] = []
+        hook = self.model.transformer_decoder.register_forward_hook(
+            lambda module, args, output: decoded.append(output)
+        )
+        try:
+            chunk, _, _ = self.model(observation)
+        finally:
+            hook.remove()
+        features = decoded[-1].mean(-2).reshape(*observation.shape[:-1], self.feature_dim)
         tensordict.set(self.chunk_key, chunk)
         tensordict.set(self.features_key, features)
         return tensordict

@@ -17,6 +17,7 @@ from torchrl.objectives.common import LossModule
 
 from autospeed_rl._masks import read_mask
 from autospeed_rl.keys import (
+    CANDIDATE_RATIOS_KEY,
     CANDIDATES_IS_PAD_KEY,
     CANDIDATES_KEY,
     FEASIBLE_KEY,
@@ -84,8 +85,10 @@ class AutoSpeedLoss(LossModule):
     candidate it ranks highest. The ratio head learns ``m*`` in the other two stages.
 
     Reads: the policy's ``in_keys`` (``"observation"``, ...), ``candidates``
-    ``[*B, M, H, D]``, and optionally ``candidates_is_pad`` ``[*B, M, H]`` and
-    ``feasible`` ``[*B, M]`` (absent: all valid / all feasible). The candidates must be
+    ``[*B, M, H, D]``, and optionally ``candidates_is_pad`` ``[*B, M, H]``,
+    ``feasible`` ``[*B, M]`` (absent: all valid / all feasible) and ``candidate_ratios``
+    ``[*B, M]`` (the ratios the candidates were made at: any difference from the loss's
+    own, in value or order, is an error). The candidates must be
     finite everywhere, padding included (SpeedCandidates fills it); what finite values
     padded steps hold never matters. The input tensordict is left unchanged.
 
@@ -159,6 +162,9 @@ class AutoSpeedLoss(LossModule):
                 Default ``("vla_action", "chunk")``.
             ratio_logits (NestedKey): what the ratio head writes ``[*B, M]``.
                 Default ``("autospeed", "ratio_logits")``.
+            candidate_ratios (NestedKey): the ratio of each candidate ``[*B, M]``, as
+                SpeedCandidates writes it; checked against the loss's ratios when present.
+                Default ``("autospeed", "candidate_ratios")``.
         """
 
         candidates: NestedKey = CANDIDATES_KEY
@@ -166,6 +172,7 @@ class AutoSpeedLoss(LossModule):
         feasible: NestedKey = FEASIBLE_KEY
         action_chunk: NestedKey = ACTION_CHUNK_KEY
         ratio_logits: NestedKey = RATIO_LOGITS_KEY
+        candidate_ratios: NestedKey = CANDIDATE_RATIOS_KEY
 
     default_keys = _AcceptedKeys()
 
@@ -223,6 +230,13 @@ class AutoSpeedLoss(LossModule):
         self.delta_dims = None if delta_dims is None else [int(d) for d in delta_dims]
         self.reduction = reduction
         self.convert_to_functional(policy, "policy")
+        head_ratios = getattr(ratio_head, "ratios", None)
+        if torch.is_tensor(head_ratios) and head_ratios.tolist() != self.ratios.tolist():
+            raise ValueError(
+                f"the ratio head classifies over the ratios {_listed(head_ratios)} but the loss "
+                f"was built with {list(ratio_values)}: build both from one ratio set (values "
+                "and order)."
+            )
         if ratio_head is not None:
             self.convert_to_functional(ratio_head, "ratio_head")
         else:
@@ -241,6 +255,7 @@ class AutoSpeedLoss(LossModule):
                 keys.candidates,
                 keys.candidates_is_pad,
                 keys.feasible,
+                keys.candidate_ratios,
             ]
         return self._in_keys
 
@@ -456,6 +471,23 @@ class AutoSpeedLoss(LossModule):
         feasible = read_mask(
             tensordict, keys.feasible, candidates.shape[:-2], fill=True, owner=owner, device=device
         )
+        made_at = tensordict.get(keys.candidate_ratios, default=None)
+        if made_at is not None:
+            expected = candidates.shape[:-2]
+            if made_at.shape != expected:
+                raise ValueError(
+                    f"{owner}: {keys.candidate_ratios!r} must be shaped {tuple(expected)}, got "
+                    f"{tuple(made_at.shape)}."
+                )
+            mismatch = made_at.reshape(-1, num) != self.ratios.to(made_at)
+            if mismatch.any():
+                row = made_at.reshape(-1, num)[mismatch.any(-1)][0]
+                raise ValueError(
+                    f"{owner}: the candidates were made at the ratios {_listed(row)} "
+                    f"({keys.candidate_ratios!r}) but the loss was built with "
+                    f"{list(self._ratio_values)}: build SpeedCandidates and the loss from one "
+                    "ratio set (values and order)."
+                )
         return candidates, pad, feasible
 
     def _reduce(self, value: torch.Tensor) -> torch.Tensor:
@@ -464,3 +496,8 @@ class AutoSpeedLoss(LossModule):
         if self.reduction == "sum":
             return value.sum()
         return value
+
+
+def _listed(ratios: torch.Tensor) -> list[float]:
+    """Ratios as a message prints them (float32 rounding left out)."""
+    return [round(r, 6) for r in ratios.tolist()]

@@ -13,110 +13,14 @@ from torchrl.data.vla import ACTION_CHUNK_KEY, ACTION_KEY
 from torchrl.envs.transforms import Transform
 from torchrl.envs.transforms.utils import _get_reset
 
-from autospeed_rl.keys import PROGRESS_KEY, RATIO_KEY
-from autospeed_rl.retiming import (
-    check_finite,
-    cosine_basis,
-    dct_matrix,
-    delta_dims_of,
-    dims_mask,
-)
+from autospeed_rl.aggregation import aggregate_step
+from autospeed_rl.keys import CHUNK_ID_KEY, PROGRESS_KEY, RATIO_KEY
+from autospeed_rl.retiming import check_finite, dct_matrix, delta_dims_of, dims_mask
 
-__all__ = ["NonlinearTemporalAggregation", "aggregate_step"]
+__all__ = ["NonlinearTemporalAggregation"]
 
-# Fractional indices within this of a chunk's ends still count as covered (float rounding).
-_INDEX_SLACK = 1e-6
-
-
-def aggregate_step(
-    coefficients: torch.Tensor,
-    ratios: torch.Tensor,
-    elapsed: torch.Tensor,
-    *,
-    decay: float,
-    order: torch.Tensor | tuple[torch.Tensor, torch.Tensor] | None = None,
-    path_coefficients: torch.Tensor | None = None,
-    is_delta: torch.Tensor | None = None,
-    speed_limits: tuple[torch.Tensor, torch.Tensor] | None = None,
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    r"""One control step of NTA over ``K`` stored chunks of ``N`` independent envs.
-
-    Chunk ``c`` was issued at progress ``tau_c`` with ratio
-    ``r_c``; ``elapsed = tau_s - tau_c`` (``-inf`` for an empty slot). It contributes at the
-    fractional index ``k_c = elapsed / r_c`` when ``0 <= k_c <= H - 1``, with weight
-    ``exp(-decay * i_c)``, ``i_c`` its rank among the contributing chunks, oldest first
-    (ACT's weighting). Absolute dims execute the weighted mean of ``C_c(k_c)``, the DCT
-    interpolant of the chunk at ``k_c``; the executed speed is the weighted mean ratio
-    ``rho`` (clamped to ``speed_limits`` when given); delta dims execute the weighted mean of
-    the path increments ``X_c(k_c + rho / r_c) - X_c(k_c)`` of the chunks whose increment
-    stays on their path (``k_c + rho / r_c <= H``), ``X_c`` being the DCT interpolant of
-    ``[0, cumsum(C_c)]``. A ``rho`` below the chunks' ratios executes them slower than they
-    were predicted: each covers less of its path per step.
-
-    Args:
-        coefficients: ``[N, K, H, D]`` DCT-II coefficients of each chunk along time
-            (``dct_matrix(H) @ chunk``).
-        ratios: ``[N, K]`` each chunk's ratio.
-        elapsed: ``[N, K]`` progress since each chunk was issued; ``-inf``: no chunk.
-
-    Keyword Args:
-        decay: ACT's ``m`` in ``exp(-m i)``.
-        order: ``[K]`` the slots oldest first, the same for every env (a ring with one
-            cursor), or ``(order, order.argsort())``. Defaults to ``0..K-1``: the slots
-            are in issue order.
-        path_coefficients: ``[N, K, H + 1, D]`` DCT-II coefficients of each chunk's path
-            ``[0, cumsum(chunk)]`` (needed with delta dims).
-        is_delta: ``[D]`` bool, the delta dims.
-        speed_limits: ``([N], [N])`` the lowest and highest executed speed of each env.
-
-    All floating inputs share one dtype (NTA uses float64).
-
-    Returns:
-        ``action`` ``[N, D]``, ``speed`` ``[N]`` (the executed ratio ``rho``) and ``covered``
-        ``[N]`` (False where no chunk covers the step: ``action`` and ``speed`` are 0 there).
-    """
-    # Written for few tensor ops: at one env this runs every control step, and each op's
-    # dispatch costs more than its arithmetic.
-    num, slots, horizon, dims = coefficients.shape
-    half = (horizon - 1) / 2
-    index = elapsed / ratios
-    covers = (index - half).abs() <= half + _INDEX_SLACK
-    # rank = how many covering chunks are older, for the covering ones (the others get
-    # weight 0 whatever their rank)
-    if order is None:
-        rank = covers.cumsum(-1, dtype=elapsed.dtype) - 1
-    else:
-        order, inverse = order if isinstance(order, tuple) else (order, order.argsort())
-        rank = covers.index_select(-1, order).cumsum(-1, dtype=elapsed.dtype) - 1
-        rank = rank.index_select(-1, inverse)
-    weights = covers * torch.exp(-decay * rank)
-    total = weights.sum(-1, keepdim=True)
-    covered = total[..., 0] > 0
-    weights = weights / total.clamp_min(torch.finfo(weights.dtype).tiny)
-    speed = (weights * ratios).sum(-1)
-    if speed_limits is not None:
-        speed = torch.minimum(torch.maximum(speed, speed_limits[0]), speed_limits[1])
-
-    index = index.clamp(0, horizon - 1)  # uncovered slots have zero weight: keep them in range
-    # sum_c w_c B(k_c) C_c as one [N, 1, K H] x [N, K H, D] product
-    basis = cosine_basis(index.unsqueeze(-1), horizon) * weights[..., None, None]
-    action = (
-        basis.view(num, 1, slots * horizon) @ coefficients.reshape(num, slots * horizon, dims)
-    ).squeeze(-2)
-    if is_delta is None or not is_delta.any():
-        return action, speed, covered
-
-    step = speed.unsqueeze(-1) / ratios
-    on_path = covers * (index + step <= horizon + _INDEX_SLACK)
-    path_weights = on_path * weights
-    path_weights = path_weights / path_weights.sum(-1, keepdim=True).clamp_min(
-        torch.finfo(weights.dtype).tiny
-    )
-    ends = torch.stack([index, (index + step).clamp(max=horizon)], dim=-1)  # [N, K, 2]
-    points = cosine_basis(ends, horizon + 1) @ path_coefficients  # [N, K, 2, D]
-    increments = points[..., 1, :] - points[..., 0, :]
-    moved = (path_weights.unsqueeze(-1) * increments).sum(-2)
-    return torch.where(is_delta, moved, action), speed, covered
+# The largest chunk number the input spec admits (what ``rand_action`` draws below).
+_MAX_CHUNK_ID = 2**62
 
 
 class NonlinearTemporalAggregation(Transform):
@@ -154,14 +58,22 @@ class NonlinearTemporalAggregation(Transform):
       :class:`~torchrl.envs.SerialEnv` and :class:`~torchrl.envs.ParallelEnv` (outside or
       inside them).
 
-    A policy may skip steps (query every ``q`` steps): a step whose input has no chunk, or
-    still holds the chunk (and ratio) stored last, value for value (torchrl's rollouts carry
-    action entries over into the next step), stores nothing new and keeps aggregating the
-    stored ones. A step that no stored chunk covers holds: absolute dims repeat the last
+    **New chunks.** A chunk in the input is new, and stored, unless its issue number
+    ``chunk_id_key`` ``[*B, 1]`` says otherwise: a policy that issues a chunk every step
+    writes no number (or 0), and every chunk it writes is stored, equal values or not. A
+    policy that skips steps (queries every ``q`` steps) numbers the chunks it issues from 1
+    on: torchrl's rollouts carry action entries over into the next step's input, so a
+    skipped step still holds the last chunk with its number, and a chunk whose number is
+    the one stored last is not stored again. A step whose input has no chunk stores nothing
+    either. Steps that store nothing keep aggregating the stored chunks. The history (the
+    chunks, their clocks, the numbers) lives in non-persistent buffers of a child module,
+    so it follows ``.to(device)``; ``clone()`` returns a transform with nothing stored.
+
+    A step that no stored chunk covers holds: absolute dims repeat the last
     executed action, delta dims command no motion, and the clock stops. A chunk of the wrong
-    shape, a non-finite chunk, a ratio that is NaN, inf or ``<= 0``, a missing ratio, or no
-    new chunk for an env with nothing stored raise an error naming the key; nothing is
-    executed then.
+    shape, a non-finite chunk, a ratio that is NaN, inf or ``<= 0``, a missing ratio, a
+    negative or non-integer chunk number, or no new chunk for an env with nothing stored
+    raise an error naming the key; nothing is executed then.
 
     Args:
         horizon: the chunk length ``H``.
@@ -175,6 +87,8 @@ class NonlinearTemporalAggregation(Transform):
         delta_dims: indices of the action dims that command displacements.
         chunk_key: defaults to ``("vla_action", "chunk")``.
         ratio_key: defaults to ``("autospeed", "ratio")``; None: every chunk at ratio 1.
+        chunk_id_key: the chunks' issue numbers. Defaults to ``("autospeed", "chunk_id")``;
+            None: every chunk in the input is new.
         progress_key: defaults to ``("autospeed", "progress")``; None: not observed.
         action_key: the base env's action. Defaults to ``"action"``.
         ratio_range: the bounds of the ratio spec (what ``rand_action`` draws). Defaults
@@ -199,7 +113,7 @@ class NonlinearTemporalAggregation(Transform):
         tensor([0., 0.])
         >>> td["next", "autospeed", "progress"]  # the clock ran at the chunk's speed
         tensor([2.])
-        >>> td = env.step(td.exclude("vla_action", "autospeed"))  # no new chunk: k = 2 / 2 = 1
+        >>> td = env.step(td.exclude("vla_action", "autospeed"))  # no chunk: k = 2 / 2 = 1
         >>> td["next", "executed_action"]
         tensor([0.1000, 0.1000])
     """
@@ -218,6 +132,7 @@ class NonlinearTemporalAggregation(Transform):
         delta_dims: Sequence[int] | None = None,
         chunk_key: NestedKey = ACTION_CHUNK_KEY,
         ratio_key: NestedKey | None = RATIO_KEY,
+        chunk_id_key: NestedKey | None = CHUNK_ID_KEY,
         progress_key: NestedKey | None = PROGRESS_KEY,
         action_key: NestedKey = ACTION_KEY,
         ratio_range: tuple[float, float] = (0.25, 4.0),
@@ -234,13 +149,13 @@ class NonlinearTemporalAggregation(Transform):
             raise ValueError(f"ratio_range must satisfy 0 < low < high, got {ratio_range}.")
         if max_speed_change is not None and not max_speed_change > 0:
             raise ValueError(f"max_speed_change must be > 0 or None, got {max_speed_change}.")
-        in_keys_inv = [chunk_key] + ([ratio_key] if ratio_key is not None else [])
+        in_keys_inv = [chunk_key] + [k for k in (ratio_key, chunk_id_key) if k is not None]
         super().__init__(
             in_keys=[], out_keys=[], in_keys_inv=in_keys_inv, out_keys_inv=[action_key]
         )
         self.horizon, self.decay, self.window = int(horizon), float(decay), window
         self.delta_dims = None if delta_dims is None else [int(d) for d in delta_dims]
-        self.chunk_key, self.ratio_key = chunk_key, ratio_key
+        self.chunk_key, self.ratio_key, self.chunk_id_key = chunk_key, ratio_key, chunk_id_key
         self.progress_key, self.action_key = progress_key, action_key
         self.ratio_range = (float(ratio_range[0]), float(ratio_range[1]))
         self.max_speed_change = None if max_speed_change is None else float(max_speed_change)
@@ -261,6 +176,10 @@ class NonlinearTemporalAggregation(Transform):
             low, high = self.ratio_range
             action_spec[self.ratio_key] = Bounded(
                 low, high, shape=(*lead, 1), dtype=base.dtype, device=base.device
+            )
+        if self.chunk_id_key is not None:
+            action_spec[self.chunk_id_key] = Bounded(
+                0, _MAX_CHUNK_ID, shape=(*lead, 1), dtype=torch.int64, device=base.device
             )
         del action_spec[self.action_key]
         input_spec["full_action_spec"] = action_spec
@@ -304,9 +223,10 @@ class NonlinearTemporalAggregation(Transform):
     def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
         batch_shape = tensordict.batch_size
         chunk = tensordict.get(self.chunk_key, default=None)
-        ratio = None
+        ratio = chunk_id = None
         if chunk is not None:
             ratio = self._read_ratio(tensordict, batch_shape)
+            chunk_id = self._read_chunk_id(tensordict, batch_shape)
             self._check_chunk(chunk, batch_shape)
         history = self._history_for(batch_shape, chunk)
         if chunk is None:
@@ -314,14 +234,14 @@ class NonlinearTemporalAggregation(Transform):
         else:
             chunk = chunk.reshape(-1, self.horizon, chunk.shape[-1]).to(torch.float64)
             ratio = torch.ones_like(history.progress) if ratio is None else ratio
-            fresh = history.fresh(chunk, ratio)
+            fresh = history.fresh(chunk_id)
         all_fresh = bool(fresh.all())
         if not all_fresh and (~fresh & ~history.any_stored() & ~history.has_last).any():
             raise KeyError(
                 f"{type(self).__name__}: no new chunk {self.chunk_key!r} came for an env that "
                 "has nothing stored to execute (every episode starts with a chunk)."
             )
-        history.store(chunk, ratio, fresh, all_fresh=all_fresh)
+        history.store(chunk, ratio, chunk_id, fresh, all_fresh=all_fresh)
 
         action, speed, covered = aggregate_step(
             history.coefficients,
@@ -335,27 +255,35 @@ class NonlinearTemporalAggregation(Transform):
         )
         history.advance(action, speed, covered)
         tensordict.set(
-            self.action_key, history.last.to(history.action_dtype).reshape(*batch_shape, -1)
+            self.action_key,
+            history.last.to(history.action_dtype, copy=True).reshape(*batch_shape, -1),
         )
         return tensordict
 
     # ---- internals ---------------------------------------------------------------------
+    def _read_per_env(
+        self, tensordict: TensorDictBase, key: NestedKey, batch_shape: torch.Size
+    ) -> torch.Tensor | None:
+        """``[N]``: the entry ``key`` (one value per env, ``[*B]`` or ``[*B, 1]``), or None."""
+        value = tensordict.get(key, default=None)
+        if value is not None and value.shape not in (batch_shape, (*batch_shape, 1)):
+            raise ValueError(
+                f"{type(self).__name__}: {key!r} must be shaped {(*batch_shape, 1)}, got "
+                f"{tuple(value.shape)}."
+            )
+        return None if value is None else value.reshape(-1)
+
     def _read_ratio(
         self, tensordict: TensorDictBase, batch_shape: torch.Size
     ) -> torch.Tensor | None:
         if self.ratio_key is None:
             return None
-        ratio = tensordict.get(self.ratio_key, default=None)
+        ratio = self._read_per_env(tensordict, self.ratio_key, batch_shape)
         if ratio is None:
             raise KeyError(
                 f"{type(self).__name__}: a chunk came without its ratio {self.ratio_key!r}."
             )
-        if ratio.shape not in (batch_shape, (*batch_shape, 1)):
-            raise ValueError(
-                f"{type(self).__name__}: {self.ratio_key!r} must be shaped "
-                f"{(*batch_shape, 1)}, got {tuple(ratio.shape)}."
-            )
-        ratio = ratio.reshape(-1).to(torch.float64)
+        ratio = ratio.to(torch.float64)
         low, high = (float(x) for x in ratio.aminmax())
         if not (low > 0 and high < math.inf):  # NaN fails both
             raise ValueError(
@@ -363,6 +291,27 @@ class NonlinearTemporalAggregation(Transform):
                 f"{ratio.tolist()}."
             )
         return ratio
+
+    def _read_chunk_id(
+        self, tensordict: TensorDictBase, batch_shape: torch.Size
+    ) -> torch.Tensor | None:
+        if self.chunk_id_key is None:
+            return None
+        chunk_id = self._read_per_env(tensordict, self.chunk_id_key, batch_shape)
+        if chunk_id is None:
+            return None
+        if chunk_id.is_floating_point() or chunk_id.is_complex() or (chunk_id < 0).any():
+            raise ValueError(
+                f"{type(self).__name__}: {self.chunk_id_key!r} must hold integers >= 0 (0: a "
+                f"new chunk, unnumbered), got {chunk_id.tolist()} ({chunk_id.dtype})."
+            )
+        return chunk_id.to(torch.int64)
+
+    def clone(self) -> NonlinearTemporalAggregation:
+        """A copy with nothing stored: its history starts with its first chunk."""
+        copy = super().clone()
+        copy._history = None
+        return copy
 
     def _check_chunk(self, chunk: torch.Tensor, batch_shape: torch.Size) -> None:
         if self._history is not None:
@@ -420,15 +369,16 @@ class NonlinearTemporalAggregation(Transform):
         )
 
 
-class _History:
+class _History(torch.nn.Module):
     """The stored chunks of ``N`` envs over the last ``K`` control steps, and their clocks.
 
     A ring with one cursor for all envs: every control step writes slot ``cursor`` of every
     env, with the env's new chunk or, when it got none, an empty slot (``start = inf``). The
     slots are then in the same chronological order for all envs, which is what lets
-    :func:`aggregate_step` rank chunks by a cumulative sum. Kept in float64 (it is small):
-    with every ratio 1 the interpolant then returns the chunks' own float32 actions to the
-    last bit, as ACT's loop does.
+    :func:`~autospeed_rl.aggregation.aggregate_step` rank chunks by a cumulative sum. Kept
+    in float64 (it is small): with every ratio 1 the interpolant then returns the chunks'
+    own float32 actions to the last bit, as ACT's loop does. The tensors are non-persistent
+    buffers: run-time state that follows the transform's device, never a checkpoint's.
     """
 
     def __init__(
@@ -440,29 +390,34 @@ class _History:
         is_delta: torch.Tensor,
         action_dtype: torch.dtype,
     ) -> None:
+        super().__init__()
         num, device, f64 = batch_shape.numel(), is_delta.device, torch.float64
         self.batch_shape, self.window, self.horizon = batch_shape, window, horizon
-        self.is_delta, self.action_dtype = is_delta, action_dtype
-        self.coefficients = torch.zeros(num, window, horizon, dims, dtype=f64, device=device)
-        self.path_coefficients = (
-            torch.zeros(num, window, horizon + 1, dims, dtype=f64, device=device)
-            if is_delta.any()
-            else None
-        )
-        self.ratios = torch.ones(num, window, dtype=f64, device=device)
-        self.starts = torch.full((num, window), math.inf, dtype=f64, device=device)
+        self.action_dtype = action_dtype
         self.cursor = 0
         # oldest-first slot order for each cursor position, built on first use
         self._orders: dict[int, tuple[torch.Tensor, torch.Tensor]] = {}
-        self.progress = torch.zeros(num, dtype=f64, device=device)
-        self.last = torch.zeros(num, dims, dtype=f64, device=device)
-        self.speed = torch.zeros(num, dtype=f64, device=device)  # the last executed speed
-        self.has_last = torch.zeros(num, dtype=torch.bool, device=device)
-        # The newest chunk and ratio of each env, to recognise them when a rollout carries
-        # them over (NaN: none yet). Kept across resets, so that a chunk from before a reset
-        # never opens the next episode.
-        self.newest = torch.zeros(num, horizon, dims, dtype=f64, device=device)
-        self.newest_ratio = torch.full((num,), math.nan, dtype=f64, device=device)
+        buffers = {
+            "is_delta": is_delta,
+            "coefficients": torch.zeros(num, window, horizon, dims, dtype=f64, device=device),
+            "path_coefficients": (
+                torch.zeros(num, window, horizon + 1, dims, dtype=f64, device=device)
+                if is_delta.any()
+                else None
+            ),
+            "ratios": torch.ones(num, window, dtype=f64, device=device),
+            "starts": torch.full((num, window), math.inf, dtype=f64, device=device),
+            "progress": torch.zeros(num, dtype=f64, device=device),
+            "last": torch.zeros(num, dims, dtype=f64, device=device),
+            "speed": torch.zeros(num, dtype=f64, device=device),  # the last executed speed
+            "has_last": torch.zeros(num, dtype=torch.bool, device=device),
+            # The number of each env's newest chunk (0: unnumbered or none yet), to recognise
+            # it when a rollout carries it over. Kept across resets, so that a chunk from
+            # before a reset never opens the next episode.
+            "newest_id": torch.zeros(num, dtype=torch.int64, device=device),
+        }
+        for name, value in buffers.items():
+            self.register_buffer(name, value, persistent=False)
 
     def any_stored(self) -> torch.Tensor:
         return (self.starts < math.inf).any(-1)
@@ -472,20 +427,17 @@ class _History:
         self.progress[rows] = 0.0
         self.has_last[rows] = False
 
-    def fresh(self, chunk: torch.Tensor, ratio: torch.Tensor) -> torch.Tensor:
-        """``[N]``: which envs got a chunk that is not the one they stored last.
-
-        torchrl's rollouts carry action entries over into the next step's input, so a
-        policy that skips a step leaves its previous chunk in place: equal value for value
-        (and ratio), it is the same chunk, not a new one.
-        """
-        same = (chunk == self.newest).flatten(1).all(-1) & (ratio == self.newest_ratio)
-        return ~same
+    def fresh(self, chunk_id: torch.Tensor | None) -> torch.Tensor:
+        """``[N]``: which envs got a new chunk (unnumbered, or numbered unlike the newest)."""
+        if chunk_id is None:
+            return torch.ones_like(self.has_last)
+        return (chunk_id == 0) | (chunk_id != self.newest_id)
 
     def store(
         self,
         chunk: torch.Tensor | None,
         ratio: torch.Tensor | None,
+        chunk_id: torch.Tensor | None,
         fresh: torch.Tensor,
         *,
         all_fresh: bool,
@@ -505,11 +457,10 @@ class _History:
         self.ratios[:, slot] = ratio
         if all_fresh:  # the usual case, without the masking
             self.starts[:, slot] = self.progress
-            self.newest, self.newest_ratio = chunk, ratio
         else:
             self.starts[:, slot] = torch.where(fresh, self.progress, math.inf)
-            self.newest = torch.where(fresh[:, None, None], chunk, self.newest)
-            self.newest_ratio = torch.where(fresh, ratio, self.newest_ratio)
+        if chunk_id is not None:
+            self.newest_id.copy_(torch.where(fresh, chunk_id, self.newest_id))
 
     def speed_limits(self, change: float | None) -> tuple[torch.Tensor, torch.Tensor] | None:
         """``([N], [N])``: the last executed speed ``-+ change`` (unbounded before a step)."""
@@ -522,7 +473,7 @@ class _History:
     def order(self) -> tuple[torch.Tensor, torch.Tensor]:
         """``[K]`` slot indices oldest first (the cursor's slot is the oldest), and inverse."""
         order = self._orders.get(self.cursor)
-        if order is None:
+        if order is None or order[0].device != self.progress.device:
             order = torch.arange(self.window, device=self.progress.device)
             order = (order + self.cursor) % self.window
             order = self._orders[self.cursor] = (order, order.argsort())
@@ -531,11 +482,12 @@ class _History:
     def advance(self, action: torch.Tensor, speed: torch.Tensor, covered: torch.Tensor) -> None:
         """Executes a step: uncovered envs hold (absolute dims) or stay still (delta dims)."""
         if covered.all():  # the usual case, without the masking
-            self.last, self.speed = action, speed
+            self.last.copy_(action)
+            self.speed.copy_(speed)
             self.progress += speed
         else:
             held = torch.where(self.is_delta, 0.0, self.last)
-            self.last = torch.where(covered.unsqueeze(-1), action, held)
-            self.speed = torch.where(covered, speed, self.speed)
+            self.last.copy_(torch.where(covered.unsqueeze(-1), action, held))
+            self.speed.copy_(torch.where(covered, speed, self.speed))
             self.progress += torch.where(covered, speed, 0.0)
         self.has_last.fill_(True)

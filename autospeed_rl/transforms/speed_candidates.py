@@ -13,7 +13,12 @@ from torchrl.data.vla import ACTION_CHUNK_KEY, ACTION_IS_PAD_KEY
 from torchrl.envs.transforms import Transform
 
 from autospeed_rl._masks import read_mask
-from autospeed_rl.keys import CANDIDATES_IS_PAD_KEY, CANDIDATES_KEY, FEASIBLE_KEY
+from autospeed_rl.keys import (
+    CANDIDATE_RATIOS_KEY,
+    CANDIDATES_IS_PAD_KEY,
+    CANDIDATES_KEY,
+    FEASIBLE_KEY,
+)
 from autospeed_rl.retiming import (
     check_finite,
     check_ratios,
@@ -64,8 +69,10 @@ class SpeedCandidates(Transform):
     interpolated at fractional times).
 
     Shapes: ``in_key`` ``[*B, H0, D]`` and ``pad_key`` ``[*B, H0]`` in;
-    ``out_key`` ``[*B, M, H, D]``, ``candidates_pad_key`` ``[*B, M, H]`` and
-    ``feasible_key`` ``[*B, M]`` out. ``*B`` is any batch shape (for instance
+    ``out_key`` ``[*B, M, H, D]``, ``candidates_pad_key`` ``[*B, M, H]``,
+    ``feasible_key`` ``[*B, M]`` and ``ratios_key`` ``[*B, M]`` (the ratio of each
+    candidate, which :class:`~autospeed_rl.objectives.AutoSpeedLoss` checks against its
+    own) out. ``*B`` is any batch shape (for instance
     ``[B, T]`` after ``ActionChunkTransform`` on ``[B, T]`` slices).
 
     Composition. Append it after ``ActionChunkTransform(transform.window_length)``
@@ -87,6 +94,7 @@ class SpeedCandidates(Transform):
         candidates_pad_key: the candidates' pad mask. Defaults to
             ``("autospeed", "candidates_is_pad")``.
         feasible_key: the feasibility mask. Defaults to ``("autospeed", "feasible")``.
+        ratios_key: the candidates' ratios. Defaults to ``("autospeed", "candidate_ratios")``.
         delta_dims: indices of the action dims that command displacements.
         action_low, action_high: scalar or ``[D]`` action bounds (None: unbounded).
         max_step_change: scalar or ``[D]`` bound on the per-step motion (None: unbounded).
@@ -144,6 +152,7 @@ class SpeedCandidates(Transform):
         out_key: NestedKey = CANDIDATES_KEY,
         candidates_pad_key: NestedKey = CANDIDATES_IS_PAD_KEY,
         feasible_key: NestedKey = FEASIBLE_KEY,
+        ratios_key: NestedKey = CANDIDATE_RATIOS_KEY,
         delta_dims: Sequence[int] | None = None,
         action_low: float | Sequence[float] | torch.Tensor | None = None,
         action_high: float | Sequence[float] | torch.Tensor | None = None,
@@ -161,6 +170,7 @@ class SpeedCandidates(Transform):
         self._pad_key = pad_key
         self._candidates_pad_key = candidates_pad_key
         self._feasible_key = feasible_key
+        self._ratios_key = ratios_key
         self.register_buffer("ratios", torch.tensor(ratio_values))
         for name, value in (
             ("action_low", action_low),
@@ -190,6 +200,10 @@ class SpeedCandidates(Transform):
     @property
     def feasible_key(self) -> NestedKey:
         return self._feasible_key
+
+    @property
+    def ratios_key(self) -> NestedKey:
+        return self._ratios_key
 
     @property
     def window_length(self) -> int:
@@ -245,6 +259,7 @@ class SpeedCandidates(Transform):
         tensordict.set(self.out_key, candidates)
         tensordict.set(self.candidates_pad_key, candidates_pad)
         tensordict.set(self.feasible_key, feasible)
+        tensordict.set(self.ratios_key, self.ratios.expand(*feasible.shape))
         return tensordict
 
     # A data transform: on an env every hook leaves the data alone (as ActionChunkTransform).

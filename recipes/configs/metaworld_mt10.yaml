@@ -1,5 +1,6 @@
 # The full benchmark: MT10, 50 human-paced demonstrations per task, 10 episodes per task.
-# Run once per training seed (seed=0, 1, 2) and head (model.head=mlp | flow | diffusion), and
+# Run once per training seed (seed=0, 1, 2) and head (model.head=mlp | flow | diffusion, the
+# generative two with autospeed.error_space=action: they score noise or velocity), and
 # at both paces (data.pace_model=none data.pace_min=1.0 for the experts' own speed).
 # The pace is `contact`, not make demo's `human`: at the human pace peg-insert-side's scripted
 # expert succeeds in 0 of 10 attempts (4 of 10 with pace_min 0.3), so the collection stops
