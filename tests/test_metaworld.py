@@ -12,7 +12,7 @@ from torchrl.envs.utils import check_env_specs
 pytest.importorskip("metaworld")
 
 from autospeed_rl.data import DemoSettings, HumanPace, collect_metaworld, load_demonstrations  # noqa: E402
-from autospeed_rl.data.metaworld_demos import PaceStep, contact_stage  # noqa: E402
+from autospeed_rl.data.metaworld_demos import PaceStep, contact_stage, lifted  # noqa: E402
 from autospeed_rl.envs.metaworld import MetaWorldEnv  # noqa: E402
 from autospeed_rl.experiment import make_eval_env, training_buffer  # noqa: E402
 
@@ -92,7 +92,7 @@ def test_human_pace_models():
     assert max(abs(a - b) for a, b in zip(paces, paces[1:], strict=False)) < 0.05  # smooth
     none = HumanPace(DemoSettings(("reach-v3",), 1), np.random.default_rng(2))
     assert none(touching, 0) == PaceStep(1.0, 1, False)
-    stages = contact_stage(np.stack([far, touching, halfway]))
+    stages = contact_stage(np.stack([far, touching, halfway]))  # the object at one height
     assert stages.tolist() == [0, 1, 1]
     with pytest.raises(ValueError, match="pace_model"):
         DemoSettings(("reach-v3",), 1, "sloppy", 0.5)
@@ -153,6 +153,53 @@ def test_human_pace_cruise_slowdown_pauses_and_corrections():
         DemoSettings(("reach-v3",), 1, "human", 0.5, cruise_range=(0.35, 0.55))
 
 
+def test_a_carried_object_marks_no_contact():
+    # the hand grasps an object 5 cm away at rest (z = 0.02; the reset state at step 0 is
+    # stale, z = 0), lifts it by 3 cm and carries it to the goal: near contact at the
+    # grasp, free while carrying, near again at the goal
+    goal = [0.5, 0.0, 0.05]
+    path = [([0.0, 0.0, 0.07], [0.0, 0.0, 0.0])]  # step 0: stale object height
+    path += [([0.0, 0.0, 0.07], [0.0, 0.0, 0.02])] * 2  # resting, hand 5 cm above it
+    path += [([0.0, 0.0, 0.025], [0.0, 0.0, 0.025])]  # 0.5 cm up: not carried yet
+    path += [([x, 0.0, 0.05], [x, 0.0, 0.05]) for x in (0.0, 0.2, 0.42)]  # carried
+    path += [([0.3, 0.0, 0.07], [0.0, 0.0, 0.02])]  # set down (back at rest), hand away
+    observations = np.stack([observation_at(hand, obj, goal) for hand, obj in path])
+    expected_carried = [False, False, False, False, True, True, True, False]
+    assert lifted(observations).tolist() == expected_carried
+    # contact: hand within 10 cm of the goal, or of the object where it is not carried
+    hand, obj = observations[:, 0:3], observations[:, 4:7]
+    to_goal = np.linalg.norm(hand - np.array(goal), axis=1)
+    to_object = np.linalg.norm(hand - obj, axis=1)
+    naive = [
+        int(g < 0.1 or (not c and o < 0.1))
+        for g, o, c in zip(to_goal, to_object, expected_carried, strict=True)
+    ]
+    assert naive == [1, 1, 1, 1, 0, 0, 1, 0]
+    assert contact_stage(observations).tolist() == naive
+    assert contact_stage(torch.as_tensor(observations)).tolist() == naive
+    # the operator stages its steps the same way, one at a time
+    for model in ("none", "contact", "human"):
+        operator = HumanPace(DemoSettings(("pick-place-v3",), 1, model, 0.15), np.random.default_rng(0))
+        stages = [operator(o, step).stage for step, o in enumerate(observations)]
+        assert stages == naive, model
+    with pytest.raises(ValueError, match="lift_height"):
+        DemoSettings(("reach-v3",), 1, lift_height=0.0)
+
+
+def test_pick_place_carry_is_free_motion(tmp_path):
+    # a real demonstration: the puck carried through the air is transport, not contact
+    settings = DemoSettings(("pick-place-v3",), 1, "human", 0.15, seed=1)
+    rows, _ = load_demonstrations(collect_metaworld(settings, tmp_path / "data", progress=False))
+    observation = rows["observation"].double().numpy()
+    carried = lifted(observation)
+    near_object = np.linalg.norm(observation[:, 0:3] - observation[:, 4:7], axis=1) < 0.1
+    far_from_goal = np.linalg.norm(observation[:, 0:3] - observation[:, 36:39], axis=1) >= 0.1
+    carry = carried & near_object & far_from_goal
+    assert carry.sum() >= 20  # the hand holds the puck for a stretch away from the goal
+    assert (rows["stage"].numpy()[carry] == 0).all()
+    assert (rows["stage"].numpy()[~carried & near_object] == 1).all()
+
+
 @pytest.fixture(scope="module")
 def demos(tmp_path_factory):
     settings = DemoSettings(("reach-v3", "drawer-close-v3"), 2, "human", 0.15)
@@ -188,8 +235,10 @@ def test_collected_demonstrations(demos):
     assert (rows["pace"][pause] == 0).all() and rows["stage"].unique().tolist() == [0, 1]
     assert rows["pace"][~pause].max() <= 0.55 * 1.3 + 1e-6
     # each row's stage is the one of the observation its action was taken at
-    recomputed = contact_stage(rows["observation"].double().numpy())
-    np.testing.assert_array_equal(rows["stage"].numpy(), recomputed)
+    for e in range(4):
+        mask = episodes == e
+        recomputed = contact_stage(rows["observation"][mask].double().numpy())
+        np.testing.assert_array_equal(rows["stage"][mask].numpy(), recomputed)
 
 
 def test_rerun_reuses_and_changed_settings_rewrite(demos):

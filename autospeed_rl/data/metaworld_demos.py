@@ -40,7 +40,13 @@ goal, rising linearly to 1 at ``contact_radius``. Pace models:
 
 Each step records its stage, ``1`` near contact (hand within ``free_radius`` of the object
 or goal) and ``0`` in free motion, its pace and whether it is a pause, so that the ratios
-and speeds a policy executes can be scored against them. ``oversample`` > 1 resamples each
+and speeds a policy executes can be scored against them. An object lifted more than
+``lift_height`` (1 cm) above where it rested at step 1 is being carried: the hand holds it,
+so its neighbourhood no longer marks contact (the goal's still does), and the carry is
+transport at the cruise pace, as an operator carries a part between the grasp and the place.
+(Without this rule peg-insert-side's whole carry ran at the contact pace and its expert ran
+out of Meta-World's 500 steps; step 1, not the reset, gives the resting height because
+Meta-World's reset observation is stale for some tasks.) ``oversample`` > 1 resamples each
 demonstration that many times as finely (:func:`~autospeed_rl.data.oversample`); a policy
 trained on it needs an env stepping at that rate, which ``MetaWorldEnv`` (80 Hz) is not, so
 evaluation refuses such data.
@@ -68,21 +74,24 @@ __all__ = [
     "collect_metaworld",
     "contact_stage",
     "hand_position",
+    "lifted",
 ]
 
 PACE_MODELS = ("none", "random", "contact", "human")
 #: Meta-World's action: an xyz hand displacement (delta dims) and the gripper (absolute).
 METAWORLD_ACTION_KINDS = ["delta", "delta", "delta", "absolute"]
 METAWORLD_DELTA_DIMS = delta_dims_of(METAWORLD_ACTION_KINDS)
-# Where the state observation keeps the hand, the (first) object and the goal.
-_HAND, _OBJECT, _GOAL = slice(0, 3), slice(4, 7), slice(36, 39)
+# Where the state observation keeps the hand, the (first) object, its height and the goal.
+_HAND, _OBJECT, _OBJECT_Z, _GOAL = slice(0, 3), slice(4, 7), 6, slice(36, 39)
+#: How far above its resting height an object counts as carried (metres).
+LIFT_HEIGHT = 0.01
 
 
 @dataclass(frozen=True)
 class DemoSettings:
     """Everything that determines a demonstration set (a rerun with equal settings reuses it).
 
-    ``pace_model``, ``pace_min``, the radii and the ``"human"`` model's ``cruise_range``,
+    ``pace_model``, ``pace_min``, the radii, ``lift_height`` and the ``"human"`` model's ``cruise_range``,
     ``pause_rate``, ``correction_rate``, ``correction`` and ``gripper_rate`` are described in
     the module docstring; ``seed`` seeds both the initial states and the operator of each episode.
     """
@@ -95,6 +104,7 @@ class DemoSettings:
     max_steps: int = 500
     contact_radius: float = 0.02
     free_radius: float = 0.10
+    lift_height: float = LIFT_HEIGHT
     cruise_range: tuple[float, float] = (0.35, 0.55)
     pause_rate: float = 0.03
     correction_rate: float = 0.05
@@ -111,6 +121,8 @@ class DemoSettings:
             raise ValueError("need at least one task and one demonstration per task.")
         if not 0 <= self.contact_radius < self.free_radius:
             raise ValueError("need 0 <= contact_radius < free_radius.")
+        if not self.lift_height > 0:
+            raise ValueError(f"lift_height must be > 0 metres, got {self.lift_height}.")
         if int(self.oversample) != self.oversample or self.oversample < 1:
             raise ValueError(f"oversample must be an integer >= 1, got {self.oversample}.")
         low, high = self.cruise_range
@@ -152,18 +164,37 @@ def hand_position(observation: np.ndarray | torch.Tensor):
     return observation[..., _HAND]
 
 
-def contact_distance(observation: np.ndarray | torch.Tensor):
-    """``[...]``: the hand's distance to the nearer of the object and the goal."""
+def lifted(observations: np.ndarray | torch.Tensor, lift_height: float = LIFT_HEIGHT):
+    """``[T]`` bool: whether the object of one episode's states ``[T, 39]`` is carried.
+
+    True where the object is more than ``lift_height`` above its height at step 1 (the first
+    state after a physics step); never at step 0.
+    """
+    height = observations[:, _OBJECT_Z]
+    carried = height - height[min(1, len(height) - 1)] > lift_height
+    carried[0] = False
+    return carried
+
+
+def contact_distance(observation: np.ndarray | torch.Tensor, carried):
+    """``[...]``: the hand's distance to the goal, or to the nearer of the object and the goal
+    where the object is not ``carried`` (bool ``[...]``, see :func:`lifted`)."""
     lib = torch if torch.is_tensor(observation) else np
     hand = observation[..., _HAND]
     to_object = lib.linalg.norm(hand - observation[..., _OBJECT], axis=-1)
     to_goal = lib.linalg.norm(hand - observation[..., _GOAL], axis=-1)
-    return lib.minimum(to_object, to_goal)
+    return lib.where(carried, to_goal, lib.minimum(to_object, to_goal))
 
 
-def contact_stage(observation: np.ndarray | torch.Tensor, free_radius: float = 0.10):
-    """``[...]`` stage of Meta-World states ``[..., 39]``: 1 near contact, 0 in free motion."""
-    return (contact_distance(observation) < free_radius) * 1
+def contact_stage(
+    observations: np.ndarray | torch.Tensor,
+    free_radius: float = 0.10,
+    lift_height: float = LIFT_HEIGHT,
+):
+    """``[T]`` stage of one episode's Meta-World states ``[T, 39]``: 1 near contact, 0 in free
+    motion (the hand within ``free_radius`` of the goal, or of an object it does not carry)."""
+    carried = lifted(observations, lift_height)
+    return (contact_distance(observations, carried) < free_radius) * 1
 
 
 @dataclass(frozen=True)
@@ -192,6 +223,7 @@ class HumanPace:
         self.phases = rng.uniform(0, 2 * math.pi, size=2)
         self.cruise = float(rng.uniform(*settings.cruise_range))
         self._paused_until = -1
+        self._rest_height = math.nan
         self._gripper: float | None = None
 
     def smooth(self, step: int) -> float:
@@ -199,20 +231,24 @@ class HumanPace:
         waves = np.sin(2 * math.pi * step / self.periods + self.phases)
         return float(0.5 + 0.25 * waves.sum())
 
-    def closeness(self, observation: np.ndarray) -> float:
-        """0 beyond ``free_radius`` of the object or goal, 1 within ``contact_radius``."""
+    def closeness(self, observation: np.ndarray, step: int) -> float:
+        """0 beyond ``free_radius`` of the goal or an object not carried, 1 within
+        ``contact_radius``; steps must come in order (step 1 gives the resting height)."""
         s = self.settings
-        distance = float(contact_distance(observation))
+        if step == 1:
+            self._rest_height = float(observation[_OBJECT_Z])
+        carried = step >= 1 and observation[_OBJECT_Z] - self._rest_height > s.lift_height
+        distance = float(contact_distance(observation, carried))
         return float(np.clip((s.free_radius - distance) / (s.free_radius - s.contact_radius), 0, 1))
 
     def __call__(self, observation: np.ndarray, step: int) -> PaceStep:
         s = self.settings
-        stage = int(contact_stage(observation, s.free_radius))
+        closeness = self.closeness(observation, step)
+        stage = int(closeness > 0)
         if s.pace_model == "none":
             return PaceStep(1.0, stage, False)
         if s.pace_model == "random":
             return PaceStep(s.pace_min + (1 - s.pace_min) * self.smooth(step), stage, False)
-        closeness = self.closeness(observation)
         if s.pace_model == "contact":
             variation = 0.8 + 0.2 * self.smooth(step)
             pace = s.pace_min + (1 - s.pace_min) * (1 - closeness) * variation

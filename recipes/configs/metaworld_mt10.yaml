@@ -1,10 +1,8 @@
 # The full benchmark: MT10, 50 human-paced demonstrations per task, 10 episodes per task.
 # Run once per training seed (seed=0, 1, 2) and head (model.head=mlp | flow | diffusion, the
-# generative two with autospeed.error_space=action: they score noise or velocity), and
-# at both paces (data.pace_model=none data.pace_min=1.0 for the experts' own speed).
-# The pace is `contact`, not make demo's `human`: at the human pace peg-insert-side's scripted
-# expert succeeds in 0 of 10 attempts (4 of 10 with pace_min 0.3), so the collection stops
-# there (see the README's Meta-World section).
+# generative two with autospeed.error_space=action: they score noise or velocity); for the
+# experts' own speed add data.pace_model=none data.pace_min=1.0. About 15 minutes a seed on
+# 2 CPU cores (README, Meta-World section).
 seed: 0
 out_dir: out/metaworld_mt10/${model.head}-${data.pace_model}-seed${seed}
 progress: true
@@ -18,8 +16,8 @@ data:
   source: metaworld     # metaworld | aloha (scripted experts) | imported (data.dir as is)
   dir: out/metaworld_mt10/data-${data.pace_model}-${data.pace_min}
   num_demos: 50
-  pace_model: contact    # none | random | contact | human (see the header)
-  pace_min: 0.4          # the pace near contact (human, contact) or the lowest (random)
+  pace_model: human      # none | random | contact | human
+  pace_min: 0.15         # the pace near contact (human, contact) or the lowest (random)
   max_steps: 500
 
 model:
@@ -40,7 +38,7 @@ autospeed:
   follow: 0.2
 
 train:
-  steps: 20000
+  steps: 10000
   batch_size: 256
   lr: 3.0e-4
   log_every: 200
