@@ -179,7 +179,9 @@ def test_a_carried_object_marks_no_contact():
     assert contact_stage(torch.as_tensor(observations)).tolist() == naive
     # the operator stages its steps the same way, one at a time
     for model in ("none", "contact", "human"):
-        operator = HumanPace(DemoSettings(("pick-place-v3",), 1, model, 0.15), np.random.default_rng(0))
+        operator = HumanPace(
+            DemoSettings(("pick-place-v3",), 1, model, 0.15), np.random.default_rng(0)
+        )
         stages = [operator(o, step).stage for step, o in enumerate(observations)]
         assert stages == naive, model
     with pytest.raises(ValueError, match="lift_height"):

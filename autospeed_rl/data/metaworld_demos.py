@@ -91,9 +91,10 @@ LIFT_HEIGHT = 0.01
 class DemoSettings:
     """Everything that determines a demonstration set (a rerun with equal settings reuses it).
 
-    ``pace_model``, ``pace_min``, the radii, ``lift_height`` and the ``"human"`` model's ``cruise_range``,
-    ``pause_rate``, ``correction_rate``, ``correction`` and ``gripper_rate`` are described in
-    the module docstring; ``seed`` seeds both the initial states and the operator of each episode.
+    ``pace_model``, ``pace_min``, the radii, ``lift_height`` and the ``"human"`` model's
+    ``cruise_range``, ``pause_rate``, ``correction_rate``, ``correction`` and ``gripper_rate``
+    are described in the module docstring; ``seed`` seeds both the initial states and the
+    operator of each episode.
     """
 
     tasks: tuple[str, ...]
