@@ -37,7 +37,7 @@ from autospeed_rl.modules import (
     observation_stats,
 )
 from autospeed_rl.objectives import AutoSpeedLoss, AutoSpeedSchedule
-from autospeed_rl.retiming import delta_dims_of
+from autospeed_rl.spec import SpeedSpec
 from autospeed_rl.transforms import NonlinearTemporalAggregation, SpeedCandidates, TemporalEnsemble
 
 __all__ = [
@@ -51,9 +51,9 @@ __all__ = [
     "evaluate_expert",
     "load_checkpoint",
     "make_eval_env",
-    "method_ratios",
     "observation_dims",
     "prepare_demonstrations",
+    "speed_spec",
     "train",
     "training_buffer",
 ]
@@ -146,22 +146,24 @@ def make_eval_env(cfg: DictConfig, meta: dict, task_id: int):
     return env, probes
 
 
-def method_ratios(cfg: DictConfig, method: str) -> list[float]:
+def speed_spec(cfg: DictConfig, meta: dict, method: str) -> SpeedSpec:
+    """The :class:`~autospeed_rl.spec.SpeedSpec` of ``method`` on a dataset: ``model.horizon``,
+    ``autospeed.w``, the dataset's action layout and the ratios (vanilla: ``[1.0]``;
+    AutoSpeed: ``autospeed.ratios``)."""
     if method not in METHODS:
         raise ValueError(f"method must be one of {METHODS}, got {method!r}.")
-    return [1.0] if method == "vanilla" else [float(r) for r in cfg.autospeed.ratios]
+    ratios = [1.0] if method == "vanilla" else list(cfg.autospeed.ratios)
+    return SpeedSpec.from_meta(meta, ratios=ratios, horizon=cfg.model.horizon, w=cfg.autospeed.w)
 
 
-def training_buffer(
-    rows: TensorDict, meta: dict, ratios: list[float], cfg: DictConfig
-) -> TensorDictReplayBuffer:
+def training_buffer(rows: TensorDict, spec: SpeedSpec, batch_size: int) -> TensorDictReplayBuffer:
     """Demonstration steps with their future windows; sampling yields the M candidates.
 
     The windows are gathered once over the whole flat dataset: ``ActionChunkTransform``
     cuts them at the episode ends that ``("next", "done")`` marks, so no window crosses
     into the next episode.
     """
-    candidates = SpeedCandidates.from_meta(meta, ratios, cfg.model.horizon)
+    candidates = SpeedCandidates.from_spec(spec)
     # "stage" is only known for scripted demonstrations; it is kept for diagnostics.
     kept = [key for key in ("observation", "task", "stage") if key in rows.keys()]
     flat = rows.select(*kept, "action", ("next", "done")).unsqueeze(0)
@@ -170,7 +172,7 @@ def training_buffer(
     return TensorDictReplayBuffer(
         storage=TensorStorage(data),
         sampler=RandomSampler(),
-        batch_size=cfg.train.batch_size,
+        batch_size=batch_size,
         transform=candidates,
     )
 
@@ -204,7 +206,7 @@ def observation_dims(cfg: DictConfig, obs_dim: int) -> list[int] | None:
 
 
 def build_policy(
-    cfg: DictConfig, meta: dict, ratios: list[float], obs_loc=None, obs_scale=None
+    cfg: DictConfig, meta: dict, spec: SpeedSpec, obs_loc=None, obs_scale=None
 ) -> tuple[torch.nn.Module, RatioHead | None]:
     """The chunk policy of ``cfg.model`` and, for more than one ratio, its ratio head.
 
@@ -216,31 +218,30 @@ def build_policy(
     if cfg.model.head == "act":
         policy = ACTChunkPolicy(
             meta["obs_dim"],
-            meta["action_dim"],
-            cfg.model.horizon,
+            spec.action_dim,
+            spec.horizon,
             task_count=len(meta["tasks"]),
             obs_loc=obs_loc,
             obs_scale=obs_scale,
             obs_dims=obs_dims,
             **OmegaConf.to_container(cfg.model.act),
         )
-        ratio_head = RatioHead(policy.feature_dim, ratios) if len(ratios) > 1 else None
-        return policy, ratio_head
-    policy = make_chunk_policy(
-        meta["obs_dim"],
-        meta["action_dim"],
-        cfg.model.horizon,
-        head=cfg.model.head,
-        num_steps=cfg.model.num_steps,
-        task_count=len(meta["tasks"]),
-        hidden=cfg.model.hidden,
-        feature_dim=cfg.model.feature_dim,
-        trunk_cells=tuple(cfg.model.trunk_cells),
-        obs_loc=obs_loc,
-        obs_scale=obs_scale,
-        obs_dims=obs_dims,
-    )
-    ratio_head = RatioHead(policy.feature_dim, ratios) if len(ratios) > 1 else None
+    else:
+        policy = make_chunk_policy(
+            meta["obs_dim"],
+            spec.action_dim,
+            spec.horizon,
+            head=cfg.model.head,
+            num_steps=cfg.model.num_steps,
+            task_count=len(meta["tasks"]),
+            hidden=cfg.model.hidden,
+            feature_dim=cfg.model.feature_dim,
+            trunk_cells=tuple(cfg.model.trunk_cells),
+            obs_loc=obs_loc,
+            obs_scale=obs_scale,
+            obs_dims=obs_dims,
+        )
+    ratio_head = RatioHead(policy.feature_dim, spec.ratios) if len(spec.ratios) > 1 else None
     return policy, ratio_head
 
 
@@ -255,29 +256,26 @@ def train(cfg: DictConfig, method: str, rows: TensorDict, meta: dict, out_dir: s
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     checkpoint_path = out_dir / "checkpoint.pt"
-    ratios = method_ratios(cfg, method)
+    spec = speed_spec(cfg, meta, method)
     torch.manual_seed(cfg.seed)
     loc, scale = observation_stats(rows["observation"])
-    policy, ratio_head = build_policy(cfg, meta, ratios, loc, scale)
+    policy, ratio_head = build_policy(cfg, meta, spec, loc, scale)
     if policy.is_generative and cfg.autospeed.error_space != "action":
         raise ValueError(
             f"model.head={cfg.model.head!r} scores candidates on its noise or velocity "
             f"prediction, which autospeed.error_space={cfg.autospeed.error_space!r} does "
             "not apply to: set autospeed.error_space=action."
         )
-    loss_fn = AutoSpeedLoss(
+    loss_fn = AutoSpeedLoss.from_spec(
         policy,
         ratio_head,
-        ratios=ratios,
-        horizon=cfg.model.horizon,
-        w=cfg.autospeed.w,
+        spec,
         ratio_coef=cfg.autospeed.ratio_coef,
         ratio_detach=OmegaConf.select(cfg, "autospeed.ratio_detach", default=False),
         error_space=cfg.autospeed.error_space,
-        delta_dims=delta_dims_of(meta["action_kinds"]),
     )
     optimizer = torch.optim.AdamW(loss_fn.parameters(), lr=cfg.train.lr, weight_decay=1e-4)
-    generative = policy.is_generative and len(ratios) > 1
+    generative = policy.is_generative and len(spec.ratios) > 1
     schedule = AutoSpeedSchedule(
         cfg.train.steps,
         average=cfg.autospeed.average if generative else 0.0,
@@ -300,12 +298,19 @@ def train(cfg: DictConfig, method: str, rows: TensorDict, meta: dict, out_dir: s
             )
     if checkpoint_path.exists():
         state = torch.load(checkpoint_path, weights_only=True)
+        saved = state.get("spec")
+        if saved != spec.to_dict():
+            raise ValueError(
+                f"{checkpoint_path} was trained with the speed spec {saved} but this config "
+                f"and dataset give {spec.to_dict()}: use another out_dir, or the run's own "
+                "settings to resume it."
+            )
         loss_fn.load_state_dict(state["loss"])
         optimizer.load_state_dict(state["optimizer"])
         schedule.load_state_dict(state["schedule"])
         torch.set_rng_state(state["rng"])
         start = state["step"]
-    buffer = training_buffer(rows, meta, ratios, cfg)
+    buffer = training_buffer(rows, spec, cfg.train.batch_size)
     logger = CSVLogger(exp_name=method, log_dir=str(out_dir / "logs"))
     bar = tqdm(range(start, cfg.train.steps), desc=f"train {method}", disable=not cfg.progress)
     began = time.perf_counter()
@@ -324,7 +329,7 @@ def train(cfg: DictConfig, method: str, rows: TensorDict, meta: dict, out_dir: s
                 loss=f"{metrics['loss_policy']:.4f}", ratio=f"{metrics['selected_ratio_mean']:.2f}"
             )
         if (step + 1) % cfg.train.checkpoint_every == 0 or step == cfg.train.steps - 1:
-            _save(checkpoint_path, loss_fn, optimizer, schedule, step + 1, cfg, method, meta)
+            _save(checkpoint_path, loss_fn, optimizer, schedule, step + 1, cfg, method, meta, spec)
     if start < cfg.train.steps:  # a complete checkpoint keeps the time of the run that made it
         (out_dir / "train_time.json").write_text(
             json.dumps({"seconds": time.perf_counter() - began, "steps": cfg.train.steps - start})
@@ -332,7 +337,7 @@ def train(cfg: DictConfig, method: str, rows: TensorDict, meta: dict, out_dir: s
     return checkpoint_path
 
 
-def _save(path, loss_fn, optimizer, schedule, step, cfg, method, meta) -> None:
+def _save(path, loss_fn, optimizer, schedule, step, cfg, method, meta, spec) -> None:
     """Writes the checkpoint atomically (a temporary file renamed over the old one)."""
     state = {
         "loss": loss_fn.state_dict(),
@@ -343,6 +348,7 @@ def _save(path, loss_fn, optimizer, schedule, step, cfg, method, meta) -> None:
         "method": method,
         "config": OmegaConf.to_container(cfg, resolve=True),
         "meta": meta,
+        "spec": spec.to_dict(),
     }
     partial = path.with_suffix(".tmp")
     torch.save(state, partial)
@@ -350,13 +356,14 @@ def _save(path, loss_fn, optimizer, schedule, step, cfg, method, meta) -> None:
 
 
 def load_checkpoint(path: str | Path) -> tuple[torch.nn.Module, RatioHead | None, dict]:
-    """The trained policy and ratio head of a checkpoint (``torch.load(weights_only=True)``)."""
+    """The trained policy and ratio head of a checkpoint (``torch.load(weights_only=True)``),
+    built from the config and the :class:`~autospeed_rl.spec.SpeedSpec` it was trained with."""
     state = torch.load(path, weights_only=True)
-    cfg = OmegaConf.create(state["config"])
-    meta = state["meta"]
-    ratios = method_ratios(cfg, state["method"])
-    policy, ratio_head = build_policy(cfg, meta, ratios)
-    loss_fn = AutoSpeedLoss(policy, ratio_head, ratios=ratios, horizon=cfg.model.horizon)
+    if "spec" not in state:
+        raise ValueError(f"{path} holds no speed spec: it was written before SpeedSpec; retrain.")
+    spec = SpeedSpec.from_dict(state["spec"])
+    policy, ratio_head = build_policy(OmegaConf.create(state["config"]), state["meta"], spec)
+    loss_fn = AutoSpeedLoss.from_spec(policy, ratio_head, spec)
     loss_fn.load_state_dict(state["loss"])
     return policy, ratio_head, state
 
@@ -401,12 +408,11 @@ def evaluate_checkpoint(
     chunks the policy was trained to predict.
     """
     policy, ratio_head, state = load_checkpoint(checkpoint)
-    meta, method = state["meta"], state["method"]
-    horizon = int(state["config"]["model"]["horizon"])
-    if cfg.model.horizon != horizon:
+    meta, method, spec = state["meta"], state["method"], SpeedSpec.from_dict(state["spec"])
+    if cfg.model.horizon != spec.horizon:
         raise ValueError(
             f"model.horizon={cfg.model.horizon} but {checkpoint} was trained with "
-            f"model.horizon={horizon}: evaluate it with its own."
+            f"model.horizon={spec.horizon}: evaluate it with its own."
         )
     if ratio_head is not None:
         ratio_head.set_rule(
@@ -419,10 +425,9 @@ def evaluate_checkpoint(
 
     def execution():
         if method == "vanilla" and window is None:
-            return TemporalEnsemble(horizon, decay=cfg.execution.decay)
-        return NonlinearTemporalAggregation.from_meta(
-            meta,
-            horizon,
+            return TemporalEnsemble(spec.horizon, decay=cfg.execution.decay)
+        return NonlinearTemporalAggregation.from_spec(
+            spec,
             decay=cfg.execution.decay,
             window=window,
             ratio_key=None if method == "vanilla" else RATIO_KEY,

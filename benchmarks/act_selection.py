@@ -25,8 +25,8 @@ from tensordict import TensorDict
 
 from autospeed_rl.experiment import (
     build_policy,
-    method_ratios,
     prepare_demonstrations,
+    speed_spec,
     training_buffer,
 )
 from autospeed_rl.modules import observation_stats
@@ -42,16 +42,15 @@ cfg = OmegaConf.load(args.config)
 cfg.progress = False
 OmegaConf.resolve(cfg)
 torch.manual_seed(0)
-ratios = method_ratios(cfg, "autospeed")
-horizon = cfg.model.horizon
 
 # ---- train with prior selection -------------------------------------------------------------
 rows, meta = prepare_demonstrations(cfg)
+spec = speed_spec(cfg, meta, "autospeed")
 loc, scale = observation_stats(rows["observation"])
-policy, ratio_head = build_policy(cfg, meta, ratios, loc, scale)
-loss_fn = AutoSpeedLoss(policy, ratio_head, ratios=ratios, horizon=horizon)
+policy, ratio_head = build_policy(cfg, meta, spec, loc, scale)
+loss_fn = AutoSpeedLoss.from_spec(policy, ratio_head, spec)
 optimizer = torch.optim.AdamW(loss_fn.parameters(), lr=cfg.train.lr, weight_decay=1e-4)
-buffer = training_buffer(rows, meta, ratios, cfg)
+buffer = training_buffer(rows, spec, cfg.train.batch_size)
 began = time.perf_counter()
 for _ in range(args.steps):
     losses = loss_fn(buffer.sample())
@@ -104,19 +103,19 @@ with torch.no_grad():
             start = time.perf_counter()
             errors = score(td, candidates, pad)
             timing[name] += time.perf_counter() - start
-            cost = composite_cost(errors, ratios, horizon, cfg.autospeed.w)
-            index = select_candidates(cost, feasible, ratios=ratios)
+            cost = composite_cost(errors, spec.ratios, spec.horizon, spec.w)
+            index = select_candidates(cost, feasible, ratios=spec.ratios)
             stats[name].append((errors, index))
 
 for name in ("prior", "posterior"):
     errors = torch.cat([e for e, _ in stats[name]])
     index = torch.cat([i for _, i in stats[name]])
     spread = (errors.std(-1) / errors.mean(-1)).mean()
-    histogram = torch.bincount(index, minlength=len(ratios)).float() / index.numel()
+    histogram = torch.bincount(index, minlength=len(spec.ratios)).float() / index.numel()
     print(
         f"{name:9s} E_m mean {errors.mean():.4f}  spread across candidates {spread:.3f}  "
         f"scoring {1000 * timing[name] / args.batches:.1f} ms/batch  selections "
-        + " ".join(f"{r}:{h:.2f}" for r, h in zip(ratios, histogram.tolist(), strict=True))
+        + " ".join(f"{r}:{h:.2f}" for r, h in zip(spec.ratios, histogram.tolist(), strict=True))
     )
 pairs = zip(stats["prior"], stats["posterior"], strict=True)
 same = torch.cat([prior == posterior for (_, prior), (_, posterior) in pairs])

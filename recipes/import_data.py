@@ -17,6 +17,7 @@ from autospeed_rl.data.act_hdf5 import import_act_hdf5
 from autospeed_rl.data.importing import ImportSettings
 from autospeed_rl.data.lerobot import import_lerobot
 from autospeed_rl.retiming import window_length
+from autospeed_rl.spec import DEFAULT_HORIZON, DEFAULT_RATIOS
 
 # ---- config ----------------------------------------------------------------------------
 DEFAULTS = {
@@ -26,8 +27,8 @@ DEFAULTS = {
     "action_high": None,
     "oversample": 1,  # the paper oversamples its real demonstrations 2x
     # episodes must cover the training window of this horizon and these ratios
-    "horizon": 16,
-    "ratios": [0.8, 1.0, 1.2, 1.4, 1.6, 1.8, 2.0, 2.2],
+    "horizon": DEFAULT_HORIZON,
+    "ratios": list(DEFAULT_RATIOS),
     "min_length": None,  # null: that window's length
     "observation_columns": ["observation.state"],  # lerobot
     "observation_keys": ["qpos", "qvel"],  # act_hdf5

@@ -15,6 +15,7 @@ from autospeed_rl.data import DemoSettings, HumanPace, collect_metaworld, load_d
 from autospeed_rl.data.metaworld_demos import PaceStep, contact_stage, lifted  # noqa: E402
 from autospeed_rl.envs.metaworld import MetaWorldEnv  # noqa: E402
 from autospeed_rl.experiment import make_eval_env, training_buffer  # noqa: E402
+from autospeed_rl.spec import SpeedSpec  # noqa: E402
 
 
 def test_env_specs_seeds_and_task_id():
@@ -257,8 +258,8 @@ def test_rerun_reuses_and_changed_settings_rewrite(demos):
 def test_training_buffer_windows_stop_at_episode_ends(demos):
     _, out = demos
     rows, meta = load_demonstrations(out)
-    cfg = OmegaConf.create({"model": {"horizon": 8}, "train": {"batch_size": 64}})
-    buffer = training_buffer(rows, meta, [0.8, 1.0, 1.5], cfg)
+    spec = SpeedSpec.from_meta(meta, ratios=[0.8, 1.0, 1.5], horizon=8)
+    buffer = training_buffer(rows, spec, batch_size=64)
     sample = buffer.sample()
     assert sample["autospeed", "candidates"].shape == (64, 3, 8, 4)
     # the last step of each episode has a one-step window: only its first action is valid

@@ -53,11 +53,25 @@ def test_collect_train_evaluate_compare(tmp_path):
 
     from omegaconf import OmegaConf
 
-    from autospeed_rl.experiment import evaluate_checkpoint
+    from autospeed_rl.experiment import evaluate_checkpoint, prepare_demonstrations, train
 
-    other_horizon = OmegaConf.merge(OmegaConf.load(CONFIG), {"model": {"horizon": 8}})
+    cfg = OmegaConf.merge(OmegaConf.load(CONFIG), {"model": {"horizon": 8}})
     with pytest.raises(ValueError, match="model.horizon=8 but .* trained with model.horizon=16"):
-        evaluate_checkpoint(other_horizon, checkpoint)
+        evaluate_checkpoint(cfg, checkpoint)
+    # the checkpoint holds the speed spec it was trained with; another one cannot resume it
+    spec = torch.load(checkpoint, weights_only=True)["spec"]
+    config = OmegaConf.load(CONFIG)
+    assert spec["ratios"] == list(config.autospeed.ratios) and spec["horizon"] == 16
+    assert spec["delta_dims"] == [0, 1, 2] and spec["w"] == config.autospeed.w
+    cfg = OmegaConf.merge(
+        config,
+        OmegaConf.from_dotlist([f"out_dir={out}", "env.tasks=[reach-v3,drawer-close-v3]"]),
+        OmegaConf.from_dotlist(["data.num_demos=2", "train.steps=30", "progress=false"]),
+    )
+    rows, meta = prepare_demonstrations(cfg)
+    cfg.autospeed.ratios = list(reversed(config.autospeed.ratios))
+    with pytest.raises(ValueError, match="trained with the speed spec"):
+        train(cfg, "autospeed", rows, meta, out / "autospeed")
 
     printed = run("evaluate.py", out, "method=autospeed", "train.steps=30")
     assert "SR" in printed
@@ -128,6 +142,7 @@ def test_observation_ranges_select_the_policy_inputs():
     from omegaconf import OmegaConf
 
     from autospeed_rl.experiment import build_policy, observation_dims
+    from autospeed_rl.spec import SpeedSpec
 
     cfg = OmegaConf.create({"model": {"observation_ranges": [[0, 3], [5, 7]]}})
     assert observation_dims(cfg, 8) == [0, 1, 2, 5, 6]
@@ -145,7 +160,8 @@ def test_observation_ranges_select_the_policy_inputs():
             }
         }
     )
-    policy, _ = build_policy(act, {"obs_dim": 8, "action_dim": 2, "tasks": ["t"]}, [1.0])
+    spec = SpeedSpec(ratios=(1.0,), horizon=4, action_dim=2)
+    policy, _ = build_policy(act, {"obs_dim": 8, "tasks": ["t"]}, spec)
     assert policy.normalizer.obs_dims == [0, 1, 2, 5, 6]
     assert policy.model.obs_proj.in_features == 5
 
@@ -158,7 +174,13 @@ def test_a_generative_head_refuses_a_delta_error_space(tmp_path):
 
     cfg = OmegaConf.load(CONFIG)
     cfg.model.head = "flow"
-    meta = {"obs_dim": 39, "action_dim": 4, "tasks": ["reach-v3"], "action_kinds": ["delta"] * 3}
+    meta = {
+        "obs_dim": 39,
+        "action_dim": 4,
+        "tasks": ["reach-v3"],
+        "action_kinds": ["delta"] * 3 + ["absolute"],
+        "delta_dims": [0, 1, 2],
+    }
     rows = TensorDict({"observation": torch.randn(8, 39)}, [8])
     with pytest.raises(ValueError, match="autospeed.error_space=action"):
         train(cfg, "autospeed", rows, meta, tmp_path)

@@ -194,18 +194,23 @@ def test_env_hooks_are_no_ops_and_ratios_follow_the_module():
     assert transform.window_length == 9
 
 
-def test_from_meta_reads_the_declared_kinds_and_bounds():
+def test_from_spec_reads_the_declared_kinds_and_bounds():
+    from autospeed_rl.spec import SpeedSpec
     from autospeed_rl.transforms import NonlinearTemporalAggregation
 
     meta = {
         "action_kinds": ["delta", "absolute"],
+        "delta_dims": [0],
         "action_dim": 2,
         "action_low": [-1.0, -0.1],
         "action_high": [1.0, 0.1],
     }
-    transform = SpeedCandidates.from_meta(meta, [1.0, 2.0], 4)
-    assert transform.delta_dims == [0]
-    assert NonlinearTemporalAggregation.from_meta(meta, 4).delta_dims == [0]
+    spec = SpeedSpec.from_meta(meta, ratios=[1.0, 2.0], horizon=4)
+    transform = SpeedCandidates.from_spec(spec)
+    assert transform.delta_dims == [0] and transform.ratios.tolist() == [1.0, 2.0]
+    assert transform.horizon == 4
+    nta = NonlinearTemporalAggregation.from_spec(spec)
+    assert nta.delta_dims == [0] and nta.horizon == 4
     # 0.6 per step is within the delta bound at r = 1 and twice that (1.2) past it at r = 2;
     # the absolute dim's 5.0 lies far outside its recorded range but is not bounded
     length = transform.window_length
@@ -215,5 +220,6 @@ def test_from_meta_reads_the_declared_kinds_and_bounds():
         [1],
     )
     assert transform(td)["autospeed", "feasible"].tolist() == [[True, False]]
+    bad = {**meta, "action_kinds": ["delta", "velocity"]}
     with pytest.raises(ValueError, match="action kinds must be among"):
-        SpeedCandidates.from_meta({**meta, "action_kinds": ["delta", "velocity"]}, [1.0], 4)
+        SpeedSpec.from_meta(bad, ratios=[1.0], horizon=4)

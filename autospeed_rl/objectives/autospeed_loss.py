@@ -25,12 +25,12 @@ from autospeed_rl.keys import (
 )
 from autospeed_rl.objectives.selection import (
     ERROR_SPACES,
-    check_cost_denominator,
     chunk_errors,
     composite_cost,
     select_candidates,
 )
 from autospeed_rl.retiming import check_finite, check_ratios
+from autospeed_rl.spec import SpeedSpec, check_cost_denominator
 
 __all__ = ["STAGES", "AutoSpeedLoss"]
 
@@ -242,6 +242,26 @@ class AutoSpeedLoss(LossModule):
         else:
             self.ratio_head = None
         self.stage = stage
+
+    @classmethod
+    def from_spec(
+        cls,
+        policy: TensorDictModuleBase,
+        ratio_head: TensorDictModuleBase | None,
+        spec: SpeedSpec,
+        **kwargs,
+    ) -> AutoSpeedLoss:
+        """The loss of a :class:`~autospeed_rl.spec.SpeedSpec`: its ratios, horizon, ``w``
+        and delta dims; ``kwargs`` are the other keyword arguments."""
+        return cls(
+            policy,
+            ratio_head,
+            ratios=spec.ratios,
+            horizon=spec.horizon,
+            w=spec.w,
+            delta_dims=spec.delta_dims,
+            **kwargs,
+        )
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:
         self._in_keys = None  # rebuilt from the renamed keys on next access

@@ -15,6 +15,7 @@ import torch
 import torch.nn.functional as F
 
 from autospeed_rl.retiming import check_ratios, dims_mask, unit_ratio_index
+from autospeed_rl.spec import check_cost_denominator
 
 __all__ = ["ERROR_SPACES", "chunk_errors", "composite_cost", "select_candidates"]
 
@@ -142,16 +143,6 @@ def composite_cost(
         )
     r = torch.tensor(ratios, dtype=torch.float64, device=errors.device)
     return errors / (w + torch.log(horizon * r)).to(errors.dtype)
-
-
-def check_cost_denominator(ratios: Sequence[float], horizon: int, w: float) -> None:
-    """Raises ValueError unless ``w + log(H r_min) > 0``."""
-    smallest = w + math.log(horizon * min(ratios))
-    if not smallest > 0:
-        raise ValueError(
-            f"w + log(horizon * r_min) = {w} + log({horizon} * {min(ratios)}) = {smallest:.4f} "
-            "must be > 0: the composite cost would flip sign or divide by zero."
-        )
 
 
 def select_candidates(

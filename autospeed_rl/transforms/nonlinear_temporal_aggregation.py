@@ -15,7 +15,8 @@ from torchrl.envs.transforms.utils import _get_reset
 
 from autospeed_rl.aggregation import aggregate_step
 from autospeed_rl.keys import CHUNK_ID_KEY, PROGRESS_KEY, RATIO_KEY
-from autospeed_rl.retiming import check_finite, dct_matrix, delta_dims_of, dims_mask
+from autospeed_rl.retiming import check_finite, dct_matrix, dims_mask
+from autospeed_rl.spec import SpeedSpec
 
 __all__ = ["NonlinearTemporalAggregation"]
 
@@ -119,9 +120,9 @@ class NonlinearTemporalAggregation(Transform):
     """
 
     @classmethod
-    def from_meta(cls, meta: dict, horizon: int, **kwargs) -> NonlinearTemporalAggregation:
-        """The transform for a dataset's ``meta.json``: its ``action_kinds`` give the delta dims."""
-        return cls(horizon, delta_dims=delta_dims_of(meta["action_kinds"]), **kwargs)
+    def from_spec(cls, spec: SpeedSpec, **kwargs) -> NonlinearTemporalAggregation:
+        """The transform of a :class:`~autospeed_rl.spec.SpeedSpec`: its horizon and delta dims."""
+        return cls(spec.horizon, delta_dims=spec.delta_dims, **kwargs)
 
     def __init__(
         self,

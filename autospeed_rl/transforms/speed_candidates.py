@@ -22,12 +22,12 @@ from autospeed_rl.keys import (
 from autospeed_rl.retiming import (
     check_finite,
     check_ratios,
-    delta_dims_of,
     dims_mask,
     retime,
     unit_ratio_index,
     window_length,
 )
+from autospeed_rl.spec import SpeedSpec
 
 __all__ = ["SpeedCandidates", "candidate_is_pad", "candidate_feasible"]
 
@@ -118,28 +118,24 @@ class SpeedCandidates(Transform):
     """
 
     @classmethod
-    def from_meta(
-        cls, meta: dict, ratios: Sequence[float] | torch.Tensor, horizon: int, **kwargs
-    ) -> SpeedCandidates:
-        """The transform for a dataset's ``meta.json`` (see :mod:`autospeed_rl.data`).
+    def from_spec(cls, spec: SpeedSpec, **kwargs) -> SpeedCandidates:
+        """The transform of a :class:`~autospeed_rl.spec.SpeedSpec`: its ratios, horizon and
+        delta dims, and its action bounds on the delta dims.
 
-        Its ``action_kinds`` give the delta dims; its ``action_low`` / ``action_high``
-        bound the delta dims, whose faster candidates move further per step. Absolute
-        dims are left unbounded: their candidates resample the demonstrated positions,
-        and the interpolant's overshoot of a toggled gripper (Meta-World's, say, which
-        the env clips) must not make a candidate infeasible.
+        Delta dims move further per step in a faster candidate, so their bounds decide
+        feasibility. Absolute dims are left unbounded: their candidates resample the
+        demonstrated positions, and the interpolant's overshoot of a toggled gripper
+        (Meta-World's, say, which the env clips) must not make a candidate infeasible.
         """
-        delta_dims = delta_dims_of(meta["action_kinds"])
-        low = [
-            meta["action_low"][d] if d in delta_dims else -math.inf
-            for d in range(meta["action_dim"])
-        ]
-        high = [
-            meta["action_high"][d] if d in delta_dims else math.inf
-            for d in range(meta["action_dim"])
-        ]
+        low = [v if d in spec.delta_dims else -math.inf for d, v in enumerate(spec.action_low)]
+        high = [v if d in spec.delta_dims else math.inf for d, v in enumerate(spec.action_high)]
         return cls(
-            ratios, horizon, delta_dims=delta_dims, action_low=low, action_high=high, **kwargs
+            spec.ratios,
+            spec.horizon,
+            delta_dims=spec.delta_dims,
+            action_low=low,
+            action_high=high,
+            **kwargs,
         )
 
     def __init__(
