@@ -1,45 +1,263 @@
-"""Recipe configs: an omegaconf YAML file plus dotted ``key=value`` overrides."""
+"""Recipe configs: a typed schema, an omegaconf YAML file, dotted ``key=value`` overrides.
+
+The YAML files under ``recipes/configs`` are the user's interface; :class:`RecipeConfig` is
+their schema and the one place that holds the defaults. :func:`make_config` merges a file and
+its overrides onto the schema, so that an unknown key (``train.stpes=10``), a value of the
+wrong type (``train.steps=ten``) or a missing required key fails when the config is loaded,
+naming the key; :func:`check_config` then refuses values outside their choices and
+impossible combinations.
+"""
 
 from __future__ import annotations
 
 import argparse
 from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
 
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import MISSING, DictConfig, OmegaConf
+from omegaconf.errors import OmegaConfBaseException
 
-__all__ = ["REQUIRED_KEYS", "load_config"]
+from autospeed_rl.modules.factory import HEADS
+from autospeed_rl.modules.ratio_head import RATIO_RULES
+from autospeed_rl.objectives.selection import ERROR_SPACES
+from autospeed_rl.spec import DEFAULT_HORIZON, DEFAULT_RATIOS
 
-#: Keys every recipe reads; a config without one of them is rejected up front.
-REQUIRED_KEYS = (
-    "env.name",
-    "data.source",
-    "data.dir",
+__all__ = [
+    "DATA_SOURCES",
+    "ENVS",
+    "METHODS",
+    "POLICY_HEADS",
+    "RecipeConfig",
+    "check_config",
+    "config_of",
+    "load_config",
+    "make_config",
+]
+
+METHODS = ("vanilla", "autospeed")
+DATA_SOURCES = ("metaworld", "aloha", "imported")
+ENVS = ("metaworld", "aloha", "none")
+#: ``model.head``: a :func:`~autospeed_rl.modules.make_chunk_policy` head, or ACT.
+POLICY_HEADS = (*HEADS, "act")
+
+
+@dataclass
+class EnvConfig:
+    """The simulator that evaluates (``name``: ``metaworld`` | ``aloha`` | ``none``)."""
+
+    name: str = MISSING
+    tasks: list[str] = field(default_factory=list)  # what the scripted experts collect
+    high_gain: bool = False  # ALOHA: the stiffer position controller (``AlohaEnv``)
+
+
+@dataclass
+class DataConfig:
+    """Where the demonstrations come from and, for the scripted experts, how they are paced."""
+
+    source: str = MISSING  # metaworld | aloha (scripted experts) | imported (data.dir as is)
+    dir: str = MISSING
+    num_demos: int = 50  # per task
+    pace_model: str = "human"  # see DemoSettings / AlohaDemoSettings
+    pace_min: float = 0.15
+    max_steps: int = 500
+    oversample: int = 1
+    contact_pace_max: float = 0.6  # ALOHA only
+    free_pace_min: float = 0.7  # ALOHA only
+
+
+@dataclass
+class ACTConfig:
+    """The sizes of :class:`~autospeed_rl.modules.ACTChunkPolicy` (``model.head: act``)."""
+
+    hidden_dim: int = 128
+    nheads: int = 4
+    num_encoder_layers: int = 2
+    num_decoder_layers: int = 3
+    latent_dim: int = 32
+    dropout: float = 0.1
+    kl_weight: float = 10.0
+
+
+@dataclass
+class ModelConfig:
+    """The chunk policy (``head``: ``mlp`` | ``diffusion`` | ``flow`` | ``act``)."""
+
+    head: str = "mlp"
+    horizon: int = DEFAULT_HORIZON
+    num_steps: int = 10  # sampling steps of a generative head
+    hidden: int = 256
+    feature_dim: int = 256
+    trunk_cells: list[int] = field(default_factory=lambda: [256])
+    # half-open [start, stop) ranges of the state dims the policy reads (null: all)
+    observation_ranges: list[list[int]] | None = None
+    act: ACTConfig = field(default_factory=ACTConfig)
+
+
+@dataclass
+class AutoSpeedConfig:
+    """The method's settings (see :class:`~autospeed_rl.objectives.AutoSpeedLoss`)."""
+
+    ratios: list[float] = field(default_factory=lambda: list(DEFAULT_RATIOS))
+    w: float = 0.0
+    ratio_coef: float = 1.0
+    ratio_detach: bool = False
+    error_space: str = "action"
+    average: float = 0.2  # the three-stage schedule's fractions, generative heads only
+    follow: float = 0.2
+
+
+@dataclass
+class TrainConfig:
+    steps: int = MISSING
+    batch_size: int = 256
+    lr: float = 3.0e-4
+    log_every: int = 100
+    checkpoint_every: int = 1000
+    init_from: str | None = None  # a checkpoint whose policy weights start the run
+
+
+@dataclass
+class ExecutionConfig:
+    """How a trained policy is executed (see ``experiment.evaluate_checkpoint``)."""
+
+    window: int | None = None
+    decay: float = 0.01
+    ratio_rule: str = "argmax"
+    ratio_quantile: float = 0.5
+    max_speed_change: float | None = None
+
+
+@dataclass
+class EvalConfig:
+    episodes: int = MISSING  # per task
+    seed: int = MISSING
+    max_steps: int = 500
+    high_gain: bool = False  # ALOHA: evaluate once more with env.high_gain=true
+
+
+@dataclass
+class RecipeConfig:
+    """The schema of ``recipes/configs/*.yaml``."""
+
+    seed: int = MISSING
+    out_dir: str = MISSING
+    progress: bool = True
+    method: str = "autospeed"  # what train.py and evaluate.py run
+    env: EnvConfig = field(default_factory=EnvConfig)
+    data: DataConfig = field(default_factory=DataConfig)
+    model: ModelConfig = field(default_factory=ModelConfig)
+    autospeed: AutoSpeedConfig = field(default_factory=AutoSpeedConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+    execution: ExecutionConfig = field(default_factory=ExecutionConfig)
+    eval: EvalConfig = field(default_factory=EvalConfig)
+
+
+_CHOICES = {
+    "method": METHODS,
+    "env.name": ENVS,
+    "data.source": DATA_SOURCES,
+    "model.head": POLICY_HEADS,
+    "autospeed.error_space": ERROR_SPACES,
+    "execution.ratio_rule": RATIO_RULES,
+}
+_AT_LEAST_ONE = (
+    "data.num_demos",
+    "data.max_steps",
+    "data.oversample",
+    "model.horizon",
     "train.steps",
+    "train.batch_size",
+    "train.log_every",
+    "train.checkpoint_every",
     "eval.episodes",
-    "eval.seed",
-    "seed",
-    "out_dir",
+    "eval.max_steps",
 )
 
 
-def load_config(argv: Sequence[str] | None = None, *, description: str = "") -> DictConfig:
-    """Parses ``--config FILE [key=value ...]`` into a resolved, validated config.
+def check_config(cfg: DictConfig) -> None:
+    """Refuses values outside their choices and combinations that cannot run, naming the keys."""
+    for key, choices in _CHOICES.items():
+        value = OmegaConf.select(cfg, key)
+        if value not in choices:
+            raise ValueError(f"{key} must be one of {choices}, got {value!r}.")
+    for key in _AT_LEAST_ONE:
+        if OmegaConf.select(cfg, key) < 1:
+            raise ValueError(f"{key} must be >= 1, got {OmegaConf.select(cfg, key)}.")
+    if not cfg.train.lr >= 0:
+        raise ValueError(f"train.lr must be >= 0, got {cfg.train.lr}.")
+    if cfg.model.head in ("diffusion", "flow") and cfg.autospeed.error_space != "action":
+        raise ValueError(
+            f"model.head={cfg.model.head!r} scores candidates on its noise or velocity "
+            f"prediction, which autospeed.error_space={cfg.autospeed.error_space!r} does "
+            "not apply to: set autospeed.error_space=action."
+        )
+    scripted = cfg.data.source in ("metaworld", "aloha")
+    if scripted and not cfg.env.tasks:
+        raise ValueError(f"data.source={cfg.data.source!r} collects env.tasks: name at least one.")
+    if scripted and cfg.env.name != cfg.data.source:
+        raise ValueError(
+            f"data.source={cfg.data.source!r} collects in the {cfg.data.source} simulator, but "
+            f"env.name={cfg.env.name!r} would evaluate in another: set env.name="
+            f"{cfg.data.source}, or data.source=imported for data of another origin."
+        )
+
+
+def make_config(path: str | Path, overrides: Sequence[str] = ()) -> DictConfig:
+    """A YAML file and dotted ``key=value`` overrides on :class:`RecipeConfig`, checked and
+    resolved.
+
+    Raises:
+        ValueError: an unknown key, a value of the wrong type, a missing required key (each
+            named with the file), or what :func:`check_config` refuses.
 
     Examples:
-        >>> cfg = load_config(["--config", "recipes/configs/metaworld_quick.yaml", "train.steps=5"])
-        >>> cfg.train.steps
-        5
+        >>> cfg = make_config("recipes/configs/metaworld_quick.yaml", ["train.steps=5"])
+        >>> cfg.train.steps, cfg.execution.ratio_rule
+        (5, 'argmax')
+        >>> try:
+        ...     make_config("recipes/configs/metaworld_quick.yaml", ["train.stpes=5"])
+        ... except ValueError as error:
+        ...     print(error)  # doctest: +ELLIPSIS
+        recipes/configs/metaworld_quick.yaml: Key 'stpes' not in 'TrainConfig'... (train.stpes)
     """
+    bad = [o for o in overrides if "=" not in o]
+    if bad:
+        raise ValueError(f"overrides must be key=value, got {bad}.")
+    try:
+        cfg = OmegaConf.merge(
+            OmegaConf.structured(RecipeConfig),
+            OmegaConf.load(path),
+            OmegaConf.from_dotlist(list(overrides)),
+        )
+    except OmegaConfBaseException as error:
+        message = str(error).splitlines()[0]
+        raise ValueError(f"{path}: {message} ({error.full_key})") from None
+    missing = sorted(OmegaConf.missing_keys(cfg))
+    if missing:
+        raise ValueError(f"{path}: the config lacks {missing}.")
+    OmegaConf.resolve(cfg)
+    check_config(cfg)
+    return cfg
+
+
+def config_of(values: dict) -> DictConfig:
+    """The checked config of a plain dict (as a checkpoint stores it)."""
+    try:
+        cfg = OmegaConf.merge(OmegaConf.structured(RecipeConfig), values)
+    except OmegaConfBaseException as error:
+        raise ValueError(f"{str(error).splitlines()[0]} ({error.full_key})") from None
+    check_config(cfg)
+    return cfg
+
+
+def load_config(argv: Sequence[str] | None = None, *, description: str = "") -> DictConfig:
+    """Parses ``--config FILE [key=value ...]`` into :func:`make_config`'s config."""
     parser = argparse.ArgumentParser(description=description)
     parser.add_argument("--config", required=True, help="an omegaconf YAML file")
     parser.add_argument("overrides", nargs="*", help="dotted key=value overrides")
     args = parser.parse_args(argv)
-    bad = [o for o in args.overrides if "=" not in o]
-    if bad:
-        parser.error(f"overrides must be key=value, got {bad}")
-    cfg = OmegaConf.merge(OmegaConf.load(args.config), OmegaConf.from_dotlist(args.overrides))
-    missing = [key for key in REQUIRED_KEYS if OmegaConf.select(cfg, key) is None]
-    if missing:
-        raise ValueError(f"{args.config}: the config lacks {missing}.")
-    OmegaConf.resolve(cfg)
-    return cfg
+    try:
+        return make_config(args.config, args.overrides)
+    except ValueError as error:
+        parser.error(str(error))

@@ -27,6 +27,7 @@ from torchrl.envs.transforms import ActionChunkTransform, Transform
 from torchrl.record.loggers import CSVLogger
 from tqdm import tqdm
 
+from autospeed_rl.config import DATA_SOURCES, ENVS, METHODS, config_of
 from autospeed_rl.data import load_demonstrations
 from autospeed_rl.eval import EpisodeResult, evaluate
 from autospeed_rl.keys import RATIO_KEY
@@ -41,9 +42,6 @@ from autospeed_rl.spec import SpeedSpec
 from autospeed_rl.transforms import NonlinearTemporalAggregation, SpeedCandidates, TemporalEnsemble
 
 __all__ = [
-    "DATA_SOURCES",
-    "ENVS",
-    "METHODS",
     "build_policy",
     "episode_probes",
     "eval_seeds",
@@ -58,14 +56,10 @@ __all__ = [
     "training_buffer",
 ]
 
-METHODS = ("vanilla", "autospeed")
-DATA_SOURCES = ("metaworld", "aloha", "imported")
-ENVS = ("metaworld", "aloha", "none")
-
 
 def prepare_demonstrations(cfg: DictConfig) -> tuple[TensorDict, dict]:
     """The rows and meta.json of ``data.dir``, collected first for a scripted source."""
-    source = OmegaConf.select(cfg, "data.source", default="metaworld")
+    source = cfg.data.source
     if source == "metaworld":
         from autospeed_rl.data import DemoSettings, collect_metaworld
 
@@ -86,7 +80,7 @@ def episode_probes(cfg: DictConfig, task: str) -> dict:
     to the stage (0 free motion, 1 near contact) of each step, ``hand_fn`` a tensordict of
     observations to the hand positions (Meta-World's hand, ALOHA's two pinch points).
     """
-    name = OmegaConf.select(cfg, "env.name", default="metaworld")
+    name = cfg.env.name
     if name == "metaworld":
         from autospeed_rl.data.metaworld_demos import contact_stage, hand_position
 
@@ -123,7 +117,7 @@ def make_eval_env(cfg: DictConfig, meta: dict, task_id: int):
     otherwise move at half speed, so a mismatch is an error rather than a quietly wrong
     evaluation.
     """
-    name = OmegaConf.select(cfg, "env.name", default="metaworld")
+    name = cfg.env.name
     task = meta["tasks"][task_id]
     probes = episode_probes(cfg, task)
     if name == "metaworld":
@@ -133,7 +127,7 @@ def make_eval_env(cfg: DictConfig, meta: dict, task_id: int):
     else:
         from autospeed_rl.envs.aloha import AlohaEnv
 
-        high_gain = bool(OmegaConf.select(cfg, "env.high_gain", default=False))
+        high_gain = cfg.env.high_gain
         env = AlohaEnv(task, task_id=task_id, max_steps=cfg.eval.max_steps, high_gain=high_gain)
         fps = 50
     obs_dim = env.observation_spec["observation"].shape[-1]
@@ -184,7 +178,7 @@ def observation_dims(cfg: DictConfig, obs_dim: int) -> list[int] | None:
     ``obs_dim`` state dims, e.g. ``[[0, 14], [28, 48]]``: ALOHA's state without its joint
     velocities.
     """
-    ranges = OmegaConf.select(cfg, "model.observation_ranges", default=None)
+    ranges = cfg.model.observation_ranges
     if ranges is None:
         return None
     dims = []
@@ -260,18 +254,12 @@ def train(cfg: DictConfig, method: str, rows: TensorDict, meta: dict, out_dir: s
     torch.manual_seed(cfg.seed)
     loc, scale = observation_stats(rows["observation"])
     policy, ratio_head = build_policy(cfg, meta, spec, loc, scale)
-    if policy.is_generative and cfg.autospeed.error_space != "action":
-        raise ValueError(
-            f"model.head={cfg.model.head!r} scores candidates on its noise or velocity "
-            f"prediction, which autospeed.error_space={cfg.autospeed.error_space!r} does "
-            "not apply to: set autospeed.error_space=action."
-        )
     loss_fn = AutoSpeedLoss.from_spec(
         policy,
         ratio_head,
         spec,
         ratio_coef=cfg.autospeed.ratio_coef,
-        ratio_detach=OmegaConf.select(cfg, "autospeed.ratio_detach", default=False),
+        ratio_detach=cfg.autospeed.ratio_detach,
         error_space=cfg.autospeed.error_space,
     )
     optimizer = torch.optim.AdamW(loss_fn.parameters(), lr=cfg.train.lr, weight_decay=1e-4)
@@ -282,7 +270,7 @@ def train(cfg: DictConfig, method: str, rows: TensorDict, meta: dict, out_dir: s
         follow=cfg.autospeed.follow if generative and ratio_head is not None else 0.0,
     )
     start = 0
-    init_from = OmegaConf.select(cfg, "train.init_from", default=None)
+    init_from = cfg.train.init_from
     if init_from and not checkpoint_path.exists():
         # fine-tuning: the policy's weights of another run (e.g. vanilla), a fresh ratio head
         weights = torch.load(init_from, weights_only=True)["loss"]
@@ -362,7 +350,7 @@ def load_checkpoint(path: str | Path) -> tuple[torch.nn.Module, RatioHead | None
     if "spec" not in state:
         raise ValueError(f"{path} holds no speed spec: it was written before SpeedSpec; retrain.")
     spec = SpeedSpec.from_dict(state["spec"])
-    policy, ratio_head = build_policy(OmegaConf.create(state["config"]), state["meta"], spec)
+    policy, ratio_head = build_policy(config_of(state["config"]), state["meta"], spec)
     loss_fn = AutoSpeedLoss.from_spec(policy, ratio_head, spec)
     loss_fn.load_state_dict(state["loss"])
     return policy, ratio_head, state
@@ -384,7 +372,7 @@ def evaluate_expert(
     Meta-World only (:class:`~autospeed_rl.data.metaworld_demos.ScriptedExpert`); None for
     the other simulators, whose experts are not closed-loop policies.
     """
-    if OmegaConf.select(cfg, "env.name", default="metaworld") != "metaworld":
+    if cfg.env.name != "metaworld":
         return None
     from autospeed_rl.data.metaworld_demos import ScriptedExpert
 
@@ -416,12 +404,12 @@ def evaluate_checkpoint(
         )
     if ratio_head is not None:
         ratio_head.set_rule(
-            OmegaConf.select(cfg, "execution.ratio_rule", default="argmax"),
-            OmegaConf.select(cfg, "execution.ratio_quantile", default=0.5),
+            cfg.execution.ratio_rule,
+            cfg.execution.ratio_quantile,
         )
     actor = TensorDictSequential(policy, ratio_head) if ratio_head is not None else policy
     actor.eval()
-    window = OmegaConf.select(cfg, "execution.window", default=None)
+    window = cfg.execution.window
 
     def execution():
         if method == "vanilla" and window is None:
@@ -431,7 +419,7 @@ def evaluate_checkpoint(
             decay=cfg.execution.decay,
             window=window,
             ratio_key=None if method == "vanilla" else RATIO_KEY,
-            max_speed_change=OmegaConf.select(cfg, "execution.max_speed_change", default=None),
+            max_speed_change=cfg.execution.max_speed_change,
         )
 
     return _evaluate_tasks(

@@ -15,9 +15,8 @@ from pathlib import Path
 
 from omegaconf import OmegaConf
 
-from autospeed_rl.config import load_config
+from autospeed_rl.config import METHODS, load_config
 from autospeed_rl.experiment import (
-    METHODS,
     episode_probes,
     evaluate_checkpoint,
     evaluate_expert,
@@ -41,7 +40,7 @@ results = {}
 for method in METHODS:
     checkpoint = train(cfg, method, rows, meta, out_dir / method)
     results[method] = evaluate_checkpoint(cfg, checkpoint, progress=cfg.progress)
-    if OmegaConf.select(cfg, "eval.high_gain", default=False):  # ALOHA: a stiffer controller
+    if cfg.eval.high_gain:  # ALOHA: a stiffer controller
         results[f"{method}_high_gain"] = evaluate_checkpoint(
             high_gain, checkpoint, progress=cfg.progress
         )

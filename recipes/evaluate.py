@@ -9,15 +9,13 @@ Reads ``<out_dir>/<method>/checkpoint.pt`` and writes ``<out_dir>/<method>/eval.
 import json
 from pathlib import Path
 
-from omegaconf import OmegaConf
-
 from autospeed_rl.config import load_config
 from autospeed_rl.experiment import evaluate_checkpoint
 from autospeed_rl.report import method_summary
 
 # ---- config ----------------------------------------------------------------------------
 cfg = load_config(description=__doc__.splitlines()[0])
-method = OmegaConf.select(cfg, "method", default="autospeed")
+method = cfg.method
 run_dir = Path(cfg.out_dir) / method
 
 # ---- evaluate ----------------------------------------------------------------------------

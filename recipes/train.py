@@ -11,14 +11,12 @@ aloha); ``data.source=imported`` trains on what ``recipes/import_data.py`` wrote
 
 from pathlib import Path
 
-from omegaconf import OmegaConf
-
 from autospeed_rl.config import load_config
 from autospeed_rl.experiment import prepare_demonstrations, train
 
 # ---- config ----------------------------------------------------------------------------
 cfg = load_config(description=__doc__.splitlines()[0])
-method = OmegaConf.select(cfg, "method", default="autospeed")
+method = cfg.method
 
 # ---- data --------------------------------------------------------------------------------
 rows, meta = prepare_demonstrations(cfg)

@@ -1,14 +1,18 @@
 """ALOHA: the joint-position env, the scripted experts, human-paced demonstrations on disk."""
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
-from omegaconf import OmegaConf
 from torchrl.envs import SerialEnv
 from torchrl.envs.utils import check_env_specs, step_mdp
 
 pytest.importorskip("gym_aloha")
 
+ROOT = Path(__file__).resolve().parents[1]
+
+from autospeed_rl.config import make_config  # noqa: E402
 from autospeed_rl.data import load_demonstrations  # noqa: E402
 from autospeed_rl.data.aloha_demos import (  # noqa: E402
     SCHEDULES,
@@ -257,13 +261,8 @@ def test_stage():
 
 
 def test_settings_from_config():
-    cfg = OmegaConf.create(
-        {
-            "env": {"tasks": ["insertion"]},
-            "data": {"num_demos": 4, "pace_model": "human", "pace_min": 0.2, "max_steps": 450},
-            "seed": 5,
-        }
-    )
+    overrides = ["data.num_demos=4", "data.pace_min=0.2", "data.max_steps=450", "seed=5"]
+    cfg = make_config(ROOT / "recipes/configs/aloha_insertion.yaml", overrides)
     settings = AlohaDemoSettings.from_config(cfg)
     assert settings == AlohaDemoSettings(("insertion",), 4, "human", 0.2, seed=5, max_steps=450)
 

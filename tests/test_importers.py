@@ -14,6 +14,7 @@ pa = pytest.importorskip("pyarrow")
 pq = pytest.importorskip("pyarrow.parquet")
 h5py = pytest.importorskip("h5py")
 
+from autospeed_rl.config import make_config  # noqa: E402
 from autospeed_rl.data import load_demonstrations  # noqa: E402
 from autospeed_rl.data.act_hdf5 import import_act_hdf5  # noqa: E402
 from autospeed_rl.data.importing import ImportSettings  # noqa: E402
@@ -252,9 +253,9 @@ def test_train_autospeed_on_imported_data(tmp_path):
     episodes = make_episodes([60, 64, 70, 58])
     src = write_lerobot_v3(tmp_path / "lerobot", episodes)
     rows, meta = load_demonstrations(import_lerobot(src, tmp_path / "data", DECLARED))
-    cfg = OmegaConf.load(ROOT / "recipes/configs/metaworld_quick.yaml")
-    cfg.merge_with(
-        {"train": {"steps": 6, "batch_size": 32, "checkpoint_every": 3}, "progress": False}
+    cfg = make_config(
+        ROOT / "recipes/configs/metaworld_quick.yaml",
+        ["train.steps=6", "train.batch_size=32", "train.checkpoint_every=3", "progress=false"],
     )
     checkpoint = train(cfg, "autospeed", rows, meta, tmp_path / "run")
     state = torch.load(checkpoint, weights_only=True)
@@ -467,8 +468,10 @@ def test_init_from_fine_tunes_another_runs_policy(tmp_path):
     episodes = make_episodes([60, 64])
     src = write_act_hdf5(tmp_path / "act", episodes, images=False)
     rows, meta = load_demonstrations(import_act_hdf5(src, tmp_path / "data", DECLARED))
-    cfg = OmegaConf.load(ROOT / "recipes/configs/metaworld_quick.yaml")
-    cfg.merge_with({"train": {"steps": 2, "batch_size": 16}, "progress": False})
+    cfg = make_config(
+        ROOT / "recipes/configs/metaworld_quick.yaml",
+        ["train.steps=2", "train.batch_size=16", "progress=false"],
+    )
     vanilla = train(cfg, "vanilla", rows, meta, tmp_path / "vanilla")
     # lr 0: one step leaves the copied weights as they were
     tuned = OmegaConf.merge(cfg, {"train": {"init_from": str(vanilla), "steps": 1, "lr": 0.0}})

@@ -51,23 +51,18 @@ def test_collect_train_evaluate_compare(tmp_path):
     assert torch.load(checkpoint, weights_only=True)["step"] == 30
     assert list((out / "autospeed" / "logs").rglob("*.csv"))
 
-    from omegaconf import OmegaConf
-
+    from autospeed_rl.config import make_config
     from autospeed_rl.experiment import evaluate_checkpoint, prepare_demonstrations, train
 
-    cfg = OmegaConf.merge(OmegaConf.load(CONFIG), {"model": {"horizon": 8}})
     with pytest.raises(ValueError, match="model.horizon=8 but .* trained with model.horizon=16"):
-        evaluate_checkpoint(cfg, checkpoint)
+        evaluate_checkpoint(make_config(CONFIG, ["model.horizon=8"]), checkpoint)
     # the checkpoint holds the speed spec it was trained with; another one cannot resume it
     spec = torch.load(checkpoint, weights_only=True)["spec"]
-    config = OmegaConf.load(CONFIG)
+    config = make_config(CONFIG)
     assert spec["ratios"] == list(config.autospeed.ratios) and spec["horizon"] == 16
     assert spec["delta_dims"] == [0, 1, 2] and spec["w"] == config.autospeed.w
-    cfg = OmegaConf.merge(
-        config,
-        OmegaConf.from_dotlist([f"out_dir={out}", "env.tasks=[reach-v3,drawer-close-v3]"]),
-        OmegaConf.from_dotlist(["data.num_demos=2", "train.steps=30", "progress=false"]),
-    )
+    tiny = [f"out_dir={out}", "env.tasks=[reach-v3,drawer-close-v3]", "data.num_demos=2"]
+    cfg = make_config(CONFIG, [*tiny, "train.steps=30", "progress=false"])
     rows, meta = prepare_demonstrations(cfg)
     cfg.autospeed.ratios = list(reversed(config.autospeed.ratios))
     with pytest.raises(ValueError, match="trained with the speed spec"):
@@ -146,7 +141,7 @@ def test_observation_ranges_select_the_policy_inputs():
 
     cfg = OmegaConf.create({"model": {"observation_ranges": [[0, 3], [5, 7]]}})
     assert observation_dims(cfg, 8) == [0, 1, 2, 5, 6]
-    assert observation_dims(OmegaConf.create({"model": {}}), 8) is None
+    assert observation_dims(OmegaConf.create({"model": {"observation_ranges": None}}), 8) is None
     for bad in ([[0, 9]], [[3, 3]], [[0, 1, 2]], [4], [[0.5, 3]], [[0, 4], [2, 6]]):
         with pytest.raises(ValueError, match="model.observation_ranges"):
             observation_dims(OmegaConf.create({"model": {"observation_ranges": bad}}), 8)
@@ -167,21 +162,14 @@ def test_observation_ranges_select_the_policy_inputs():
 
 
 def test_a_generative_head_refuses_a_delta_error_space(tmp_path):
-    from omegaconf import OmegaConf
-    from tensordict import TensorDict
-
-    from autospeed_rl.experiment import train
-
-    cfg = OmegaConf.load(CONFIG)
-    cfg.model.head = "flow"
-    meta = {
-        "obs_dim": 39,
-        "action_dim": 4,
-        "tasks": ["reach-v3"],
-        "action_kinds": ["delta"] * 3 + ["absolute"],
-        "delta_dims": [0, 1, 2],
-    }
-    rows = TensorDict({"observation": torch.randn(8, 39)}, [8])
-    with pytest.raises(ValueError, match="autospeed.error_space=action"):
-        train(cfg, "autospeed", rows, meta, tmp_path)
-    assert not (tmp_path / "checkpoint.pt").exists()
+    # at the command line: the config is refused before anything runs
+    for head in ("flow", "diffusion"):
+        overrides = [f"model.head={head}", "autospeed.error_space=unit"]
+        command = [sys.executable, str(ROOT / "recipes" / "train.py"), "--config", str(CONFIG)]
+        result = subprocess.run(
+            command + [f"out_dir={tmp_path}", *overrides], capture_output=True, text=True
+        )
+        assert result.returncode == 2, result.stderr[-2000:]
+        assert f"model.head='{head}' scores candidates" in result.stderr
+        assert "set autospeed.error_space=action" in result.stderr
+        assert not any(tmp_path.iterdir())  # nothing collected, nothing written

@@ -38,7 +38,6 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from omegaconf import OmegaConf
 from tensordict import TensorDict
 
 from autospeed_rl.data.scripted import collect_successes
@@ -131,11 +130,11 @@ class AlohaDemoSettings:
             num_demos=cfg.data.num_demos,
             pace_model=cfg.data.pace_model,
             pace_min=cfg.data.pace_min,
-            contact_pace_max=OmegaConf.select(cfg, "data.contact_pace_max", default=0.6),
-            free_pace_min=OmegaConf.select(cfg, "data.free_pace_min", default=0.7),
+            contact_pace_max=cfg.data.contact_pace_max,
+            free_pace_min=cfg.data.free_pace_min,
             seed=cfg.seed,
             max_steps=cfg.data.max_steps,
-            oversample=OmegaConf.select(cfg, "data.oversample", default=1),
+            oversample=cfg.data.oversample,
         )
 
 

@@ -60,7 +60,6 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from omegaconf import OmegaConf
 from tensordict import TensorDict, TensorDictBase
 
 from autospeed_rl.data.scripted import collect_successes
@@ -156,7 +155,7 @@ class DemoSettings:
             pace_min=cfg.data.pace_min,
             seed=cfg.seed,
             max_steps=cfg.data.max_steps,
-            oversample=OmegaConf.select(cfg, "data.oversample", default=1),
+            oversample=cfg.data.oversample,
         )
 
 

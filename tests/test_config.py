@@ -1,0 +1,98 @@
+"""Typed recipe configs: typos, wrong types, missing keys and impossible combinations fail
+when the config is loaded, naming the key."""
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import yaml
+
+from autospeed_rl.config import RecipeConfig, config_of, make_config
+
+ROOT = Path(__file__).resolve().parents[1]
+CONFIGS = sorted((ROOT / "recipes" / "configs").glob("*.yaml"))
+QUICK = ROOT / "recipes" / "configs" / "metaworld_quick.yaml"
+
+
+@pytest.mark.parametrize("path", CONFIGS, ids=lambda p: p.name)
+def test_every_committed_config_loads_and_keeps_its_values(path):
+    cfg = make_config(path)
+    written = yaml.safe_load(path.read_text())  # the file read independently of omegaconf
+
+    def same(expected, actual, key):
+        if isinstance(expected, dict):
+            for name, value in expected.items():
+                same(value, actual[name], f"{key}.{name}")
+        elif isinstance(expected, str) and "${" in expected:
+            assert "${" not in actual, key  # interpolations are resolved
+        elif isinstance(expected, list):
+            assert list(actual) == expected, key
+        else:
+            assert actual == expected, key
+
+    same(written, cfg, path.stem)
+    # what the file leaves out comes from the schema's one set of defaults
+    defaults = RecipeConfig()
+    if "init_from" not in written["train"]:
+        assert cfg.train.init_from is defaults.train.init_from is None
+    if "ratio_rule" not in written["execution"]:
+        assert cfg.execution.ratio_rule == defaults.execution.ratio_rule == "argmax"
+
+
+@pytest.mark.parametrize(
+    "override, message",
+    [
+        ("train.stpes=10", "Key 'stpes' not in 'TrainConfig'.*train.stpes"),
+        ("trian.steps=10", "Key 'trian' not in 'RecipeConfig'"),
+        ("train.steps=ten", "'ten' of type 'str' could not be converted to Integer.*train.steps"),
+        ("autospeed.ratio_detach=maybe", "autospeed.ratio_detach"),
+        ("model.observation_ranges=[[0.5,3]]", r"model.observation_ranges\[0\]\[0\]"),
+        ("model.head=transformer", r"model.head must be one of \('mlp', 'diffusion', 'flow', 'act"),
+        ("env.name=gazebo", "env.name must be one of"),
+        ("data.source=teleop", "data.source must be one of"),
+        ("execution.ratio_rule=mode", "execution.ratio_rule must be one of"),
+        ("autospeed.error_space=joint", "autospeed.error_space must be one of"),
+        ("method=fast", "method must be one of"),
+        ("train.batch_size=0", "train.batch_size must be >= 1, got 0"),
+        ("eval.episodes=-1", "eval.episodes must be >= 1"),
+        ("train.lr=-0.1", "train.lr must be >= 0"),
+        ("env.name=aloha", "data.source='metaworld' collects in the metaworld simulator"),
+        ("env.name=none", "set env.name=metaworld, or data.source=imported"),
+        ("env.tasks=[]", "collects env.tasks: name at least one"),
+    ],
+)
+def test_a_bad_override_names_the_key(override, message):
+    with pytest.raises(ValueError, match=message):
+        make_config(QUICK, [override])
+
+
+def test_a_generative_head_needs_the_action_error_space():
+    with pytest.raises(ValueError, match="set autospeed.error_space=action"):
+        make_config(QUICK, ["model.head=flow"])  # the quick config compares at unit speed
+    cfg = make_config(QUICK, ["model.head=flow", "autospeed.error_space=action"])
+    assert cfg.model.head == "flow"
+
+
+def test_required_keys_and_bad_overrides(tmp_path):
+    partial = tmp_path / "partial.yaml"
+    partial.write_text("env: {name: metaworld, tasks: [reach-v3]}\ndata: {source: metaworld}\n")
+    with pytest.raises(ValueError, match=r"lacks \['data.dir', 'eval.episodes', 'eval.seed'"):
+        make_config(partial)
+    with pytest.raises(ValueError, match="overrides must be key=value"):
+        make_config(QUICK, ["train.steps"])
+    with pytest.raises(ValueError, match="Key 'extra' not in 'RecipeConfig'"):
+        config_of({"extra": 1})
+
+
+def test_the_command_line_reports_a_typo_and_writes_nothing(tmp_path):
+    command = [sys.executable, str(ROOT / "recipes" / "collect.py"), "--config", str(QUICK)]
+    result = subprocess.run(
+        command + [f"out_dir={tmp_path / 'run'}", "data.num_demo=3"],
+        capture_output=True,
+        text=True,
+    )
+    assert result.returncode == 2
+    assert "Key 'num_demo' not in 'DataConfig'" in result.stderr
+    assert "(data.num_demo)" in result.stderr
+    assert not (tmp_path / "run").exists()
