@@ -119,7 +119,7 @@ class TrainConfig:
 
 @dataclass
 class ExecutionConfig:
-    """How a trained policy is executed (see ``experiment.evaluate_checkpoint``)."""
+    """How a trained policy is executed (see ``makers.make_execution``)."""
 
     window: int | None = None
     decay: float = 0.01

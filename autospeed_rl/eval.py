@@ -3,7 +3,9 @@
 The paper's metrics: SR, the fraction of episodes that succeed, and Len, the mean number of
 steps to success over the successful episodes (so episodes must end at success for Len to
 mean anything). Methods are evaluated on the same episode seeds, which makes paired
-comparisons possible (:func:`compare`).
+comparisons possible (:func:`compare`). :func:`evaluate` runs a policy in an env;
+:func:`evaluate_checkpoint` and :func:`evaluate_expert` run a trained run or the scripted
+expert on a recipe config's tasks and seeds.
 """
 
 from __future__ import annotations
@@ -11,22 +13,30 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
+from pathlib import Path
 from statistics import NormalDist
 
 import numpy as np
 import torch
+from omegaconf import DictConfig
 from tensordict import TensorDictBase
+from tensordict.nn import TensorDictSequential
 from tensordict.utils import NestedKey
-from torchrl.envs import EnvBase
+from torchrl.envs import EnvBase, TransformedEnv
 from tqdm import tqdm
 
+from autospeed_rl.checkpoint import load_checkpoint
 from autospeed_rl.keys import PROGRESS_KEY
+from autospeed_rl.makers import make_eval_env, make_execution
 
 __all__ = [
     "EpisodeResult",
     "bootstrap_interval",
     "compare",
+    "eval_seeds",
     "evaluate",
+    "evaluate_checkpoint",
+    "evaluate_expert",
     "run_episode",
     "summarize",
     "wilson_interval",
@@ -263,3 +273,88 @@ def compare(
             bootstrap_interval(lengths, statistic=ratio_of_means, level=level, seed=seed)
         ),
     }
+
+
+def eval_seeds(cfg: DictConfig, task_id: int) -> list[int]:
+    """Task ``task_id``'s episode seeds: ``eval.seed + 1000 task_id + i``, ``i < eval.episodes``.
+
+    The same for every method, and distinct across tasks, so that episodes pair up by seed.
+    """
+    return [cfg.eval.seed + 1000 * task_id + i for i in range(cfg.eval.episodes)]
+
+
+def evaluate_checkpoint(
+    cfg: DictConfig, checkpoint: str | Path, *, progress: bool = True
+) -> dict[str, list[EpisodeResult]]:
+    """``{task: episodes}`` of a trained run, through TE (vanilla) or NTA.
+
+    The policy, its ratio head and the speed spec are the checkpoint's
+    (:func:`~autospeed_rl.checkpoint.load_checkpoint`); ``cfg`` gives the evaluation
+    (``eval.*``, ``env.*``) and the execution (``execution.*``: see
+    :func:`~autospeed_rl.makers.make_execution`; ``execution.ratio_rule`` and
+    ``ratio_quantile`` say how the ratio head's output is read, see
+    :func:`~autospeed_rl.modules.ratio_from_logits`). ``model.horizon`` must be the
+    checkpoint's: the aggregation runs the chunks the policy was trained to predict. Each task
+    runs the seeds of :func:`eval_seeds` in :func:`~autospeed_rl.makers.make_eval_env`'s env.
+    """
+    run = load_checkpoint(checkpoint)
+    if cfg.model.horizon != run.spec.horizon:
+        raise ValueError(
+            f"model.horizon={cfg.model.horizon} but {checkpoint} was trained with "
+            f"model.horizon={run.spec.horizon}: evaluate it with its own."
+        )
+    actor = run.policy
+    if run.ratio_head is not None:
+        run.ratio_head.set_rule(cfg.execution.ratio_rule, cfg.execution.ratio_quantile)
+        actor = TensorDictSequential(run.policy, run.ratio_head).eval()
+    return _evaluate_tasks(
+        cfg,
+        run.meta,
+        run.method,
+        lambda task: actor,
+        execution=lambda: make_execution(cfg, run.method, run.spec),
+        progress=progress,
+    )
+
+
+def evaluate_expert(
+    cfg: DictConfig, meta: dict, *, progress: bool = True
+) -> dict[str, list[EpisodeResult]] | None:
+    """The scripted expert at full speed on the evaluation seeds: the limit of the speed-up.
+
+    Meta-World only (:class:`~autospeed_rl.data.metaworld_demos.ScriptedExpert`); None for
+    the other simulators, whose experts are not closed-loop policies.
+    """
+    if cfg.env.name != "metaworld":
+        return None
+    from autospeed_rl.data.metaworld_demos import ScriptedExpert
+
+    return _evaluate_tasks(cfg, meta, "expert", ScriptedExpert, progress=progress)
+
+
+def _evaluate_tasks(
+    cfg: DictConfig,
+    meta: dict,
+    label: str,
+    policy_for: Callable[[str], Callable],
+    *,
+    execution: Callable[[], object] | None = None,
+    progress: bool,
+) -> dict[str, list[EpisodeResult]]:
+    """``{task: episodes}``: ``policy_for(task)`` on :func:`eval_seeds` in the config's env,
+    through a fresh ``execution()`` transform per task when given."""
+    results = {}
+    for task_id, task in enumerate(meta["tasks"]):
+        env, probes = make_eval_env(cfg, meta, task_id)
+        if execution is not None:
+            env = TransformedEnv(env, execution())
+        results[task] = evaluate(
+            env,
+            policy_for(task),
+            eval_seeds(cfg, task_id),
+            max_steps=cfg.eval.max_steps,
+            progress_bar=progress,
+            description=f"eval {label} {task}",
+            **probes,
+        )
+    return results

@@ -20,14 +20,14 @@ import time
 from pathlib import Path
 
 import torch
-from omegaconf import OmegaConf
 from tensordict import TensorDict
 
-from autospeed_rl.experiment import (
-    build_policy,
-    prepare_demonstrations,
+from autospeed_rl.config import make_config
+from autospeed_rl.makers import (
+    make_demonstrations,
+    make_policy,
+    make_training_buffer,
     speed_spec,
-    training_buffer,
 )
 from autospeed_rl.modules import observation_stats
 from autospeed_rl.objectives import AutoSpeedLoss, composite_cost, select_candidates
@@ -38,19 +38,17 @@ parser.add_argument("--config", default="recipes/configs/aloha_transfer_cube.yam
 parser.add_argument("--steps", type=int, default=300)
 parser.add_argument("--batches", type=int, default=10)
 args = parser.parse_args()
-cfg = OmegaConf.load(args.config)
-cfg.progress = False
-OmegaConf.resolve(cfg)
+cfg = make_config(args.config, ["progress=false"])
 torch.manual_seed(0)
 
 # ---- train with prior selection -------------------------------------------------------------
-rows, meta = prepare_demonstrations(cfg)
+rows, meta = make_demonstrations(cfg)
 spec = speed_spec(cfg, meta, "autospeed")
 loc, scale = observation_stats(rows["observation"])
-policy, ratio_head = build_policy(cfg, meta, spec, loc, scale)
+policy, ratio_head = make_policy(cfg, meta, spec, loc, scale)
 loss_fn = AutoSpeedLoss.from_spec(policy, ratio_head, spec)
 optimizer = torch.optim.AdamW(loss_fn.parameters(), lr=cfg.train.lr, weight_decay=1e-4)
-buffer = training_buffer(rows, spec, cfg.train.batch_size)
+buffer = make_training_buffer(rows, spec, cfg.train.batch_size)
 began = time.perf_counter()
 for _ in range(args.steps):
     losses = loss_fn(buffer.sample())

@@ -7,7 +7,7 @@ meta.json. A rerun with the same settings reuses what is there.
 """
 
 from autospeed_rl.config import load_config
-from autospeed_rl.experiment import prepare_demonstrations
+from autospeed_rl.makers import make_demonstrations
 
 # ---- config ----------------------------------------------------------------------------
 cfg = load_config(description=__doc__.splitlines()[0])
@@ -15,7 +15,7 @@ if cfg.data.source == "imported":
     raise SystemExit("data.source=imported: nothing to collect (see recipes/import_data.py).")
 
 # ---- collect -----------------------------------------------------------------------------
-rows, meta = prepare_demonstrations(cfg)
+rows, meta = make_demonstrations(cfg)
 print(
     f"{cfg.data.dir}: {meta['episodes']} demonstrations, {meta['steps']} steps "
     f"(mean length {meta['mean_episode_length']:.1f}), "

@@ -3,7 +3,8 @@
     python recipes/compare.py --config recipes/configs/metaworld_quick.yaml [key=value ...]
 
 Collects (or reuses) the demonstrations, trains vanilla (ratios [1.0], executed with ACT's
-temporal ensembling) and AutoSpeed (executed with NTA), evaluates both on the same episode
+temporal ensembling) and AutoSpeed (executed with NTA) with ``recipes/train.py`` (the same
+script, config and overrides, ``method=`` set for each), evaluates both on the same episode
 seeds, and the scripted expert at full speed on them too where the simulator has one
 (Meta-World): the reference of how fast the task can be done. Writes into ``out_dir``:
 results.json, episodes.json, report.md, ratio_traces.png, hand_speed.png and sr_len.png.
@@ -11,18 +12,15 @@ Prints the report. ``eval.high_gain=true`` (ALOHA) evaluates both once more with
 stiffer position controller (``env.high_gain``) and reports that too.
 """
 
+import subprocess
+import sys
 from pathlib import Path
 
 from omegaconf import OmegaConf
 
 from autospeed_rl.config import METHODS, load_config
-from autospeed_rl.experiment import (
-    episode_probes,
-    evaluate_checkpoint,
-    evaluate_expert,
-    prepare_demonstrations,
-    train,
-)
+from autospeed_rl.eval import evaluate_checkpoint, evaluate_expert
+from autospeed_rl.makers import env_class, episode_probes, make_demonstrations
 from autospeed_rl.report import demonstration_stage_speed, write_report
 
 # ---- config ----------------------------------------------------------------------------
@@ -30,15 +28,17 @@ cfg = load_config(description=__doc__.splitlines()[0])
 out_dir = Path(cfg.out_dir)
 
 # ---- data --------------------------------------------------------------------------------
-rows, meta = prepare_demonstrations(cfg)
-hand_fn = episode_probes(cfg, meta["tasks"][0])["hand_fn"]
+rows, meta = make_demonstrations(cfg)
+hand_fn = episode_probes(env_class(cfg), meta["tasks"][0])["hand_fn"]
 demonstrations = demonstration_stage_speed(rows, meta["tasks"], hand_fn)
 
-# ---- train both, then evaluate both on the same seeds -------------------------------------
+# ---- train both with train.py, then evaluate both on the same seeds -----------------------
+train_py = Path(__file__).with_name("train.py")
 high_gain = OmegaConf.merge(cfg, {"env": {"high_gain": True}})
 results = {}
 for method in METHODS:
-    checkpoint = train(cfg, method, rows, meta, out_dir / method)
+    subprocess.run([sys.executable, str(train_py), *sys.argv[1:], f"method={method}"], check=True)
+    checkpoint = out_dir / method / "checkpoint.pt"
     results[method] = evaluate_checkpoint(cfg, checkpoint, progress=cfg.progress)
     if cfg.eval.high_gain:  # ALOHA: a stiffer controller
         results[f"{method}_high_gain"] = evaluate_checkpoint(

@@ -10,7 +10,7 @@ import json
 from pathlib import Path
 
 from autospeed_rl.config import load_config
-from autospeed_rl.experiment import evaluate_checkpoint
+from autospeed_rl.eval import evaluate_checkpoint
 from autospeed_rl.report import method_summary
 
 # ---- config ----------------------------------------------------------------------------

@@ -5,22 +5,118 @@
 
 Collects the demonstrations first if they are not there (``data.source`` metaworld or
 aloha); ``data.source=imported`` trains on what ``recipes/import_data.py`` wrote to
-``data.dir``. Writes ``<out_dir>/<method>/``: ``checkpoint.pt``
-(``torch.load(weights_only=True)``; a rerun resumes from it), CSV logs.
+``data.dir``. Writes ``<out_dir>/<method>/``: ``checkpoint.pt`` (the policy, its ratio head
+and the speed spec, ``torch.load(weights_only=True)``; a rerun resumes from it and a complete
+one is left as it is), ``train_time.json`` and torchrl CSV logs. ``train.init_from`` (a
+checkpoint) starts a new run from that run's policy weights (e.g. AutoSpeed fine-tuned from
+vanilla) with a fresh ratio head and optimiser.
 """
 
+import json
+import time
 from pathlib import Path
 
+import torch
+from omegaconf import OmegaConf
+from torchrl.record.loggers import CSVLogger
+from tqdm import tqdm
+
+from autospeed_rl.checkpoint import read_checkpoint, save_checkpoint
 from autospeed_rl.config import load_config
-from autospeed_rl.experiment import prepare_demonstrations, train
+from autospeed_rl.makers import (
+    make_demonstrations,
+    make_loss,
+    make_optimizer,
+    make_policy,
+    make_schedule,
+    make_training_buffer,
+    speed_spec,
+)
+from autospeed_rl.modules import observation_stats
 
 # ---- config ----------------------------------------------------------------------------
 cfg = load_config(description=__doc__.splitlines()[0])
 method = cfg.method
+run_dir = Path(cfg.out_dir) / method
+run_dir.mkdir(parents=True, exist_ok=True)
+checkpoint_path = run_dir / "checkpoint.pt"
 
-# ---- data --------------------------------------------------------------------------------
-rows, meta = prepare_demonstrations(cfg)
+# ---- data and the speed spec -------------------------------------------------------------
+rows, meta = make_demonstrations(cfg)
+spec = speed_spec(cfg, meta, method)
+buffer = make_training_buffer(rows, spec, cfg.train.batch_size)
 
-# ---- train -------------------------------------------------------------------------------
-checkpoint = train(cfg, method, rows, meta, Path(cfg.out_dir) / method)
-print(f"{method}: {checkpoint}")
+# ---- policy, ratio head, loss, optimiser, schedule -----------------------------------------
+torch.manual_seed(cfg.seed)
+loc, scale = observation_stats(rows["observation"])
+policy, ratio_head = make_policy(cfg, meta, spec, loc, scale)
+loss_fn = make_loss(cfg, policy, ratio_head, spec)
+optimizer = make_optimizer(cfg, loss_fn)
+schedule = make_schedule(cfg, policy, spec)
+
+# ---- resume this run, or start from another run's policy ----------------------------------
+start = 0
+if checkpoint_path.exists():
+    state = read_checkpoint(checkpoint_path)
+    if state["spec"] != spec.to_dict() or state["method"] != method:
+        raise SystemExit(
+            f"{checkpoint_path} was trained as {state['method']} with the speed spec "
+            f"{state['spec']} but this config and dataset give {method} with "
+            f"{spec.to_dict()}: use another out_dir, or the run's own settings to resume it."
+        )
+    policy.load_state_dict(state["policy"])
+    if ratio_head is not None:
+        ratio_head.load_state_dict(state["ratio_head"])
+    optimizer.load_state_dict(state["optimizer"])
+    schedule.load_state_dict(state["schedule"])
+    torch.set_rng_state(state["rng"])
+    start = state["step"]
+elif cfg.train.init_from:
+    try:
+        policy.load_state_dict(read_checkpoint(cfg.train.init_from)["policy"])
+    except RuntimeError as error:  # a tensor of another shape, or another architecture
+        raise SystemExit(
+            f"train.init_from={cfg.train.init_from}: its policy does not match this "
+            f"config's (model.*): {str(error).splitlines()[0]}"
+        ) from None
+
+# ---- the loop ------------------------------------------------------------------------------
+logger = CSVLogger(exp_name=method, log_dir=str(run_dir / "logs"))
+bar = tqdm(range(start, cfg.train.steps), desc=f"train {method}", disable=not cfg.progress)
+began = time.perf_counter()
+for step in bar:
+    schedule.step(loss_fn)  # the loss's stage: average, select or follow
+    losses = loss_fn(buffer.sample())
+    total = sum(v for k, v in losses.items() if k.startswith("loss_"))
+    optimizer.zero_grad()
+    total.backward()
+    optimizer.step()
+
+    # ---- logging and checkpoints ----------------------------------------------------------
+    last = step == cfg.train.steps - 1
+    if step % cfg.train.log_every == 0 or last:
+        metrics = {k: float(v.detach()) for k, v in losses.items() if v.numel() == 1}
+        for name, value in metrics.items():
+            logger.log_scalar(name, value, step=step)
+        bar.set_postfix(
+            loss=f"{metrics['loss_policy']:.4f}", ratio=f"{metrics['selected_ratio_mean']:.2f}"
+        )
+    if (step + 1) % cfg.train.checkpoint_every == 0 or last:
+        save_checkpoint(
+            checkpoint_path,
+            policy=policy,
+            ratio_head=ratio_head,
+            spec=spec,
+            method=method,
+            config=OmegaConf.to_container(cfg, resolve=True),
+            meta=meta,
+            step=step + 1,
+            optimizer=optimizer,
+            schedule=schedule,
+        )
+if start < cfg.train.steps:  # a complete checkpoint keeps the time of the run that made it
+    seconds = time.perf_counter() - began
+    (run_dir / "train_time.json").write_text(
+        json.dumps({"seconds": seconds, "steps": cfg.train.steps - start})
+    )
+print(f"{method}: {checkpoint_path}")

@@ -8,20 +8,18 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from omegaconf import OmegaConf
 
 pa = pytest.importorskip("pyarrow")
 pq = pytest.importorskip("pyarrow.parquet")
 h5py = pytest.importorskip("h5py")
 
-from autospeed_rl.config import make_config  # noqa: E402
 from autospeed_rl.data import load_demonstrations  # noqa: E402
 from autospeed_rl.data.act_hdf5 import import_act_hdf5  # noqa: E402
 from autospeed_rl.data.importing import ImportSettings  # noqa: E402
 from autospeed_rl.data.lerobot import export_lerobot, import_lerobot  # noqa: E402
-from autospeed_rl.experiment import train  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
+QUICK_CONFIG = ROOT / "recipes/configs/metaworld_quick.yaml"
 STATE, ENV_STATE, ACTION = 6, 3, 4
 DECLARED = ImportSettings(action_kinds="absolute")
 
@@ -249,18 +247,24 @@ def test_oversampled_import_halves_the_period(tmp_path):
     np.testing.assert_allclose(pairs.numpy(), action[:, :2], atol=1e-5)
 
 
+def train_py(data_dir, out_dir, *overrides):
+    """recipes/train.py on imported data with the quick config; the finished process."""
+    command = [sys.executable, str(ROOT / "recipes/train.py"), "--config", str(QUICK_CONFIG)]
+    settings = [f"data.dir={data_dir}", f"out_dir={out_dir}", "data.source=imported"]
+    settings += ["env.name=none", "progress=false", *overrides]
+    return subprocess.run(command + settings, capture_output=True, text=True, cwd=ROOT)
+
+
 def test_train_autospeed_on_imported_data(tmp_path):
     episodes = make_episodes([60, 64, 70, 58])
     src = write_lerobot_v3(tmp_path / "lerobot", episodes)
-    rows, meta = load_demonstrations(import_lerobot(src, tmp_path / "data", DECLARED))
-    cfg = make_config(
-        ROOT / "recipes/configs/metaworld_quick.yaml",
-        ["train.steps=6", "train.batch_size=32", "train.checkpoint_every=3", "progress=false"],
-    )
-    checkpoint = train(cfg, "autospeed", rows, meta, tmp_path / "run")
-    state = torch.load(checkpoint, weights_only=True)
+    import_lerobot(src, tmp_path / "data", DECLARED)
+    overrides = ["train.steps=6", "train.batch_size=32", "train.checkpoint_every=3"]
+    result = train_py(tmp_path / "data", tmp_path / "run", "method=autospeed", *overrides)
+    assert result.returncode == 0, result.stderr[-3000:]
+    state = torch.load(tmp_path / "run/autospeed/checkpoint.pt", weights_only=True)
     assert state["step"] == 6 and state["meta"]["tasks"] == ["pick the cube", "open the drawer"]
-    logged = (tmp_path / "run/logs").rglob("loss_policy.csv")
+    logged = (tmp_path / "run/autospeed/logs").rglob("loss_policy.csv")
     values = [float(line.split(",")[1]) for line in next(logged).read_text().splitlines()]
     assert values and all(np.isfinite(values))
 
@@ -467,21 +471,21 @@ def test_oversample_against_the_dct_interpolant():
 def test_init_from_fine_tunes_another_runs_policy(tmp_path):
     episodes = make_episodes([60, 64])
     src = write_act_hdf5(tmp_path / "act", episodes, images=False)
-    rows, meta = load_demonstrations(import_act_hdf5(src, tmp_path / "data", DECLARED))
-    cfg = make_config(
-        ROOT / "recipes/configs/metaworld_quick.yaml",
-        ["train.steps=2", "train.batch_size=16", "progress=false"],
-    )
-    vanilla = train(cfg, "vanilla", rows, meta, tmp_path / "vanilla")
+    data = import_act_hdf5(src, tmp_path / "data", DECLARED)
+    tiny = ["train.steps=2", "train.batch_size=16"]
+    assert train_py(data, tmp_path / "run", "method=vanilla", *tiny).returncode == 0
+    vanilla = tmp_path / "run/vanilla/checkpoint.pt"
     # lr 0: one step leaves the copied weights as they were
-    tuned = OmegaConf.merge(cfg, {"train": {"init_from": str(vanilla), "steps": 1, "lr": 0.0}})
-    autospeed = train(tuned, "autospeed", rows, meta, tmp_path / "autospeed")
-    before = torch.load(vanilla, weights_only=True)["loss"]
-    after = torch.load(autospeed, weights_only=True)["loss"]
-    policy_keys = [k for k in before if k.startswith("policy_params.")]
-    assert policy_keys and any(k.startswith("ratio_head_params.") for k in after)
-    for key in policy_keys:
-        torch.testing.assert_close(after[key], before[key], rtol=0, atol=0)
-    wider = OmegaConf.merge(tuned, {"model": {"hidden": 64}})
-    with pytest.raises(ValueError, match="its policy does not match this config's"):
-        train(wider, "autospeed", rows, meta, tmp_path / "wider")
+    tuned = [f"train.init_from={vanilla}", "train.steps=1", "train.lr=0.0", "method=autospeed"]
+    result = train_py(data, tmp_path / "run", "train.batch_size=16", *tuned)
+    assert result.returncode == 0, result.stderr[-3000:]
+    before = torch.load(vanilla, weights_only=True)
+    after = torch.load(tmp_path / "run/autospeed/checkpoint.pt", weights_only=True)
+    assert before["ratio_head"] is None and after["ratio_head"]  # a fresh ratio head
+    assert after["spec"]["ratios"] != before["spec"]["ratios"] == [1.0]
+    assert before["policy"].keys() == after["policy"].keys()
+    for key, value in before["policy"].items():
+        torch.testing.assert_close(after["policy"][key], value, rtol=0, atol=0)
+    wider = train_py(data, tmp_path / "wider", "model.hidden=64", *tuned)
+    assert wider.returncode == 1 and "its policy does not match this config's" in wider.stderr
+    assert not (tmp_path / "wider/autospeed/checkpoint.pt").exists()

@@ -12,9 +12,9 @@ from torchrl.envs.utils import check_env_specs
 pytest.importorskip("metaworld")
 
 from autospeed_rl.data import DemoSettings, HumanPace, collect_metaworld, load_demonstrations  # noqa: E402
-from autospeed_rl.data.metaworld_demos import PaceStep, contact_stage, lifted  # noqa: E402
-from autospeed_rl.envs.metaworld import MetaWorldEnv  # noqa: E402
-from autospeed_rl.experiment import make_eval_env, training_buffer  # noqa: E402
+from autospeed_rl.data.metaworld_demos import PaceStep  # noqa: E402
+from autospeed_rl.envs.metaworld import MetaWorldEnv, contact_stage, lifted  # noqa: E402
+from autospeed_rl.makers import make_eval_env, make_training_buffer  # noqa: E402
 from autospeed_rl.spec import SpeedSpec  # noqa: E402
 
 
@@ -259,7 +259,7 @@ def test_training_buffer_windows_stop_at_episode_ends(demos):
     _, out = demos
     rows, meta = load_demonstrations(out)
     spec = SpeedSpec.from_meta(meta, ratios=[0.8, 1.0, 1.5], horizon=8)
-    buffer = training_buffer(rows, spec, batch_size=64)
+    buffer = make_training_buffer(rows, spec, batch_size=64)
     sample = buffer.sample()
     assert sample["autospeed", "candidates"].shape == (64, 3, 8, 4)
     # the last step of each episode has a one-step window: only its first action is valid
@@ -287,7 +287,7 @@ def test_oversampled_collection_records_the_finer_rate(tmp_path):
 
 def test_the_expert_reference_runs_the_evaluation_seeds_at_full_speed():
     from autospeed_rl.data.metaworld_demos import ScriptedExpert
-    from autospeed_rl.experiment import eval_seeds, evaluate_expert
+    from autospeed_rl.eval import eval_seeds, evaluate_expert
 
     cfg = OmegaConf.create(
         {"env": {"name": "metaworld"}, "eval": {"seed": 7, "episodes": 2, "max_steps": 200}}

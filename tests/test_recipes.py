@@ -14,7 +14,8 @@ ROOT = Path(__file__).resolve().parents[1]
 CONFIG = ROOT / "recipes" / "configs" / "metaworld_quick.yaml"
 
 
-def run(script, out_dir, *overrides):
+def run(script, out_dir, *overrides, returncode=0):
+    """The script's stdout (its stderr when it is expected to fail)."""
     tiny = [
         f"out_dir={out_dir}",
         "env.tasks=[reach-v3,drawer-close-v3]",
@@ -29,8 +30,8 @@ def run(script, out_dir, *overrides):
     result = subprocess.run(
         command + tiny + list(overrides), capture_output=True, text=True, cwd=ROOT, timeout=900
     )
-    assert result.returncode == 0, result.stderr[-3000:]
-    return result.stdout
+    assert result.returncode == returncode, result.stderr[-3000:]
+    return result.stdout if returncode == 0 else result.stderr
 
 
 @pytest.mark.slow
@@ -51,22 +52,31 @@ def test_collect_train_evaluate_compare(tmp_path):
     assert torch.load(checkpoint, weights_only=True)["step"] == 30
     assert list((out / "autospeed" / "logs").rglob("*.csv"))
 
+    from autospeed_rl.checkpoint import load_checkpoint
     from autospeed_rl.config import make_config
-    from autospeed_rl.experiment import evaluate_checkpoint, prepare_demonstrations, train
+    from autospeed_rl.eval import evaluate_checkpoint
 
     with pytest.raises(ValueError, match="model.horizon=8 but .* trained with model.horizon=16"):
         evaluate_checkpoint(make_config(CONFIG, ["model.horizon=8"]), checkpoint)
-    # the checkpoint holds the speed spec it was trained with; another one cannot resume it
-    spec = torch.load(checkpoint, weights_only=True)["spec"]
+    # the checkpoint holds the policy, the ratio head and the speed spec, not the loss
+    state = torch.load(checkpoint, weights_only=True)
+    assert "loss" not in state and state["ratio_head"] and state["policy"]
     config = make_config(CONFIG)
-    assert spec["ratios"] == list(config.autospeed.ratios) and spec["horizon"] == 16
-    assert spec["delta_dims"] == [0, 1, 2] and spec["w"] == config.autospeed.w
-    tiny = [f"out_dir={out}", "env.tasks=[reach-v3,drawer-close-v3]", "data.num_demos=2"]
-    cfg = make_config(CONFIG, [*tiny, "train.steps=30", "progress=false"])
-    rows, meta = prepare_demonstrations(cfg)
-    cfg.autospeed.ratios = list(reversed(config.autospeed.ratios))
-    with pytest.raises(ValueError, match="trained with the speed spec"):
-        train(cfg, "autospeed", rows, meta, out / "autospeed")
+    assert state["spec"]["ratios"] == list(config.autospeed.ratios)
+    assert state["spec"]["horizon"] == 16 and state["spec"]["delta_dims"] == [0, 1, 2]
+    loaded = load_checkpoint(checkpoint)
+    torch.testing.assert_close(
+        loaded.ratio_head.ratios, torch.tensor(list(config.autospeed.ratios))
+    )
+    for key, value in state["policy"].items():
+        torch.testing.assert_close(loaded.policy.state_dict()[key], value, rtol=0, atol=0)
+    # another spec cannot resume it
+    reversed_ratios = "autospeed.ratios=[" + ",".join(map(str, config.autospeed.ratios[::-1])) + "]"
+    refused = run(
+        "train.py", out, "method=autospeed", "train.steps=40", reversed_ratios, returncode=1
+    )
+    assert "was trained as autospeed with the speed spec" in refused
+    assert torch.load(checkpoint, weights_only=True)["step"] == 30  # left as it was
 
     printed = run("evaluate.py", out, "method=autospeed", "train.steps=30")
     assert "SR" in printed
@@ -123,7 +133,7 @@ def test_aloha_compare_with_act_and_the_high_gain_evaluation(tmp_path):
 def test_evaluation_needs_a_simulator(tmp_path):
     from omegaconf import OmegaConf
 
-    from autospeed_rl.experiment import make_eval_env
+    from autospeed_rl.makers import make_eval_env
 
     cfg = OmegaConf.create({"env": {"name": "none"}, "eval": {"max_steps": 10}})
     meta = {"tasks": ["my robot task"], "obs_dim": 14, "fps": 30}
@@ -136,7 +146,7 @@ def test_evaluation_needs_a_simulator(tmp_path):
 def test_observation_ranges_select_the_policy_inputs():
     from omegaconf import OmegaConf
 
-    from autospeed_rl.experiment import build_policy, observation_dims
+    from autospeed_rl.makers import make_policy, observation_dims
     from autospeed_rl.spec import SpeedSpec
 
     cfg = OmegaConf.create({"model": {"observation_ranges": [[0, 3], [5, 7]]}})
@@ -156,7 +166,7 @@ def test_observation_ranges_select_the_policy_inputs():
         }
     )
     spec = SpeedSpec(ratios=(1.0,), horizon=4, action_dim=2)
-    policy, _ = build_policy(act, {"obs_dim": 8, "tasks": ["t"]}, spec)
+    policy, _ = make_policy(act, {"obs_dim": 8, "tasks": ["t"]}, spec)
     assert policy.normalizer.obs_dims == [0, 1, 2, 5, 6]
     assert policy.model.obs_proj.in_features == 5
 

@@ -27,7 +27,7 @@ full-length episodes) teaches nothing about speed. A human-paced schedule is lon
 ``meta["max_episode_steps"]`` (the longest) for evaluation. ``oversample`` > 1 resamples
 each demonstration that many times as finely (:func:`~autospeed_rl.data.oversample`; the
 ``horizon`` column keeps the 50 Hz limit); evaluating a policy trained on it needs an env at
-that rate, so :func:`~autospeed_rl.experiment.make_eval_env` refuses it.
+that rate, so :func:`~autospeed_rl.makers.make_eval_env` refuses it.
 """
 
 from __future__ import annotations
@@ -419,7 +419,7 @@ def collect_aloha(
         "action_kinds": ["absolute"] * 14,
         "action_low": spec.space.low.tolist(),
         "action_high": spec.space.high.tolist(),
-        "fps": 50 * settings.oversample,
+        "fps": AlohaEnv.fps * settings.oversample,
         "oversample": settings.oversample,
         "max_episode_steps": int(data["horizon"].max()),
     }

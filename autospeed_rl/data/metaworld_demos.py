@@ -64,26 +64,20 @@ from tensordict import TensorDict, TensorDictBase
 
 from autospeed_rl.data.scripted import collect_successes
 from autospeed_rl.data.storage import delta_dims_of, settings_match, write_demonstrations
+from autospeed_rl.envs.metaworld import (
+    FREE_RADIUS,
+    LIFT_HEIGHT,
+    MetaWorldEnv,
+    contact_distance,
+    object_height,
+)
 
-__all__ = [
-    "DemoSettings",
-    "HumanPace",
-    "PaceStep",
-    "ScriptedExpert",
-    "collect_metaworld",
-    "contact_stage",
-    "hand_position",
-    "lifted",
-]
+__all__ = ["DemoSettings", "HumanPace", "PaceStep", "ScriptedExpert", "collect_metaworld"]
 
 PACE_MODELS = ("none", "random", "contact", "human")
 #: Meta-World's action: an xyz hand displacement (delta dims) and the gripper (absolute).
 METAWORLD_ACTION_KINDS = ["delta", "delta", "delta", "absolute"]
 METAWORLD_DELTA_DIMS = delta_dims_of(METAWORLD_ACTION_KINDS)
-# Where the state observation keeps the hand, the (first) object, its height and the goal.
-_HAND, _OBJECT, _OBJECT_Z, _GOAL = slice(0, 3), slice(4, 7), 6, slice(36, 39)
-#: How far above its resting height an object counts as carried (metres).
-LIFT_HEIGHT = 0.01
 
 
 @dataclass(frozen=True)
@@ -103,7 +97,7 @@ class DemoSettings:
     seed: int = 0
     max_steps: int = 500
     contact_radius: float = 0.02
-    free_radius: float = 0.10
+    free_radius: float = FREE_RADIUS
     lift_height: float = LIFT_HEIGHT
     cruise_range: tuple[float, float] = (0.35, 0.55)
     pause_rate: float = 0.03
@@ -159,51 +153,14 @@ class DemoSettings:
         )
 
 
-def hand_position(observation: np.ndarray | torch.Tensor):
-    """``[..., 3]``: the hand position of Meta-World states ``[..., 39]`` (metres)."""
-    return observation[..., _HAND]
-
-
-def lifted(observations: np.ndarray | torch.Tensor, lift_height: float = LIFT_HEIGHT):
-    """``[T]`` bool: whether the object of one episode's states ``[T, 39]`` is carried.
-
-    True where the object is more than ``lift_height`` above its height at step 1 (the first
-    state after a physics step); never at step 0.
-    """
-    height = observations[:, _OBJECT_Z]
-    carried = height - height[min(1, len(height) - 1)] > lift_height
-    carried[0] = False
-    return carried
-
-
-def contact_distance(observation: np.ndarray | torch.Tensor, carried):
-    """``[...]``: the hand's distance to the goal, or to the nearer of the object and the goal
-    where the object is not ``carried`` (bool ``[...]``, see :func:`lifted`)."""
-    lib = torch if torch.is_tensor(observation) else np
-    hand = observation[..., _HAND]
-    to_object = lib.linalg.norm(hand - observation[..., _OBJECT], axis=-1)
-    to_goal = lib.linalg.norm(hand - observation[..., _GOAL], axis=-1)
-    return lib.where(carried, to_goal, lib.minimum(to_object, to_goal))
-
-
-def contact_stage(
-    observations: np.ndarray | torch.Tensor,
-    free_radius: float = 0.10,
-    lift_height: float = LIFT_HEIGHT,
-):
-    """``[T]`` stage of one episode's Meta-World states ``[T, 39]``: 1 near contact, 0 in free
-    motion (the hand within ``free_radius`` of the goal, or of an object it does not carry)."""
-    carried = lifted(observations, lift_height)
-    return (contact_distance(observations, carried) < free_radius) * 1
-
-
 @dataclass(frozen=True)
 class PaceStep:
     """What the operator does at one step: the arm's pace, the stage, a pause, a drift.
 
     Attributes:
         pace: the fraction of the expert's arm displacement executed (0 during a pause).
-        stage: 1 near contact, 0 in free motion (:func:`contact_stage`).
+        stage: 1 near contact, 0 in free motion
+            (:func:`~autospeed_rl.envs.metaworld.contact_stage`).
         pause: whether the arm holds still (a hesitation).
         drift: ``[3]`` a displacement added to the arm command (a corrective motion's cause).
     """
@@ -236,8 +193,8 @@ class HumanPace:
         ``contact_radius``; steps must come in order (step 1 gives the resting height)."""
         s = self.settings
         if step == 1:
-            self._rest_height = float(observation[_OBJECT_Z])
-        carried = step >= 1 and observation[_OBJECT_Z] - self._rest_height > s.lift_height
+            self._rest_height = float(object_height(observation))
+        carried = step >= 1 and object_height(observation) - self._rest_height > s.lift_height
         distance = float(contact_distance(observation, carried))
         return float(np.clip((s.free_radius - distance) / (s.free_radius - s.contact_radius), 0, 1))
 
@@ -294,7 +251,6 @@ class ScriptedExpert:
     the reference that a sped-up policy's Len is measured against.
 
     Examples:
-        >>> from autospeed_rl.envs.metaworld import MetaWorldEnv
         >>> env = MetaWorldEnv("reach-v3")
         >>> _ = env.set_seed(0)
         >>> env.rollout(200, ScriptedExpert("reach-v3"))["next", "success"][-1].item()
@@ -333,8 +289,6 @@ def collect_metaworld(
     written to a temporary folder first and moved into place at the end, so an interrupted
     run leaves nothing half-written; a rerun with the same settings returns the existing data.
     """
-    from autospeed_rl.envs.metaworld import MetaWorldEnv
-
     out_dir = Path(out_dir)
     if settings_match(out_dir, settings.to_dict()):
         return out_dir
@@ -355,7 +309,7 @@ def collect_metaworld(
         "action_kinds": METAWORLD_ACTION_KINDS,
         "action_low": [-1.0] * 4,
         "action_high": [1.0] * 4,
-        "fps": 80 * settings.oversample,
+        "fps": MetaWorldEnv.fps * settings.oversample,
         "oversample": settings.oversample,
     }
     return write_demonstrations(data, meta, out_dir)

@@ -178,6 +178,19 @@ class AlohaEnv(EnvBase):
         [0, 0, 0, 0, 0]
     """
 
+    #: Control steps per second.
+    fps = 50
+
+    @staticmethod
+    def stage(task: str, observations: torch.Tensor) -> torch.Tensor:
+        """``[...]``: the stage of ALOHA states (:func:`aloha_stage`)."""
+        return aloha_stage(task, observations)
+
+    @staticmethod
+    def hand(observation: torch.Tensor) -> torch.Tensor:
+        """``[..., 2, 3]``: the two pinch points (:func:`pinch_positions`)."""
+        return pinch_positions(observation)
+
     def __init__(
         self,
         task: str,

@@ -8,7 +8,17 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
-__all__ = ["MT10", "MetaWorldEnv"]
+__all__ = [
+    "FREE_RADIUS",
+    "LIFT_HEIGHT",
+    "MT10",
+    "MetaWorldEnv",
+    "contact_distance",
+    "contact_stage",
+    "hand_position",
+    "lifted",
+    "object_height",
+]
 
 #: The ten tasks of Meta-World's MT10 benchmark.
 MT10 = (
@@ -23,6 +33,13 @@ MT10 = (
     "window-open-v3",
     "window-close-v3",
 )
+
+# Where the state observation keeps the hand, the (first) object, its height and the goal.
+_HAND, _OBJECT, _OBJECT_Z, _GOAL = slice(0, 3), slice(4, 7), 6, slice(36, 39)
+#: How far above its resting height an object counts as carried (metres).
+LIFT_HEIGHT = 0.01
+#: Near contact: the hand within this distance of the goal or of an object it does not carry.
+FREE_RADIUS = 0.10
 
 
 class MetaWorldEnv(EnvBase):
@@ -50,6 +67,9 @@ class MetaWorldEnv(EnvBase):
         max_steps: truncation. Defaults to 500 (Meta-World's episode length).
         benchmark_seed: seeds the benchmark's goal variations. Defaults to 0.
 
+    The class knows its rate and how its states are read: ``fps`` (Meta-World's 80 Hz
+    control), :meth:`stage` and :meth:`hand`.
+
     Examples:
         >>> from torchrl.envs.utils import check_env_specs
         >>> env = MetaWorldEnv("reach-v3")
@@ -57,6 +77,20 @@ class MetaWorldEnv(EnvBase):
         >>> env.rollout(3)["next", "observation"].shape
         torch.Size([3, 39])
     """
+
+    #: Control steps per second.
+    fps = 80
+
+    @staticmethod
+    def stage(task: str, observations: torch.Tensor) -> torch.Tensor:
+        """``[T]``: the stage of each step of one episode (:func:`contact_stage`; the same
+        rule for every task)."""
+        return contact_stage(observations)
+
+    @staticmethod
+    def hand(observation: torch.Tensor) -> torch.Tensor:
+        """``[..., 3]``: the hand position (:func:`hand_position`)."""
+        return hand_position(observation)
 
     def __init__(
         self,
@@ -145,3 +179,46 @@ class MetaWorldEnv(EnvBase):
             },
             batch_size=[],
         )
+
+
+def hand_position(observation: np.ndarray | torch.Tensor):
+    """``[..., 3]``: the hand position of Meta-World states ``[..., 39]`` (metres)."""
+    return observation[..., _HAND]
+
+
+def object_height(observation: np.ndarray | torch.Tensor):
+    """``[...]``: the height of the (first) object of Meta-World states ``[..., 39]``."""
+    return observation[..., _OBJECT_Z]
+
+
+def lifted(observations: np.ndarray | torch.Tensor, lift_height: float = LIFT_HEIGHT):
+    """``[T]`` bool: whether the object of one episode's states ``[T, 39]`` is carried.
+
+    True where the object is more than ``lift_height`` above its height at step 1 (the first
+    state after a physics step); never at step 0.
+    """
+    height = object_height(observations)
+    carried = height - height[min(1, len(height) - 1)] > lift_height
+    carried[0] = False
+    return carried
+
+
+def contact_distance(observation: np.ndarray | torch.Tensor, carried):
+    """``[...]``: the hand's distance to the goal, or to the nearer of the object and the goal
+    where the object is not ``carried`` (bool ``[...]``, see :func:`lifted`)."""
+    lib = torch if torch.is_tensor(observation) else np
+    hand = observation[..., _HAND]
+    to_object = lib.linalg.norm(hand - observation[..., _OBJECT], axis=-1)
+    to_goal = lib.linalg.norm(hand - observation[..., _GOAL], axis=-1)
+    return lib.where(carried, to_goal, lib.minimum(to_object, to_goal))
+
+
+def contact_stage(
+    observations: np.ndarray | torch.Tensor,
+    free_radius: float = FREE_RADIUS,
+    lift_height: float = LIFT_HEIGHT,
+):
+    """``[T]`` stage of one episode's Meta-World states ``[T, 39]``: 1 near contact, 0 in free
+    motion (the hand within ``free_radius`` of the goal, or of an object it does not carry)."""
+    carried = lifted(observations, lift_height)
+    return (contact_distance(observations, carried) < free_radius) * 1

@@ -1,0 +1,108 @@
+"""Checkpoints: the policy, its ratio head and the speed spec, and what resumes the run.
+
+One file per run, ``torch.save`` of plain tensors, numbers, strings, lists and dicts, so that
+``torch.load(weights_only=True)`` reads it (nothing is unpickled). It holds:
+
+- ``policy`` and ``ratio_head`` (None for vanilla): the modules' ``state_dict``;
+- ``spec``: the :class:`~autospeed_rl.spec.SpeedSpec` (``to_dict``) both were trained with;
+- ``config`` (the resolved recipe config), ``meta`` (the dataset's meta.json), ``method``;
+- ``step`` and, to resume, ``optimizer``, ``schedule`` and the torch ``rng`` state.
+
+The loss is not stored: it holds no state of its own beyond what the policy, the ratio head
+and the spec already say.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+from omegaconf import DictConfig
+from torch import nn
+
+from autospeed_rl.config import config_of
+from autospeed_rl.makers import make_policy
+from autospeed_rl.spec import SpeedSpec
+
+__all__ = ["Checkpoint", "load_checkpoint", "read_checkpoint", "save_checkpoint"]
+
+
+@dataclass
+class Checkpoint:
+    """A loaded checkpoint: the modules rebuilt and their weights in place.
+
+    Attributes:
+        policy: the chunk policy, in eval mode.
+        ratio_head: its ratio head (None for vanilla).
+        spec: the speed spec both were trained with.
+        method: ``"vanilla"`` or ``"autospeed"``.
+        config: the recipe config of the run (a checked omegaconf ``DictConfig``).
+        meta: the dataset's meta.json.
+        state: everything the file holds (``step``, the optimiser's state, ...).
+    """
+
+    policy: nn.Module
+    ratio_head: nn.Module | None
+    spec: SpeedSpec
+    method: str
+    config: DictConfig
+    meta: dict
+    state: dict
+
+
+def save_checkpoint(
+    path: str | Path,
+    *,
+    policy: nn.Module,
+    ratio_head: nn.Module | None,
+    spec: SpeedSpec,
+    method: str,
+    config: dict,
+    meta: dict,
+    step: int,
+    optimizer: torch.optim.Optimizer,
+    schedule,
+) -> None:
+    """Writes the checkpoint atomically: a temporary file renamed over the old one."""
+    path = Path(path)
+    state = {
+        "policy": policy.state_dict(),
+        "ratio_head": None if ratio_head is None else ratio_head.state_dict(),
+        "spec": spec.to_dict(),
+        "method": method,
+        "config": config,
+        "meta": meta,
+        "step": step,
+        "optimizer": optimizer.state_dict(),
+        "schedule": schedule.state_dict(),
+        "rng": torch.get_rng_state(),
+    }
+    partial = path.with_suffix(".tmp")
+    torch.save(state, partial)
+    partial.replace(path)
+
+
+def read_checkpoint(path: str | Path) -> dict:
+    """The file's contents (``torch.load(weights_only=True)``), checked to be a checkpoint."""
+    state = torch.load(path, weights_only=True, map_location="cpu")
+    keys = ("policy", "ratio_head", "spec", "config", "meta", "method")
+    missing = [k for k in keys if k not in state]
+    if missing:
+        raise ValueError(
+            f"{path} is not a checkpoint of this version (it lacks {missing}): retrain it."
+        )
+    return state
+
+
+def load_checkpoint(path: str | Path) -> Checkpoint:
+    """The trained policy and ratio head of ``path``, built from the run's config and spec."""
+    state = read_checkpoint(path)
+    spec = SpeedSpec.from_dict(state["spec"])
+    config = config_of(state["config"])
+    policy, ratio_head = make_policy(config, state["meta"], spec)
+    policy.load_state_dict(state["policy"])
+    if ratio_head is not None:
+        ratio_head.load_state_dict(state["ratio_head"])
+    policy.eval()
+    return Checkpoint(policy, ratio_head, spec, state["method"], config, state["meta"], state)

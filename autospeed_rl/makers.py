@@ -1,0 +1,263 @@
+"""The makers the recipes compose: one recipe config in, one piece out.
+
+As torchrl's sota-implementations keep their makers in a ``utils.py`` beside the scripts, the
+recipes (``recipes/train.py``, ``evaluate.py``, ``compare.py``) read top to bottom over these:
+the demonstrations of ``data.source``, the speed spec of a method, the policy and ratio head,
+the loss, the training buffer, the optimiser and schedule, the evaluation env of
+``env.name`` and the execution transform. A *method* is ``"vanilla"`` (ratios ``[1.0]``,
+executed with ACT's temporal ensembling) or ``"autospeed"`` (the configured ratio set and
+ratio head, executed with NTA): one code path with two settings, so that the comparison is
+fair.
+"""
+
+from __future__ import annotations
+
+import torch
+from omegaconf import DictConfig, OmegaConf
+from tensordict import TensorDict
+from torchrl.data import RandomSampler, TensorDictReplayBuffer, TensorStorage
+from torchrl.envs import EnvBase
+from torchrl.envs.transforms import ActionChunkTransform, Transform
+
+from autospeed_rl.config import ENVS, METHODS
+from autospeed_rl.data import load_demonstrations
+from autospeed_rl.keys import RATIO_KEY
+from autospeed_rl.modules import ACTChunkPolicy, RatioHead, make_chunk_policy
+from autospeed_rl.objectives import AutoSpeedLoss, AutoSpeedSchedule
+from autospeed_rl.spec import SpeedSpec
+from autospeed_rl.transforms import NonlinearTemporalAggregation, SpeedCandidates, TemporalEnsemble
+
+__all__ = [
+    "env_class",
+    "episode_probes",
+    "make_demonstrations",
+    "make_eval_env",
+    "make_execution",
+    "make_loss",
+    "make_optimizer",
+    "make_policy",
+    "make_schedule",
+    "make_training_buffer",
+    "observation_dims",
+    "speed_spec",
+]
+
+
+def make_demonstrations(cfg: DictConfig) -> tuple[TensorDict, dict]:
+    """The rows and meta.json of ``data.dir``, collected first for a scripted source."""
+    if cfg.data.source == "metaworld":
+        from autospeed_rl.data import DemoSettings, collect_metaworld
+
+        collect_metaworld(DemoSettings.from_config(cfg), cfg.data.dir, progress=cfg.progress)
+    elif cfg.data.source == "aloha":
+        from autospeed_rl.data.aloha_demos import AlohaDemoSettings, collect_aloha
+
+        collect_aloha(AlohaDemoSettings.from_config(cfg), cfg.data.dir, progress=cfg.progress)
+    return load_demonstrations(cfg.data.dir)
+
+
+def speed_spec(cfg: DictConfig, meta: dict, method: str) -> SpeedSpec:
+    """The :class:`~autospeed_rl.spec.SpeedSpec` of ``method`` on a dataset: ``model.horizon``,
+    ``autospeed.w``, the dataset's action layout and the ratios (vanilla: ``[1.0]``;
+    AutoSpeed: ``autospeed.ratios``)."""
+    if method not in METHODS:
+        raise ValueError(f"method must be one of {METHODS}, got {method!r}.")
+    ratios = [1.0] if method == "vanilla" else list(cfg.autospeed.ratios)
+    return SpeedSpec.from_meta(meta, ratios=ratios, horizon=cfg.model.horizon, w=cfg.autospeed.w)
+
+
+def observation_dims(cfg: DictConfig, obs_dim: int) -> list[int] | None:
+    """The state dims the policy reads: ``model.observation_ranges`` expanded (None: all).
+
+    ``model.observation_ranges`` is a list of half-open ``[start, stop)`` ranges of the
+    ``obs_dim`` state dims, e.g. ``[[0, 14], [28, 48]]``: ALOHA's state without its joint
+    velocities.
+    """
+    ranges = cfg.model.observation_ranges
+    if ranges is None:
+        return None
+    dims = []
+    for item in ranges:
+        pair = list(item) if OmegaConf.is_list(item) or isinstance(item, list) else []
+        if (
+            len(pair) != 2
+            or not all(isinstance(i, int) and not isinstance(i, bool) for i in pair)
+            or not 0 <= pair[0] < pair[1] <= obs_dim
+        ):
+            raise ValueError(
+                f"model.observation_ranges: each entry must be [start, stop) with "
+                f"0 <= start < stop <= obs_dim={obs_dim}, got {item!r}."
+            )
+        dims.extend(range(pair[0], pair[1]))
+    if len(set(dims)) != len(dims):
+        raise ValueError(f"model.observation_ranges overlap: {OmegaConf.to_container(ranges)}.")
+    return dims
+
+
+def make_policy(
+    cfg: DictConfig, meta: dict, spec: SpeedSpec, obs_loc=None, obs_scale=None
+) -> tuple[torch.nn.Module, RatioHead | None]:
+    """The chunk policy of ``cfg.model`` and, for more than one ratio, its ratio head.
+
+    ``model.head``: ``"mlp"``, ``"diffusion"`` or ``"flow"`` (a :class:`ChunkPolicy`), or
+    ``"act"`` (an :class:`ACTChunkPolicy` of the sizes in ``model.act``). Either reads the
+    state dims of :func:`observation_dims`, normalised by ``obs_loc`` / ``obs_scale``.
+    """
+    obs_dims = observation_dims(cfg, meta["obs_dim"])
+    shared = {
+        "task_count": len(meta["tasks"]),
+        "obs_loc": obs_loc,
+        "obs_scale": obs_scale,
+        "obs_dims": obs_dims,
+    }
+    if cfg.model.head == "act":
+        policy = ACTChunkPolicy(
+            meta["obs_dim"],
+            spec.action_dim,
+            spec.horizon,
+            **shared,
+            **OmegaConf.to_container(cfg.model.act),
+        )
+    else:
+        policy = make_chunk_policy(
+            meta["obs_dim"],
+            spec.action_dim,
+            spec.horizon,
+            head=cfg.model.head,
+            num_steps=cfg.model.num_steps,
+            hidden=cfg.model.hidden,
+            feature_dim=cfg.model.feature_dim,
+            trunk_cells=tuple(cfg.model.trunk_cells),
+            **shared,
+        )
+    ratio_head = RatioHead(policy.feature_dim, spec.ratios) if len(spec.ratios) > 1 else None
+    return policy, ratio_head
+
+
+def make_loss(
+    cfg: DictConfig, policy: torch.nn.Module, ratio_head: RatioHead | None, spec: SpeedSpec
+) -> AutoSpeedLoss:
+    """AutoSpeed's loss of the spec with ``autospeed.ratio_coef``, ``ratio_detach`` and
+    ``error_space``."""
+    return AutoSpeedLoss.from_spec(
+        policy,
+        ratio_head,
+        spec,
+        ratio_coef=cfg.autospeed.ratio_coef,
+        ratio_detach=cfg.autospeed.ratio_detach,
+        error_space=cfg.autospeed.error_space,
+    )
+
+
+def make_training_buffer(
+    rows: TensorDict, spec: SpeedSpec, batch_size: int
+) -> TensorDictReplayBuffer:
+    """Demonstration steps with their future windows; sampling yields the M candidates.
+
+    The windows are gathered once over the whole flat dataset: ``ActionChunkTransform``
+    cuts them at the episode ends that ``("next", "done")`` marks, so no window crosses
+    into the next episode.
+    """
+    candidates = SpeedCandidates.from_spec(spec)
+    # "stage" is only known for scripted demonstrations; it is kept for diagnostics.
+    kept = [key for key in ("observation", "task", "stage") if key in rows.keys()]
+    flat = rows.select(*kept, "action", ("next", "done")).unsqueeze(0)
+    windowed = ActionChunkTransform(candidates.window_length)(flat).squeeze(0)
+    data = windowed.select(*kept, ("vla_action", "chunk"), "action_is_pad").contiguous()
+    return TensorDictReplayBuffer(
+        storage=TensorStorage(data),
+        sampler=RandomSampler(),
+        batch_size=batch_size,
+        transform=candidates,
+    )
+
+
+def make_optimizer(cfg: DictConfig, loss_fn: AutoSpeedLoss) -> torch.optim.Optimizer:
+    """AdamW over the loss's parameters (the policy's and the ratio head's) at ``train.lr``."""
+    return torch.optim.AdamW(loss_fn.parameters(), lr=cfg.train.lr, weight_decay=1e-4)
+
+
+def make_schedule(cfg: DictConfig, policy: torch.nn.Module, spec: SpeedSpec) -> AutoSpeedSchedule:
+    """The three-stage schedule over ``train.steps``: ``autospeed.average`` and ``follow``
+    for a generative head with several ratios, ``"select"`` throughout otherwise."""
+    generative = policy.is_generative and len(spec.ratios) > 1
+    return AutoSpeedSchedule(
+        cfg.train.steps,
+        average=cfg.autospeed.average if generative else 0.0,
+        follow=cfg.autospeed.follow if generative else 0.0,
+    )
+
+
+def env_class(cfg: DictConfig) -> type[EnvBase]:
+    """The simulator class of ``env.name``: it knows its ``fps``, ``stage`` and ``hand``."""
+    if cfg.env.name == "none":
+        raise ValueError(
+            "env.name is 'none' (demonstrations of a real robot): there is no simulator to "
+            "evaluate in; evaluate on the robot, or set env.name to a simulator."
+        )
+    if cfg.env.name == "metaworld":
+        from autospeed_rl.envs.metaworld import MetaWorldEnv
+
+        return MetaWorldEnv
+    if cfg.env.name == "aloha":
+        from autospeed_rl.envs.aloha import AlohaEnv
+
+        return AlohaEnv
+    raise ValueError(f"env.name must be one of {ENVS}, got {cfg.env.name!r}.")
+
+
+def make_eval_env(cfg: DictConfig, meta: dict, task_id: int) -> tuple[EnvBase, dict]:
+    """The simulator of ``env.name`` for task ``task_id`` of ``meta``, and its probes
+    (:func:`episode_probes`).
+
+    The env must run at the data's rate and observe what the data recorded: a policy trained
+    on 2x-oversampled demonstrations, say, would otherwise move at half speed, so a mismatch
+    is an error rather than a quietly wrong evaluation.
+    """
+    cls, task = env_class(cfg), meta["tasks"][task_id]
+    options = {"high_gain": cfg.env.high_gain} if cfg.env.name == "aloha" else {}
+    env = cls(task, task_id=task_id, max_steps=cfg.eval.max_steps, **options)
+    obs_dim = env.observation_spec["observation"].shape[-1]
+    if obs_dim != meta["obs_dim"] or cls.fps != meta["fps"]:
+        raise ValueError(
+            f"the {cfg.env.name} env for {task!r} observes {obs_dim} dims at {cls.fps} Hz but "
+            f"the demonstrations recorded {meta['obs_dim']} dims at {meta['fps']} Hz "
+            f"(oversample={meta.get('oversample', 1)})."
+        )
+    return env, episode_probes(cls, task)
+
+
+def episode_probes(cls: type[EnvBase], task: str) -> dict:
+    """The keyword arguments of :func:`~autospeed_rl.eval.evaluate` that trace an episode of
+    ``task``: ``stage_fn`` (a rollout to the stage of each step, 0 free motion and 1 near
+    contact) and ``hand_fn`` (a tensordict of observations to the hand positions), from the
+    env class's ``stage`` and ``hand``."""
+
+    def stage_fn(rollout):
+        return cls.stage(task, rollout["observation"]).tolist()
+
+    def hand_fn(td):
+        return cls.hand(td["observation"])
+
+    return {"stage_fn": stage_fn, "hand_fn": hand_fn}
+
+
+def make_execution(cfg: DictConfig, method: str, spec: SpeedSpec) -> Transform:
+    """How a trained policy's chunks become actions: ACT's temporal ensembling for vanilla,
+    NTA for AutoSpeed (or for vanilla with ``execution.window``).
+
+    ``execution.window`` (None: every chunk that covers the step) bounds how many control
+    steps of chunks are aggregated; 1 executes the newest chunk's first step alone (for
+    vanilla, the first action of each chunk; for AutoSpeed, its first ``r``-step increment).
+    ``execution.max_speed_change`` is NTA's bound on the executed speed's change per step.
+    """
+    window = cfg.execution.window
+    if method == "vanilla" and window is None:
+        return TemporalEnsemble(spec.horizon, decay=cfg.execution.decay)
+    return NonlinearTemporalAggregation.from_spec(
+        spec,
+        decay=cfg.execution.decay,
+        window=window,
+        ratio_key=None if method == "vanilla" else RATIO_KEY,
+        max_speed_change=cfg.execution.max_speed_change,
+    )
