@@ -18,9 +18,9 @@ from pathlib import Path
 from omegaconf import MISSING, DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
+from autospeed_rl.errors import ERROR_SPACES
 from autospeed_rl.modules.factory import HEADS
 from autospeed_rl.modules.ratio_head import RATIO_RULES
-from autospeed_rl.objectives.selection import ERROR_SPACES
 from autospeed_rl.spec import DEFAULT_HORIZON, DEFAULT_RATIOS
 
 __all__ = [

@@ -292,3 +292,57 @@ def test_the_candidates_and_the_ratio_head_must_share_the_loss_ratio_set():
         AutoSpeedLoss(policy, ratios=RATIOS, horizon=H)(
             td.clone().set(("autospeed", "candidate_ratios"), torch.ones(5, 1).expand(5, 1))
         )
+
+
+class ScoredPolicy(TensorDictModuleBase):
+    """A policy that scores its own candidates: prescribed errors, times a trainable scale."""
+
+    def __init__(self, errors: torch.Tensor) -> None:
+        super().__init__()
+        self.register_buffer("prescribed", errors)
+        self.scale = nn.Parameter(torch.ones(()))
+        self.in_keys = ["observation"]
+        self.out_keys = ["features"]
+        self.calls = []
+
+    def forward(self, tensordict):
+        raise AssertionError("the loss must ask for the scorer, not run forward")
+
+    def candidate_scorer(self, tensordict, *, error_space, delta_dims):
+        self.calls.append((error_space, delta_dims))
+        tensordict.set("features", tensordict.get("observation"))
+        policy = self
+
+        class Scorer:
+            def errors(self, candidates, pad, ratios):
+                return policy.scale * policy.prescribed
+
+            def loss(self, target, pad, ratio):
+                # the target's own mean, so the test can tell which candidate was passed
+                return policy.scale * target.mean(dim=(-2, -1)) + ratio
+
+        return Scorer()
+
+
+def test_a_policy_that_scores_its_own_candidates_is_selected_on_its_errors():
+    td = data()
+    errors = torch.rand(5, len(RATIOS)) + 0.1
+    policy = ScoredPolicy(errors)
+    loss_fn = AutoSpeedLoss(
+        policy, ratios=RATIOS, horizon=H, w=0.5, delta_dims=[0], error_space="unit"
+    )
+    out = loss_fn(td)
+    assert policy.calls == [("unit", [0])]
+    # an independent composite cost and argmin
+    denominators = torch.tensor([0.5 + torch.log(torch.tensor(H * r)).item() for r in RATIOS])
+    expected = (errors / denominators).argmin(-1)
+    assert out["selected_index"].tolist() == expected.tolist()
+    torch.testing.assert_close(out["candidate_errors"], errors)
+    chosen = td["autospeed", "candidates"][torch.arange(5), expected]
+    ratio = torch.tensor(RATIOS)[expected]
+    torch.testing.assert_close(out["loss_policy"], (chosen.mean(dim=(-2, -1)) + ratio).mean())
+    out["loss_policy"].backward()
+    assert policy.scale.grad is not None
+    # the "average" stage trains on the scorer's errors, with their gradient
+    loss_fn.stage = "average"
+    torch.testing.assert_close(loss_fn(td)["loss_policy"], errors.mean(-1).mean())

@@ -41,26 +41,32 @@ def batch(n=6, seed=0):
 @pytest.mark.parametrize(("head", "denoiser"), HEADS)
 def test_identical_candidates_get_exactly_identical_errors(head, denoiser):
     policy = perturbed(small_policy(head, denoiser))
-    features = policy.features(TensorDict({"observation": torch.randn(16, OBS)}, [16]))
+    td = TensorDict({"observation": torch.randn(16, OBS)}, [16])
+    scorer = policy.candidate_scorer(td)
+    assert td["features"].shape == (16, policy.feature_dim)  # for the ratio head
     same = torch.randn(16, 1, H, D).expand(16, 6, H, D)
-    noise, step = policy.draw(features)
-    errors = policy.candidate_errors(features, same, None, noise, step)
+    ratios = torch.ones(6)
+    errors = scorer.errors(same, None, ratios)
     assert errors.shape == (16, 6)
     assert torch.equal(errors, errors[:, :1].expand(16, 6))  # one draw for all candidates
-    other = policy.candidate_errors(features, torch.randn(16, 6, H, D), None, noise, step)
+    other = scorer.errors(torch.randn(16, 6, H, D), None, ratios)
     assert not torch.equal(other, other[:, :1].expand(16, 6))
+    # the selected candidate's loss is its error under the same draw
+    torch.testing.assert_close(scorer.loss(same[:, 2], None, torch.ones(16)), errors[:, 2])
+    with pytest.raises(ValueError, match='use error_space="action"'):
+        policy.candidate_scorer(td, error_space="unit", delta_dims=[0])
 
 
 def test_errors_match_the_formulas_candidate_by_candidate():
     torch.manual_seed(0)
     for head, denoiser in HEADS:
         policy = perturbed(small_policy(head, denoiser))
-        features = policy.features(TensorDict({"observation": torch.randn(4, OBS)}, [4]))
+        scorer = policy.candidate_scorer(TensorDict({"observation": torch.randn(4, OBS)}, [4]))
+        features, noise, step = scorer.features, scorer.noise, scorer.step
         candidates = torch.randn(4, 3, H, D)
         pad = torch.zeros(4, 3, H, dtype=torch.bool)
         pad[1, 2, 5:] = True
-        noise, step = policy.draw(features)
-        errors = policy.candidate_errors(features, candidates, pad, noise, step)
+        errors = scorer.errors(candidates, pad, torch.ones(3))
         denoiser = policy.head.denoiser
         for b in range(4):
             for m in range(3):

@@ -5,7 +5,8 @@ import math
 import pytest
 import torch
 
-from autospeed_rl.objectives import chunk_errors, composite_cost, select_candidates
+from autospeed_rl.errors import chunk_errors
+from autospeed_rl.objectives import composite_cost, select_candidates
 
 RATIOS = [0.8, 1.0, 1.5, 2.2]
 

@@ -12,6 +12,7 @@ from tensordict.utils import NestedKey
 from torchrl.data.vla import ACTION_CHUNK_KEY, OBSERVATION_KEY
 from torchrl.modules.models import ACTModel
 
+from autospeed_rl.errors import CandidateScorer, RegressionScorer
 from autospeed_rl.keys import FEATURES_KEY, TASK_KEY
 from autospeed_rl.modules.chunk_policy import StateNormalizer, read_state
 
@@ -76,6 +77,8 @@ class ACTChunkPolicy(TensorDictModuleBase):
     """
 
     is_generative = False
+    #: A CVAE trains on one target at a time: not on the mean over candidates ("average").
+    averages_candidates = False
 
     def __init__(
         self,
@@ -147,6 +150,19 @@ class ACTChunkPolicy(TensorDictModuleBase):
         tensordict.set(self.features_key, features)
         return tensordict
 
+    def candidate_scorer(
+        self,
+        tensordict: TensorDictBase,
+        *,
+        error_space: str = "action",
+        delta_dims: Sequence[int] | None = None,
+    ) -> CandidateScorer:
+        """The candidate scorer of a batch: the prior chunk (:meth:`forward`, run once)
+        against each candidate in ``error_space``, and :meth:`conditional_loss` on the
+        selected one. Writes the chunk and the features into ``tensordict``."""
+        prediction = self(tensordict).get(self.chunk_key)
+        return _ACTScorer(self, tensordict, prediction, error_space, delta_dims)
+
     def conditional_loss(
         self, tensordict: TensorDictBase, target: torch.Tensor, pad: torch.Tensor | None
     ) -> torch.Tensor:
@@ -173,3 +189,16 @@ class ACTChunkPolicy(TensorDictModuleBase):
 
     def _model_input(self, tensordict: TensorDictBase) -> torch.Tensor:
         return self.normalizer(*read_state(self, tensordict))
+
+
+class _ACTScorer(RegressionScorer):
+    """Scores like a regression policy; trains the CVAE on the selected target alone."""
+
+    def __init__(self, policy, tensordict, prediction, error_space, delta_dims) -> None:
+        super().__init__(
+            prediction, error_space=error_space, delta_dims=delta_dims, chunk_key=policy.chunk_key
+        )
+        self.policy, self.tensordict = policy, tensordict
+
+    def loss(self, target, pad, ratio):
+        return self.policy.conditional_loss(self.tensordict, target, pad)

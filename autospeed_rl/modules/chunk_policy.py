@@ -13,6 +13,7 @@ from torch import nn
 from torchrl.data.vla import ACTION_CHUNK_KEY, OBSERVATION_KEY
 from torchrl.modules import MLP
 
+from autospeed_rl.errors import CandidateScorer, RegressionScorer
 from autospeed_rl.keys import FEATURES_KEY, TASK_KEY
 
 __all__ = [
@@ -297,23 +298,37 @@ class ChunkPolicy(TensorDictModuleBase):
 
     @property
     def is_generative(self) -> bool:
-        """Whether the head samples (and scores candidates with :meth:`candidate_errors`)."""
+        """Whether the head samples (and scores candidates on its denoising error)."""
         return hasattr(self.head, "candidate_errors")
 
-    def draw(self, features: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """A generative head's training draw: one noise and one step / time per sample."""
-        return self.head.draw(features)
-
-    def candidate_errors(
+    def candidate_scorer(
         self,
-        features: torch.Tensor,
-        candidates: torch.Tensor,
-        pad: torch.Tensor | None,
-        noise: torch.Tensor,
-        step: torch.Tensor,
-    ) -> torch.Tensor:
-        """``[*B, M]`` errors of a generative head, every candidate under the same draw."""
-        return self.head.candidate_errors(features, candidates, pad, noise, step)
+        tensordict: TensorDictBase,
+        *,
+        error_space: str = "action",
+        delta_dims: Sequence[int] | None = None,
+    ) -> CandidateScorer:
+        """Runs the encoder and trunk once for a batch and returns its candidate scorer.
+
+        Regression: the predicted chunk against each candidate in ``error_space``
+        (:class:`~autospeed_rl.errors.RegressionScorer`); generative: the head's denoising
+        error under one draw per sample (its ``scorer``, a
+        :class:`~autospeed_rl.modules.generative_heads.GenerativeScorer`; ``error_space``
+        must be ``"action"``). Writes the features into ``tensordict`` for the ratio head.
+        """
+        if not self.is_generative:
+            prediction = self(tensordict).get(self.chunk_key)
+            return RegressionScorer(
+                prediction, error_space=error_space, delta_dims=delta_dims, chunk_key=self.chunk_key
+            )
+        if error_space != "action":
+            raise ValueError(
+                f"error_space={error_space!r} compares actions; a generative head's errors "
+                'are on its noise or velocity prediction: use error_space="action".'
+            )
+        features = self.features(tensordict)
+        tensordict.set(self.features_key, features)
+        return self.head.scorer(features)
 
     def features(self, tensordict: TensorDictBase) -> torch.Tensor:
         """The latent features ``[*B, feature_dim]`` of the observations in ``tensordict``."""

@@ -19,7 +19,7 @@ import math
 import torch
 from torch import nn
 
-from autospeed_rl.objectives.selection import chunk_errors
+from autospeed_rl.errors import chunk_errors
 
 __all__ = ["DiffusionHead", "FlowMatchingHead", "beta_schedule"]
 
@@ -40,6 +40,26 @@ def beta_schedule(kind: str, steps: int) -> torch.Tensor:
         alpha_bar = torch.cos((t + 0.008) / 1.008 * math.pi / 2) ** 2
         return (1 - alpha_bar[1:] / alpha_bar[:-1]).clamp(max=0.999)
     raise ValueError(f"the schedule must be 'linear' or 'cosine', got {kind!r}.")
+
+
+class GenerativeScorer:
+    """The scorer of a generative head for one batch (see :mod:`autospeed_rl.errors`).
+
+    Holds the batch's features ``[*B, F]`` and ONE training draw (``noise`` ``[*B, H, D]``
+    and ``step`` ``[*B]``, from the head's ``draw``): every candidate, and then the selected
+    one, is scored under that same draw, so that candidates differ only in their targets.
+    """
+
+    def __init__(self, head: nn.Module, features: torch.Tensor) -> None:
+        self.head, self.features = head, features
+        self.noise, self.step = head.draw(features)
+
+    def errors(self, candidates, pad, ratios):
+        return self.head.candidate_errors(self.features, candidates, pad, self.noise, self.step)
+
+    def loss(self, target, pad, ratio):
+        pad = None if pad is None else pad.unsqueeze(-2)
+        return self.errors(target.unsqueeze(-3), pad, ratio.unsqueeze(-1)).squeeze(-1)
 
 
 class _ChunkHead(nn.Module):
@@ -67,6 +87,10 @@ class _ChunkHead(nn.Module):
             features.reshape(-1, features.shape[-1]),
         )
         return out.view(x.shape)
+
+    def scorer(self, features: torch.Tensor) -> GenerativeScorer:
+        """The candidate scorer of a batch's features ``[*B, F]`` (one draw per sample)."""
+        return GenerativeScorer(self, features)
 
     def candidate_errors(
         self,

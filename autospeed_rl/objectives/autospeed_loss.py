@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import math
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import torch
@@ -16,6 +16,7 @@ from torchrl.data.vla import ACTION_CHUNK_KEY
 from torchrl.objectives.common import LossModule
 
 from autospeed_rl._masks import read_mask
+from autospeed_rl.errors import ERROR_SPACES, CandidateScorer, RegressionScorer
 from autospeed_rl.keys import (
     CANDIDATE_RATIOS_KEY,
     CANDIDATES_IS_PAD_KEY,
@@ -23,12 +24,7 @@ from autospeed_rl.keys import (
     FEASIBLE_KEY,
     RATIO_LOGITS_KEY,
 )
-from autospeed_rl.objectives.selection import (
-    ERROR_SPACES,
-    chunk_errors,
-    composite_cost,
-    select_candidates,
-)
+from autospeed_rl.objectives.selection import composite_cost, select_candidates
 from autospeed_rl.retiming import check_finite, check_ratios
 from autospeed_rl.spec import SpeedSpec, check_cost_denominator
 
@@ -44,9 +40,8 @@ class AutoSpeedLoss(LossModule):
 
     The replay buffer supplies ``M`` candidate targets per sample (the demonstrated
     future retimed at ratios ``r_1..r_M`` by :class:`~autospeed_rl.transforms.SpeedCandidates`).
-    The policy runs once; each candidate gets its error ``E_m``
-    (:func:`~autospeed_rl.objectives.chunk_errors`, over valid steps only) and the
-    composite cost
+    The policy scores them (see below); each candidate gets its error ``E_m`` (over valid
+    steps only) and the composite cost
 
     .. math::
 
@@ -64,19 +59,24 @@ class AutoSpeedLoss(LossModule):
     episode) are treated as infeasible; a row with no feasible candidate trains on the
     ratio closest to 1.
 
-    Generative policies (``policy.is_generative``, e.g. a
-    :func:`~autospeed_rl.modules.make_chunk_policy` with ``head="diffusion"`` or ``"flow"``)
-    provide ``features(tensordict)``, ``draw(features)`` (one noise and one diffusion step
-    or flow time per sample) and ``candidate_errors(features, candidates, pad, noise,
-    step)``: ``E_m`` is then the noise (or velocity) prediction error of candidate ``m``,
-    every candidate under the same draw, the encoder and trunk run once per sample and only
-    the head runs on ``B x M``. ``error_space`` must stay ``"action"`` for them.
+    Scoring is the policy's: a policy with ``candidate_scorer(tensordict, error_space=,
+    delta_dims=)`` runs what the candidates share once and returns a
+    :class:`~autospeed_rl.errors.CandidateScorer`, whose ``errors`` give ``E_m`` and whose
+    ``loss`` trains on the selected candidate; any other TensorDictModule that writes a
+    chunk is scored as a regression policy (:class:`~autospeed_rl.errors.RegressionScorer`).
+    The library's policies:
 
-    Conditional policies, whose training pass needs the target (a CVAE such as ACT:
-    :class:`~autospeed_rl.modules.ACTChunkPolicy`), provide ``conditional_loss(tensordict,
-    target, pad)`` ``[*B]``: selection scores the chunk the policy executes (its ``forward``)
-    against every candidate, and ``loss_policy`` is ``conditional_loss`` on the selected
-    candidate (for ACT: L1 + beta KL of the posterior pass).
+    - regression (:class:`~autospeed_rl.modules.ChunkPolicy` with its MLP head): its chunk
+      against every candidate in ``error_space``
+      (:func:`~autospeed_rl.errors.chunk_errors`), the plain MSE on ``m*``;
+    - generative (``head="diffusion"`` or ``"flow"``): the noise (or velocity) prediction
+      error of each candidate, every candidate under the same draw; the encoder and trunk
+      run once per sample and only the head on ``B x M``. ``error_space`` must stay
+      ``"action"`` for them;
+    - ACT (:class:`~autospeed_rl.modules.ACTChunkPolicy`, a CVAE whose training pass needs
+      the target): the chunk it executes against every candidate, ACT's L1 + beta KL of the
+      posterior pass on ``m*``. A policy with ``averages_candidates = False`` (ACT) refuses
+      the ``"average"`` stage.
 
     ``stage`` (an attribute that :class:`AutoSpeedSchedule` steps) follows the paper's
     recipe for generative heads: ``"average"`` trains on the mean error over the feasible
@@ -215,9 +215,7 @@ class AutoSpeedLoss(LossModule):
                 f"error_space={error_space!r} compares actions; a generative policy's errors "
                 'are on its noise or velocity prediction: use error_space="action".'
             )
-        self._conditional = hasattr(policy, "conditional_loss")
-        if self._conditional and self._generative:
-            raise ValueError("a policy is either generative or conditional, not both.")
+        self._averages = bool(getattr(policy, "averages_candidates", True))
         self._ratio_values = ratio_values
         self.register_buffer("ratios", torch.tensor(ratio_values))
         self.horizon = int(horizon)
@@ -312,7 +310,7 @@ class AutoSpeedLoss(LossModule):
     def stage(self, value: str) -> None:
         if value not in STAGES:
             raise ValueError(f"stage must be one of {STAGES}, got {value!r}.")
-        if value == "average" and self._conditional:
+        if value == "average" and not self._averages:
             raise ValueError(
                 'stage "average" trains on every candidate\'s error; a conditional policy '
                 'trains on one target at a time: use "select" or "follow".'
@@ -333,15 +331,15 @@ class AutoSpeedLoss(LossModule):
             raise KeyError(f"{type(self).__name__}: the policy's input {missing} is missing.")
 
         with self.policy_params.to_module(self.policy):
-            score = self._scorer(policy_input, candidates)
+            scorer = self._scorer(policy_input)
             if self.stage == "average":
-                errors = score(candidates, pad, self.ratios)
+                errors = scorer.errors(candidates, pad, self.ratios)
             else:
                 # Selection needs every candidate's error but the gradient only the selected
-                # one's: scoring all M without autograd and re-scoring m* with it keeps the
+                # one's: scoring all M without autograd and training on m* alone keeps the
                 # backward pass as cheap as with a single target.
                 with torch.no_grad():
-                    errors = score(candidates, pad, self.ratios)
+                    errors = scorer.errors(candidates, pad, self.ratios)
             cost = composite_cost(errors.detach(), self._ratio_values, self.horizon, self.w)
             index = select_candidates(cost, feasible, ratios=self._ratio_values)
             logits = self._ratio_logits(policy_input, index.shape)
@@ -361,16 +359,11 @@ class AutoSpeedLoss(LossModule):
                 chosen_pad = (
                     None if pad is None else pad.take_along_dim(index[..., None, None], dim=-2)
                 )
-                if self._conditional:
-                    loss_policy = self.policy.conditional_loss(
-                        policy_input,
-                        chosen.squeeze(-3),
-                        None if chosen_pad is None else chosen_pad.squeeze(-2),
-                    )
-                else:
-                    loss_policy = score(
-                        chosen, chosen_pad, self.ratios[index].unsqueeze(-1), "action"
-                    ).squeeze(-1)
+                loss_policy = scorer.loss(
+                    chosen.squeeze(-3),
+                    None if chosen_pad is None else chosen_pad.squeeze(-2),
+                    self.ratios[index],
+                )
 
         num = len(self._ratio_values)
         selected_ratio = self.ratios[index]
@@ -395,48 +388,21 @@ class AutoSpeedLoss(LossModule):
                 out["loss_ratio"] = self.ratio_coef * self._reduce(cross_entropy)
         return TensorDict(out, batch_size=[])
 
-    def _scorer(
-        self, policy_input: TensorDictBase, candidates: torch.Tensor
-    ) -> Callable[..., torch.Tensor]:
-        """Runs the policy's shared part once and returns ``(candidates, pad, ratios) -> E``.
-
-        Regression: the policy predicts one chunk, compared with each candidate in
-        ``error_space`` (or in the space given as a fourth argument). Generative:
-        the features and ONE draw (noise and step / time) per sample, under which the head
-        scores any subset of the candidates. Either way the policy's features end up in
-        ``policy_input`` for the ratio head.
-        """
-        keys = self.tensor_keys
-        if self._generative:
-            features = self.policy.features(policy_input)
-            policy_input.set(self.policy.features_key, features)
-            noise, step = self.policy.draw(features)
-
-            def generative(chunks, pad, ratios, space=None):
-                return self.policy.candidate_errors(features, chunks, pad, noise, step)
-
-            return generative
-
-        prediction = self.policy(policy_input).get(keys.action_chunk)
-        if prediction.shape != candidates.shape[:-3] + candidates.shape[-2:]:
-            raise ValueError(
-                f"{type(self).__name__}: the policy's chunk {keys.action_chunk!r} is shaped "
-                f"{tuple(prediction.shape)} but the candidates {keys.candidates!r} are "
-                f"{tuple(candidates.shape)}: expected [*B, H, D] = "
-                f"{tuple(candidates.shape[:-3] + candidates.shape[-2:])}."
-            )
-
-        def regression(chunks, pad, ratios, space=None):
-            return chunk_errors(
-                prediction,
-                chunks,
-                pad,
-                ratios=ratios,
-                delta_dims=self.delta_dims,
-                error_space=self.error_space if space is None else space,
-            )
-
-        return regression
+    def _scorer(self, policy_input: TensorDictBase) -> CandidateScorer:
+        """The policy's scorer of this batch (its ``candidate_scorer``), or, for any other
+        TensorDictModule writing a chunk, a :class:`~autospeed_rl.errors.RegressionScorer` of
+        that chunk. Either way the policy's features end up in ``policy_input`` for the ratio
+        head."""
+        make = getattr(self.policy, "candidate_scorer", None)
+        if make is not None:
+            return make(policy_input, error_space=self.error_space, delta_dims=self.delta_dims)
+        chunk_key = self.tensor_keys.action_chunk
+        return RegressionScorer(
+            self.policy(policy_input).get(chunk_key),
+            error_space=self.error_space,
+            delta_dims=self.delta_dims,
+            chunk_key=chunk_key,
+        )
 
     def _ratio_logits(
         self, policy_output: TensorDictBase, batch: torch.Size
