@@ -330,9 +330,10 @@ def collect_metaworld(
     and ``("next", "success")``. ``out_dir/meta.json`` holds the settings, ``attempts`` and
     ``successes`` per task, the action kinds (xyz delta, gripper absolute), the action
     bounds and the counts. Only successful episodes are kept; a task whose expert cannot
-    reach ``num_demos`` successes in ``3 num_demos`` attempts is an error. Everything is
-    written to a temporary folder first and moved into place at the end, so an interrupted
-    run leaves nothing half-written; a rerun with the same settings returns the existing data.
+    reach ``num_demos`` successes in ``MAX_ATTEMPTS_PER_DEMO num_demos`` attempts
+    (:mod:`~autospeed_rl.data.scripted`) is an error. Everything is written to a temporary
+    folder first and moved into place at the end, so an interrupted run leaves nothing
+    half-written; a rerun with the same settings returns the existing data.
     """
     from autospeed_rl.envs.metaworld import MetaWorldEnv
 

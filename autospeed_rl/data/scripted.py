@@ -10,7 +10,12 @@ from tqdm import tqdm
 
 from autospeed_rl.data.oversample import oversample
 
-__all__ = ["collect_successes"]
+__all__ = ["MAX_ATTEMPTS_PER_DEMO", "collect_successes"]
+
+#: Attempts allowed per demonstration asked for: peg-insert-side's expert at the human pace
+#: fails in most of its attempts (the README has the rate), and a limit close to that rate
+#: would make a collection succeed or stop by luck.
+MAX_ATTEMPTS_PER_DEMO = 5
 
 
 def collect_successes(
@@ -25,9 +30,9 @@ def collect_successes(
     ``make_recorder(task_id, task)`` returns ``record(seed)``: one episode ``[steps]`` from
     the seeded initial state, or None when it failed. Attempt ``a`` of task ``t`` uses seed
     ``settings.seed * 1_000_003 + t * 10_007 + a``, so a rerun records the same episodes; a
-    task that needs more than ``3 num_demos`` attempts is an error. Each episode gets its
-    ``"episode"`` id and is oversampled by ``settings.oversample`` (``delta_dims`` of its
-    actions integrated as a path).
+    task that needs more than ``MAX_ATTEMPTS_PER_DEMO num_demos`` attempts is an error. Each
+    episode gets its ``"episode"`` id and is oversampled by ``settings.oversample``
+    (``delta_dims`` of its actions integrated as a path).
 
     Returns the rows and the meta.json fields ``counts`` (per task ``attempts`` and
     ``successes``), ``attempts`` and ``successes``.
@@ -38,7 +43,7 @@ def collect_successes(
         attempts = successes = 0
         bar = tqdm(total=settings.num_demos, desc=f"collect {task}", disable=not progress)
         while successes < settings.num_demos:
-            if attempts >= 3 * settings.num_demos:
+            if attempts >= MAX_ATTEMPTS_PER_DEMO * settings.num_demos:
                 raise RuntimeError(
                     f"{task}: only {successes} of {attempts} scripted attempts succeeded "
                     f"({settings})."
