@@ -398,8 +398,9 @@ def collect_aloha(
     ``("next", "done")`` [1] (True on each episode's last step) and ``("next", "success")``
     [1]. ``out_dir/meta.json`` holds the settings, ``attempts`` and ``successes`` per task,
     the action kinds and bounds (the joint ranges, grippers ``[0, 1]``), ``fps`` 50 and
-    ``max_episode_steps``. A task whose expert cannot reach ``num_demos`` successes in ``3
-    num_demos`` attempts is an error. A rerun with equal settings returns the existing data.
+    ``max_episode_steps``. A task whose expert cannot reach ``num_demos`` successes in
+    ``MAX_ATTEMPTS_PER_DEMO num_demos`` attempts (:mod:`~autospeed_rl.data.scripted`) is an
+    error. A rerun with equal settings returns the existing data.
     """
     out_dir = Path(out_dir)
     if settings_match(out_dir, settings.to_dict()):
