@@ -1,8 +1,8 @@
 # The full benchmark: MT10, 50 human-paced demonstrations per task, 10 episodes per task.
 # Run once per training seed (seed=0, 1, 2) and head (model.head=mlp | flow | diffusion, the
 # generative two with autospeed.error_space=action: they score noise or velocity); for the
-# experts' own speed add data.pace_model=none data.pace_min=1.0. About 15 minutes a seed on
-# 2 CPU cores (README, Meta-World section).
+# experts' own speed add data.pace_model=none data.pace_min=1.0. The runtime on 2 CPU cores
+# and the results are in the README's "MT10 at the human pace".
 seed: 0
 out_dir: out/metaworld_mt10/${model.head}-${data.pace_model}-seed${seed}
 progress: true
