@@ -224,15 +224,7 @@ def make_config(path: str | Path, overrides: Sequence[str] = ()) -> DictConfig:
     bad = [o for o in overrides if "=" not in o]
     if bad:
         raise ValueError(f"overrides must be key=value, got {bad}.")
-    try:
-        cfg = OmegaConf.merge(
-            OmegaConf.structured(RecipeConfig),
-            OmegaConf.load(path),
-            OmegaConf.from_dotlist(list(overrides)),
-        )
-    except OmegaConfBaseException as error:
-        message = str(error).splitlines()[0]
-        raise ValueError(f"{path}: {message} ({error.full_key})") from None
+    cfg = _on_schema(OmegaConf.load(path), OmegaConf.from_dotlist(list(overrides)), where=path)
     missing = sorted(OmegaConf.missing_keys(cfg))
     if missing:
         raise ValueError(f"{path}: the config lacks {missing}.")
@@ -243,12 +235,19 @@ def make_config(path: str | Path, overrides: Sequence[str] = ()) -> DictConfig:
 
 def config_of(values: dict) -> DictConfig:
     """The checked config of a plain dict (as a checkpoint stores it)."""
-    try:
-        cfg = OmegaConf.merge(OmegaConf.structured(RecipeConfig), values)
-    except OmegaConfBaseException as error:
-        raise ValueError(f"{str(error).splitlines()[0]} ({error.full_key})") from None
+    cfg = _on_schema(values)
     check_config(cfg)
     return cfg
+
+
+def _on_schema(*sources, where: str | Path | None = None) -> DictConfig:
+    """``sources`` merged onto :class:`RecipeConfig`; omegaconf's refusal as a ValueError
+    naming the key (and ``where`` the sources came from)."""
+    try:
+        return OmegaConf.merge(OmegaConf.structured(RecipeConfig), *sources)
+    except OmegaConfBaseException as error:
+        prefix = "" if where is None else f"{where}: "
+        raise ValueError(f"{prefix}{str(error).splitlines()[0]} ({error.full_key})") from None
 
 
 def load_config(argv: Sequence[str] | None = None, *, description: str = "") -> DictConfig:

@@ -19,7 +19,7 @@ from torchrl.data import RandomSampler, TensorDictReplayBuffer, TensorStorage
 from torchrl.envs import EnvBase
 from torchrl.envs.transforms import ActionChunkTransform, Transform
 
-from autospeed_rl.config import ENVS, METHODS
+from autospeed_rl.config import DATA_SOURCES, ENVS, METHODS
 from autospeed_rl.data import load_demonstrations
 from autospeed_rl.keys import RATIO_KEY
 from autospeed_rl.modules import ACTChunkPolicy, RatioHead, make_chunk_policy
@@ -53,6 +53,8 @@ def make_demonstrations(cfg: DictConfig) -> tuple[TensorDict, dict]:
         from autospeed_rl.data.aloha_demos import AlohaDemoSettings, collect_aloha
 
         collect_aloha(AlohaDemoSettings.from_config(cfg), cfg.data.dir, progress=cfg.progress)
+    elif cfg.data.source != "imported":
+        raise ValueError(f"data.source must be one of {DATA_SOURCES}, got {cfg.data.source!r}.")
     return load_demonstrations(cfg.data.dir)
 
 
