@@ -6,6 +6,8 @@ of each env and calls :func:`aggregate_step` once per control step.
 
 from __future__ import annotations
 
+import functools
+
 import torch
 
 from autospeed_rl.retiming import cosine_basis
@@ -22,7 +24,7 @@ def aggregate_step(
     elapsed: torch.Tensor,
     *,
     decay: float,
-    order: torch.Tensor | tuple[torch.Tensor, torch.Tensor] | None = None,
+    oldest: int = 0,
     path_coefficients: torch.Tensor | None = None,
     is_delta: torch.Tensor | None = None,
     speed_limits: tuple[torch.Tensor, torch.Tensor] | None = None,
@@ -49,9 +51,9 @@ def aggregate_step(
 
     Keyword Args:
         decay: ACT's ``m`` in ``exp(-m i)``.
-        order: ``[K]`` the slots oldest first, the same for every env (a ring with one
-            cursor), or ``(order, order.argsort())``. Defaults to ``0..K-1``: the slots
-            are in issue order.
+        oldest: the slot of the oldest chunk, the same for every env: the slots
+            ``oldest, ..., K - 1, 0, ..., oldest - 1`` are in issue order (a ring buffer
+            whose cursor is ``oldest``). Defaults to 0.
         path_coefficients: ``[N, K, H + 1, D]`` DCT-II coefficients of each chunk's path
             ``[0, cumsum(chunk)]`` (needed with delta dims).
         is_delta: ``[D]`` bool, the delta dims.
@@ -68,26 +70,23 @@ def aggregate_step(
     num, slots, horizon, dims = coefficients.shape
     half = (horizon - 1) / 2
     index = elapsed / ratios
-    covers = (index - half).abs() <= half + _INDEX_SLACK
-    # rank = how many covering chunks are older, for the covering ones (the others get
-    # weight 0 whatever their rank)
-    if order is None:
-        rank = covers.cumsum(-1, dtype=elapsed.dtype) - 1
-    else:
-        order, inverse = order if isinstance(order, tuple) else (order, order.argsort())
-        rank = covers.index_select(-1, order).cumsum(-1, dtype=elapsed.dtype) - 1
-        rank = rank.index_select(-1, inverse)
-    weights = covers * torch.exp(-decay * rank)
-    total = weights.sum(-1, keepdim=True)
-    covered = total[..., 0] > 0
-    weights = weights / total.clamp_min(torch.finfo(weights.dtype).tiny)
-    speed = (weights * ratios).sum(-1)
+    covers = (index - half).abs_() <= half + _INDEX_SLACK
+    # ACT's exp(-m i): i is a rank in issue order, which on a ring is the cumulative count
+    # of covering slots plus, for the slots written after the wrap (before ``oldest``),
+    # the count over all slots; the offset common to every slot cancels in the softmax.
+    count = covers.cumsum(-1, dtype=elapsed.dtype)
+    rank = torch.addcmul(count, count[..., -1:], _wrapped(slots, oldest, count.dtype, count.device))
+    # a softmax is the normalised exp(-m i) whatever m (no underflow of every weight);
+    # envs without a covering chunk get NaN from it, and 0 from nan_to_num
+    weights = torch.where(covers, rank * -decay, -torch.inf).softmax(-1).nan_to_num_(0.0)
+    covered = covers.any(-1)
+    speed = torch.linalg.vecdot(weights, ratios)
     if speed_limits is not None:
         speed = torch.minimum(torch.maximum(speed, speed_limits[0]), speed_limits[1])
 
-    index = index.clamp(0, horizon - 1)  # uncovered slots have zero weight: keep them in range
+    index = index.clamp_(0, horizon - 1)  # uncovered slots have zero weight: keep them finite
     # sum_c w_c B(k_c) C_c as one [N, 1, K H] x [N, K H, D] product
-    basis = cosine_basis(index.unsqueeze(-1), horizon) * weights[..., None, None]
+    basis = cosine_basis(index.unsqueeze(-1), horizon).mul_(weights[..., None, None])
     action = (
         basis.view(num, 1, slots * horizon) @ coefficients.reshape(num, slots * horizon, dims)
     ).squeeze(-2)
@@ -105,3 +104,10 @@ def aggregate_step(
     increments = points[..., 1, :] - points[..., 0, :]
     moved = (path_weights.unsqueeze(-1) * increments).sum(-2)
     return torch.where(is_delta, moved, action), speed, covered
+
+
+@functools.lru_cache(maxsize=256)
+def _wrapped(slots: int, oldest: int, dtype: torch.dtype, device: torch.device) -> torch.Tensor:
+    """``[K]`` 1 for the slots before ``oldest`` (written after the ring wrapped), else 0."""
+    with torch.inference_mode(False), torch.no_grad():
+        return (torch.arange(slots) < oldest).to(device=device, dtype=dtype)

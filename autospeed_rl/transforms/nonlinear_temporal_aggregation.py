@@ -248,20 +248,22 @@ class NonlinearTemporalAggregation(Transform):
             chunk = chunk.reshape(-1, self.horizon, chunk.shape[-1]).to(torch.float64)
             ratio = torch.ones_like(history.progress) if ratio is None else ratio
             fresh = history.fresh(chunk_id)
-        all_fresh = bool(fresh.all())
-        if not all_fresh and (~fresh & ~history.any_stored() & ~history.has_last).any():
+        # None: every env got a new chunk (the usual case, checked without a tensor op)
+        if fresh is not None and bool(fresh.all()):
+            fresh = None
+        if fresh is not None and (~fresh & ~history.any_stored() & ~history.has_last).any():
             raise KeyError(
                 f"{type(self).__name__}: no new chunk {self.chunk_key!r} came for an env that "
                 "has nothing stored to execute (every episode starts with a chunk)."
             )
-        history.store(chunk, ratio, chunk_id, fresh, all_fresh=all_fresh)
+        history.store(chunk, ratio, chunk_id, fresh)
 
         action, speed, covered = aggregate_step(
             history.coefficients,
             history.ratios,
             history.progress.unsqueeze(-1) - history.starts,
             decay=self.decay,
-            order=history.order(),
+            oldest=history.cursor,
             path_coefficients=history.path_coefficients,
             is_delta=history.is_delta if history.path_coefficients is not None else None,
             speed_limits=history.speed_limits(self.max_speed_change),
@@ -410,8 +412,6 @@ class _History(torch.nn.Module):
         self.batch_shape, self.window, self.horizon = batch_shape, window, horizon
         self.action_dtype = action_dtype
         self.cursor = 0
-        # oldest-first slot order for each cursor position, built on first use
-        self._orders: dict[int, tuple[torch.Tensor, torch.Tensor]] = {}
         buffers = {
             "is_delta": is_delta,
             "coefficients": torch.zeros(num, window, horizon, dims, dtype=f64, device=device),
@@ -442,10 +442,11 @@ class _History(torch.nn.Module):
         self.progress[rows] = 0.0
         self.has_last[rows] = False
 
-    def fresh(self, chunk_id: torch.Tensor | None) -> torch.Tensor:
-        """``[N]``: which envs got a new chunk (unnumbered, or numbered unlike the newest)."""
+    def fresh(self, chunk_id: torch.Tensor | None) -> torch.Tensor | None:
+        """``[N]``: which envs got a new chunk (unnumbered, or numbered unlike the newest);
+        None when the chunks are not numbered: every env did."""
         if chunk_id is None:
-            return torch.ones_like(self.has_last)
+            return None
         return (chunk_id == 0) | (chunk_id != self.newest_id)
 
     def store(
@@ -453,14 +454,13 @@ class _History(torch.nn.Module):
         chunk: torch.Tensor | None,
         ratio: torch.Tensor | None,
         chunk_id: torch.Tensor | None,
-        fresh: torch.Tensor,
-        *,
-        all_fresh: bool,
+        fresh: torch.Tensor | None,
     ) -> None:
-        """Fills this step's slot: the new chunk of the ``fresh`` envs, empty for the others."""
+        """Fills this step's slot: the new chunk of the ``fresh`` envs (None: all), empty
+        for the others."""
         slot = self.cursor
         self.cursor = (slot + 1) % self.window
-        if not all_fresh and not fresh.any():
+        if fresh is not None and not fresh.any():
             self.starts[:, slot] = math.inf
             return
         device = chunk.device
@@ -470,12 +470,15 @@ class _History(torch.nn.Module):
             operator = dct_matrix(self.horizon + 1, device=device)
             self.path_coefficients[:, slot] = operator @ path
         self.ratios[:, slot] = ratio
-        if all_fresh:  # the usual case, without the masking
+        if fresh is None:  # the usual case, without the masking
             self.starts[:, slot] = self.progress
         else:
             self.starts[:, slot] = torch.where(fresh, self.progress, math.inf)
         if chunk_id is not None:
-            self.newest_id.copy_(torch.where(fresh, chunk_id, self.newest_id))
+            if fresh is None:
+                self.newest_id.copy_(chunk_id)
+            else:
+                self.newest_id.copy_(torch.where(fresh, chunk_id, self.newest_id))
 
     def speed_limits(self, change: float | None) -> tuple[torch.Tensor, torch.Tensor] | None:
         """``([N], [N])``: the last executed speed ``-+ change`` (unbounded before a step)."""
@@ -484,15 +487,6 @@ class _History(torch.nn.Module):
         unbounded = torch.full_like(self.speed, math.inf)
         low = torch.where(self.has_last, self.speed - change, -unbounded)
         return low, torch.where(self.has_last, self.speed + change, unbounded)
-
-    def order(self) -> tuple[torch.Tensor, torch.Tensor]:
-        """``[K]`` slot indices oldest first (the cursor's slot is the oldest), and inverse."""
-        order = self._orders.get(self.cursor)
-        if order is None or order[0].device != self.progress.device:
-            order = torch.arange(self.window, device=self.progress.device)
-            order = (order + self.cursor) % self.window
-            order = self._orders[self.cursor] = (order, order.argsort())
-        return order
 
     def advance(self, action: torch.Tensor, speed: torch.Tensor, covered: torch.Tensor) -> None:
         """Executes a step: uncovered envs hold (absolute dims) or stay still (delta dims)."""
