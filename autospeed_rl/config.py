@@ -163,6 +163,7 @@ class EvalConfig:
     max_steps: int = 500
     high_gain: bool = False  # ALOHA: evaluate once more with env.high_gain=true
     allow_incomplete: bool = False  # evaluate a checkpoint short of its train.steps
+    workers: int = 1  # processes the episodes are dealt out to (the results are the same)
 
 
 @dataclass
@@ -201,6 +202,7 @@ _AT_LEAST_ONE = (
     "model.horizon",
     "train.steps",
     "train.batch_size",
+    "eval.workers",
     "train.log_every",
     "train.checkpoint_every",
     "eval.episodes",

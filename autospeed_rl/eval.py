@@ -10,7 +10,9 @@ expert on a recipe config's tasks and seeds.
 
 from __future__ import annotations
 
+import contextlib
 import math
+import sys
 import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
@@ -19,7 +21,7 @@ from statistics import NormalDist
 
 import numpy as np
 import torch
-from omegaconf import DictConfig
+from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictSequential
 from tensordict.utils import NestedKey
@@ -319,18 +321,8 @@ def evaluate_checkpoint(
             f"model.horizon={cfg.model.horizon} but {checkpoint} was trained with "
             f"model.horizon={run.spec.horizon}: evaluate it with its own."
         )
-    actor = run.policy
-    if run.ratio_head is not None:
-        run.ratio_head.set_rule(cfg.execution.ratio_rule, cfg.execution.ratio_quantile)
-        actor = TensorDictSequential(run.policy, run.ratio_head).eval()
-    return _evaluate_tasks(
-        cfg,
-        run.meta,
-        run.method,
-        lambda task: actor,
-        execution=lambda: make_execution(cfg, run.method, run.spec),
-        progress=progress,
-    )
+    player = ("checkpoint", str(checkpoint))
+    return _evaluate_tasks(cfg, run.meta, player, run.method, progress=progress)
 
 
 def evaluate_expert(
@@ -343,34 +335,119 @@ def evaluate_expert(
     """
     if cfg.env.name != "metaworld":
         return None
-    from autospeed_rl.data.metaworld_demos import ScriptedExpert
+    return _evaluate_tasks(cfg, meta, ("expert",), "expert", progress=progress)
 
-    return _evaluate_tasks(cfg, meta, "expert", ScriptedExpert, progress=progress)
+
+#: What plays the episodes: ``("checkpoint", path)`` or ``("expert",)``. A description, not
+#: a policy, so that every worker of a parallel evaluation builds its own from it.
+Player = tuple[str, ...]
 
 
 def _evaluate_tasks(
+    cfg: DictConfig, meta: dict, player: Player, label: str, *, progress: bool
+) -> dict[str, list[EpisodeResult]]:
+    """``{task: episodes}`` of ``player`` on :func:`eval_seeds`, in ``eval.workers`` processes.
+
+    With several workers, each task's seeds are dealt out in ``eval.workers`` blocks, and a
+    block runs in a spawned process exactly as the serial loop runs it (its own env, policy
+    and execution transform, each episode from its own seed), with one torch thread per
+    worker; the episodes come back in the serial order.
+    """
+    tasks, workers = meta["tasks"], cfg.eval.workers
+    if workers == 1:
+        policy_for, execution = _make_player(cfg, player)
+        return {
+            task: _play(cfg, meta, policy_for, execution, task_id, eval_seeds(cfg, task_id),
+                        progress_bar=progress, description=f"eval {label} {task}")
+            for task_id, task in enumerate(tasks)
+        }  # fmt: skip
+
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+
+    config = OmegaConf.to_container(cfg, resolve=True)
+    blocks = [
+        (task_id, seeds[i::workers])
+        for task_id in range(len(tasks))
+        for seeds in [eval_seeds(cfg, task_id)]
+        for i in range(min(workers, len(seeds)))
+    ]
+    episodes: dict[int, EpisodeResult] = {}
+    context = multiprocessing.get_context("spawn")  # no forked MuJoCo/GL or torch threads
+    with ProcessPoolExecutor(workers, mp_context=context, initializer=_one_thread) as pool:
+        with _main_script_hidden():  # the workers start as the blocks are submitted
+            futures = [pool.submit(_play_block, config, meta, player, *b) for b in blocks]
+        bar = tqdm(total=sum(len(b[1]) for b in blocks), desc=f"eval {label} x{workers}",
+                   disable=not progress, leave=False)  # fmt: skip
+        with bar:
+            for future in as_completed(futures):
+                block = future.result()
+                episodes.update((r.seed, r) for r in block)
+                bar.update(len(block))
+    return {
+        task: [episodes[seed] for seed in eval_seeds(cfg, task_id)]
+        for task_id, task in enumerate(tasks)
+    }
+
+
+def _make_player(
+    cfg: DictConfig, player: Player
+) -> tuple[Callable[[str], Callable], Callable[[], object] | None]:
+    """``policy_for(task)`` and the ``execution()`` transform factory (None: none) of a player."""
+    if player[0] == "expert":
+        from autospeed_rl.data.metaworld_demos import ScriptedExpert
+
+        return ScriptedExpert, None
+    run = load_checkpoint(player[1])
+    actor = run.policy
+    if run.ratio_head is not None:
+        run.ratio_head.set_rule(cfg.execution.ratio_rule, cfg.execution.ratio_quantile)
+        actor = TensorDictSequential(run.policy, run.ratio_head).eval()
+    return (lambda task: actor), (lambda: make_execution(cfg, run.method, run.spec))
+
+
+def _play(
     cfg: DictConfig,
     meta: dict,
-    label: str,
     policy_for: Callable[[str], Callable],
-    *,
-    execution: Callable[[], object] | None = None,
-    progress: bool,
-) -> dict[str, list[EpisodeResult]]:
-    """``{task: episodes}``: ``policy_for(task)`` on :func:`eval_seeds` in the config's env,
-    through a fresh ``execution()`` transform per task when given."""
-    results = {}
-    for task_id, task in enumerate(meta["tasks"]):
-        env, probes = make_eval_env(cfg, meta, task_id)
-        if execution is not None:
-            env = TransformedEnv(env, execution())
-        results[task] = evaluate(
-            env,
-            policy_for(task),
-            eval_seeds(cfg, task_id),
-            max_steps=cfg.eval.max_steps,
-            progress_bar=progress,
-            description=f"eval {label} {task}",
-            **probes,
-        )
-    return results
+    execution: Callable[[], object] | None,
+    task_id: int,
+    seeds: Sequence[int],
+    **options,
+) -> list[EpisodeResult]:
+    """Task ``task_id``'s episodes on ``seeds`` in a fresh env (and execution transform)."""
+    env, probes = make_eval_env(cfg, meta, task_id)
+    if execution is not None:
+        env = TransformedEnv(env, execution())
+    policy = policy_for(meta["tasks"][task_id])
+    return evaluate(env, policy, seeds, max_steps=cfg.eval.max_steps, **probes, **options)
+
+
+def _play_block(
+    config: dict, meta: dict, player: Player, task_id: int, seeds: list[int]
+) -> list[EpisodeResult]:
+    """A worker's block of episodes (the config travels as a plain container)."""
+    cfg = OmegaConf.create(config)
+    policy_for, execution = _make_player(cfg, player)
+    return _play(cfg, meta, policy_for, execution, task_id, seeds, progress_bar=False)
+
+
+def _one_thread() -> None:
+    torch.set_num_threads(1)
+
+
+@contextlib.contextmanager
+def _main_script_hidden():
+    """Hides the main script's path from the processes spawned meanwhile.
+
+    A spawned process runs the parent's main script again before its task unless the script
+    guards its body with ``if __name__ == "__main__"``; the recipes are scripts without one
+    (read top to bottom), and a worker needs only this module.
+    """
+    main = sys.modules["__main__"]
+    path = main.__dict__.pop("__file__", None)
+    try:
+        yield
+    finally:
+        if path is not None:
+            main.__file__ = path

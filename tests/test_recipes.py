@@ -15,22 +15,25 @@ ROOT = Path(__file__).resolve().parents[1]
 CONFIG = ROOT / "recipes" / "configs" / "metaworld_quick.yaml"
 
 
+# the recipes' tiny budget: two tasks, two demonstrations and two episodes each
+TINY = [
+    "env.tasks=[reach-v3,drawer-close-v3]",
+    "data.num_demos=2",
+    "train.steps=20",
+    "train.checkpoint_every=10",
+    "eval.episodes=2",
+    "eval.max_steps=120",
+    "progress=false",
+]
+
+
 def run(script, out_dir, *overrides, returncode=0):
     """The script's stdout (its stderr when it is expected to fail)."""
-    tiny = [
-        f"out_dir={out_dir}",
-        "env.tasks=[reach-v3,drawer-close-v3]",
-        "data.num_demos=2",
-        "train.steps=20",
-        "train.checkpoint_every=10",
-        "eval.episodes=2",
-        "eval.max_steps=120",
-        "progress=false",
-    ]
     command = [sys.executable, str(ROOT / "recipes" / script), "--config", str(CONFIG)]
     result = subprocess.run(
-        command + tiny + list(overrides), capture_output=True, text=True, cwd=ROOT, timeout=900
-    )
+        [*command, f"out_dir={out_dir}", *TINY, *overrides],
+        capture_output=True, text=True, cwd=ROOT, timeout=900,
+    )  # fmt: skip
     assert result.returncode == returncode, result.stderr[-3000:]
     return result.stdout if returncode == 0 else result.stderr
 
@@ -84,9 +87,23 @@ def test_collect_train_evaluate_compare(tmp_path):
     summary = json.loads((out / "autospeed" / "eval.json").read_text())
     assert summary["episodes"] == 4 and set(summary["per_task"]) == {"reach-v3", "drawer-close-v3"}
 
-    report = run(
-        "compare.py", out, "train.steps=30", "methods=[vanilla,autospeed,constant,demospeedup]"
-    )
+    # episodes dealt out to 2 worker processes are the serial episodes, traces and all
+    from autospeed_rl.eval import evaluate_expert
+
+    serial, dealt = (make_config(CONFIG, [*TINY, f"eval.workers={n}"]) for n in (1, 2))
+    policy = evaluate_checkpoint(serial, checkpoint, progress=False)
+    assert all(r.ratio_trace and r.speed_trace for r in policy["reach-v3"])  # NTA's clock
+    assert policy == evaluate_checkpoint(dealt, checkpoint, progress=False)
+    expert = evaluate_expert(serial, loaded.meta, progress=False)
+    assert expert == evaluate_expert(dealt, loaded.meta, progress=False)
+    for results in (policy, expert):
+        assert list(results) == ["reach-v3", "drawer-close-v3"]
+        assert [r.seed for r in results["drawer-close-v3"]] == [2000, 2001]
+
+    report = run(  # the recipe itself with 2 evaluation workers
+        "compare.py", out, "train.steps=30", "methods=[vanilla,autospeed,constant,demospeedup]",
+        "eval.workers=2",
+    )  # fmt: skip
     for label in ("| constant |", "| AutoSpeed |", "| DemoSpeedup |"):
         assert label in report
     results = json.loads((out / "results.json").read_text())
