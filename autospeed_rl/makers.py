@@ -15,12 +15,13 @@ from __future__ import annotations
 import torch
 from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDict
-from torchrl.data import RandomSampler, TensorDictReplayBuffer, TensorStorage
+from torchrl.data import TensorDictReplayBuffer, TensorStorage
 from torchrl.envs import EnvBase
 from torchrl.envs.transforms import ActionChunkTransform, Transform
 
 from autospeed_rl.config import DATA_SOURCES, ENVS, METHODS
 from autospeed_rl.data import load_demonstrations
+from autospeed_rl.distributed import ShardSampler
 from autospeed_rl.keys import RATIO_KEY
 from autospeed_rl.modules import ACTChunkPolicy, RatioHead, make_chunk_policy
 from autospeed_rl.objectives import AutoSpeedLoss, AutoSpeedSchedule
@@ -158,14 +159,21 @@ def make_loss(
 
 
 def make_training_buffer(
-    rows: TensorDict, spec: SpeedSpec, batch_size: int
+    rows: TensorDict, spec: SpeedSpec, batch_size: int, *, rank: int = 0, world_size: int = 1
 ) -> TensorDictReplayBuffer:
     """Demonstration steps with their future windows; sampling yields the M candidates.
 
     The windows are gathered once over the whole flat dataset: ``ActionChunkTransform``
     cuts them at the episode ends that ``("next", "done")`` marks, so no window crosses
-    into the next episode.
+    into the next episode. Under data parallelism each of the ``world_size`` ranks samples
+    its share of every ``batch_size`` batch
+    (:class:`~autospeed_rl.distributed.ShardSampler`).
     """
+    if batch_size % world_size:
+        raise ValueError(
+            f"train.batch_size={batch_size} must divide into {world_size} equal shares (one "
+            "per rank)."
+        )
     candidates = SpeedCandidates.from_spec(spec)
     # "stage" is only known for scripted demonstrations; it is kept for diagnostics.
     kept = [key for key in ("observation", "task", "stage") if key in rows.keys()]
@@ -174,8 +182,8 @@ def make_training_buffer(
     data = windowed.select(*kept, ("vla_action", "chunk"), "action_is_pad").contiguous()
     return TensorDictReplayBuffer(
         storage=TensorStorage(data),
-        sampler=RandomSampler(),
-        batch_size=batch_size,
+        sampler=ShardSampler(rank, world_size),
+        batch_size=batch_size // world_size,
         transform=candidates,
     )
 

@@ -10,6 +10,11 @@ and the speed spec, ``torch.load(weights_only=True)``; a rerun resumes from it a
 one is left as it is), ``train_time.json`` and torchrl CSV logs. ``train.init_from`` (a
 checkpoint) starts a new run from that run's policy weights (e.g. AutoSpeed fine-tuned from
 vanilla) with a fresh ratio head and optimiser.
+
+Data parallel on N processes: ``torchrun --nproc_per_node=N recipes/train.py ...`` (gloo; see
+:mod:`autospeed_rl.distributed`). Each rank trains on its share of every
+``train.batch_size`` batch and rank 0 writes the logs and checkpoints; the run is the one
+process's run at the same batch, up to float rounding, and it resumes the same way.
 """
 
 import json
@@ -17,12 +22,20 @@ import time
 from pathlib import Path
 
 import torch
+import torch.distributed as dist
 from omegaconf import OmegaConf
 from torchrl.record.loggers import CSVLogger
 from tqdm import tqdm
 
 from autospeed_rl.checkpoint import read_checkpoint, save_checkpoint
 from autospeed_rl.config import RESUME_MAY_CHANGE, load_config, resume_changes
+from autospeed_rl.distributed import (
+    any_rank,
+    data_parallel,
+    init_distributed,
+    mean_over_ranks,
+    rank_zero_first,
+)
 from autospeed_rl.locks import acquire_folder_lock
 from autospeed_rl.makers import (
     make_demonstrations,
@@ -38,18 +51,27 @@ from autospeed_rl.modules import observation_stats
 # ---- config ----------------------------------------------------------------------------
 cfg = load_config(description=__doc__.splitlines()[0])
 method = cfg.method
+rank, world_size = init_distributed()  # (0, 1) unless torchrun started this process
+writer = rank == 0  # of the logs and checkpoints
 run_dir = Path(cfg.out_dir) / method
 run_dir.mkdir(parents=True, exist_ok=True)
-try:  # one run per folder: held until this process exits
-    run_lock = acquire_folder_lock(run_dir, f"train.py {method}")
-except RuntimeError as error:
-    raise SystemExit(str(error)) from None
+if writer:
+    try:  # one run per folder: held until this process exits
+        run_lock = acquire_folder_lock(run_dir, f"train.py {method}")
+    except RuntimeError as error:
+        raise SystemExit(str(error)) from None
 checkpoint_path = run_dir / "checkpoint.pt"
 
 # ---- data and the speed spec -------------------------------------------------------------
-rows, meta = make_demonstrations(cfg)
+with rank_zero_first():  # rank 0 collects them if they are not there; the others read them
+    rows, meta = make_demonstrations(cfg)
 spec = speed_spec(cfg, meta, method)
-buffer = make_training_buffer(rows, spec, cfg.train.batch_size)
+try:
+    buffer = make_training_buffer(
+        rows, spec, cfg.train.batch_size, rank=rank, world_size=world_size
+    )
+except ValueError as error:
+    raise SystemExit(str(error)) from None
 
 # ---- policy, ratio head, loss, optimiser, schedule -----------------------------------------
 torch.manual_seed(cfg.seed)
@@ -58,6 +80,8 @@ policy, ratio_head = make_policy(cfg, meta, spec, loc, scale)
 loss_fn = make_loss(cfg, policy, ratio_head, spec)
 optimizer = make_optimizer(cfg, loss_fn)
 schedule = make_schedule(cfg, policy, spec)
+# the ranks start alike (the same seed) and DDP averages their gradients
+model = data_parallel(loss_fn) if world_size > 1 else loss_fn
 
 # ---- resume this run, or start from another run's policy ----------------------------------
 start = 0
@@ -104,16 +128,19 @@ elif cfg.train.init_from:
         ) from None
 
 # ---- the loop ------------------------------------------------------------------------------
-logger = CSVLogger(exp_name=method, log_dir=str(run_dir / "logs"))
-bar = tqdm(range(start, cfg.train.steps), desc=f"train {method}", disable=not cfg.progress)
+logger = CSVLogger(exp_name=method, log_dir=str(run_dir / "logs")) if writer else None
+bar = tqdm(
+    range(start, cfg.train.steps), desc=f"train {method}", disable=not (cfg.progress and writer)
+)
 began = time.perf_counter()
 for step in bar:
     schedule.step(loss_fn)  # the loss's stage: average, select or follow
-    losses = loss_fn(buffer.sample())
+    losses = model(buffer.sample())
     terms = {k: v for k, v in losses.items() if k.startswith("loss_")}
     bad = {k: float(v) for k, v in terms.items() if not torch.isfinite(v).all()}
-    if bad:  # before the update: the last checkpoint stays the last good state
-        raise SystemExit(f"step {step}: the loss terms {bad} are not finite; training stopped.")
+    if any_rank(bool(bad)):  # before the update: the last checkpoint stays the last good state
+        where = f"the loss terms {bad}" if bad else "another rank's loss terms"
+        raise SystemExit(f"step {step}: {where} are not finite; training stopped.")
     total = sum(terms.values())
     optimizer.zero_grad()
     total.backward()
@@ -122,13 +149,15 @@ for step in bar:
     # ---- logging and checkpoints ----------------------------------------------------------
     last = step == cfg.train.steps - 1
     if step % cfg.train.log_every == 0 or last:
-        metrics = {k: float(v.detach()) for k, v in losses.items() if v.numel() == 1}
-        for name, value in metrics.items():
-            logger.log_scalar(name, value, step=step)
-        bar.set_postfix(
-            loss=f"{metrics['loss_policy']:.4f}", ratio=f"{metrics['selected_ratio_mean']:.2f}"
-        )
-    if (step + 1) % cfg.train.checkpoint_every == 0 or last:
+        scalars = {k: float(v.detach()) for k, v in losses.items() if v.numel() == 1}
+        metrics = mean_over_ranks(scalars)  # the whole batch's means, not rank 0's share's
+        if writer:
+            for name, value in metrics.items():
+                logger.log_scalar(name, value, step=step)
+            bar.set_postfix(
+                loss=f"{metrics['loss_policy']:.4f}", ratio=f"{metrics['selected_ratio_mean']:.2f}"
+            )
+    if writer and ((step + 1) % cfg.train.checkpoint_every == 0 or last):
         save_checkpoint(
             checkpoint_path,
             policy=policy,
@@ -141,9 +170,12 @@ for step in bar:
             optimizer=optimizer,
             schedule=schedule,
         )
-if start < cfg.train.steps:  # a complete checkpoint keeps the time of the run that made it
+if writer and start < cfg.train.steps:  # a complete run keeps the time of the run that made it
     seconds = time.perf_counter() - began
     (run_dir / "train_time.json").write_text(
         json.dumps({"seconds": seconds, "steps": cfg.train.steps - start})
     )
-print(f"{method}: {checkpoint_path}")
+if world_size > 1:
+    dist.destroy_process_group()
+if writer:
+    print(f"{method}: {checkpoint_path}")

@@ -1,0 +1,114 @@
+"""Data-parallel training under ``torchrun``: the process group and each rank's share of a batch.
+
+``torchrun --nproc_per_node=N recipes/train.py ...`` starts N copies of the training script;
+each joins the process group (:func:`init_distributed`), draws the same global batch of
+indices (the same seed on every rank) and trains on its share of it
+(:class:`ShardSampler`), and :class:`~torch.nn.parallel.DistributedDataParallel` averages
+the gradients, so that N ranks take the step one process takes on the whole batch (the
+loss is a mean over samples). Rank 0 writes the logs and checkpoints.
+"""
+
+from __future__ import annotations
+
+import contextlib
+from collections.abc import Iterator
+
+import torch
+import torch.distributed as dist
+from torch.nn.parallel import DistributedDataParallel
+from torchrl.data import RandomSampler
+from torchrl.data.replay_buffers.storages import Storage
+
+__all__ = [
+    "ShardSampler",
+    "any_rank",
+    "data_parallel",
+    "init_distributed",
+    "mean_over_ranks",
+    "rank_zero_first",
+]
+
+
+def init_distributed() -> tuple[int, int]:
+    """``(rank, world_size)``: joins torchrun's process group when torchrun started this
+    process (``gloo``: the recipes train on CPU), else ``(0, 1)`` and nothing is joined."""
+    if not dist.is_torchelastic_launched():
+        return 0, 1
+    if not dist.is_initialized():
+        dist.init_process_group("gloo")
+    return dist.get_rank(), dist.get_world_size()
+
+
+def data_parallel(loss: torch.nn.Module) -> DistributedDataParallel:
+    """``loss`` (a module returning a TensorDict of loss terms and metrics) under DDP.
+
+    Its forward returns the terms as a dict. ``find_unused_parameters``: a stage of the
+    schedule may leave parameters out (the follow stage trains no ratio head), and DDP
+    finds the graph's outputs in a dict (not in a TensorDict) to tell which.
+    """
+    return DistributedDataParallel(_LossTerms(loss), find_unused_parameters=True)
+
+
+class _LossTerms(torch.nn.Module):
+    def __init__(self, loss: torch.nn.Module) -> None:
+        super().__init__()
+        self.loss = loss
+
+    def forward(self, batch):
+        return dict(self.loss(batch).items())
+
+
+@contextlib.contextmanager
+def rank_zero_first() -> Iterator[None]:
+    """Runs the block on rank 0 before the other ranks (which then read what it wrote:
+    demonstrations it collected, say); a plain block without a process group."""
+    joined = dist.is_initialized()
+    if joined and dist.get_rank() > 0:
+        dist.barrier()
+    yield
+    if joined and dist.get_rank() == 0:
+        dist.barrier()
+
+
+class ShardSampler(RandomSampler):
+    """:class:`~torchrl.data.RandomSampler`'s draw of the whole batch, of which this rank keeps
+    its share: rows ``[rank b, (rank + 1) b)`` of the ``world_size b`` indices drawn.
+
+    Every rank draws the same indices (torch's global generator, seeded alike), so the ranks'
+    shares together are the batch one process would sample; the replay buffer's
+    ``batch_size`` is the share ``b``.
+
+    Args:
+        rank: this process's rank.
+        world_size: the number of ranks.
+    """
+
+    def __init__(self, rank: int, world_size: int) -> None:
+        if not 0 <= rank < world_size:
+            raise ValueError(f"need 0 <= rank < world_size, got rank={rank}, {world_size}.")
+        super().__init__()
+        self.rank, self.world_size = rank, world_size
+
+    def sample(self, storage: Storage, batch_size: int) -> tuple[torch.Tensor, dict]:
+        index, info = super().sample(storage, batch_size * self.world_size)
+        return index[self.rank * batch_size : (self.rank + 1) * batch_size], info
+
+
+def any_rank(flag: bool) -> bool:
+    """Whether ``flag`` holds on any rank (every rank must call it); ``flag`` alone without
+    a process group."""
+    if not dist.is_initialized():
+        return flag
+    value = torch.tensor(float(flag))
+    dist.all_reduce(value, op=dist.ReduceOp.MAX)
+    return bool(value)
+
+
+def mean_over_ranks(values: dict[str, float]) -> dict[str, float]:
+    """Each value averaged over the ranks (every rank must call it with the same keys):
+    a mean over equal shares is the mean over the whole batch."""
+    if not dist.is_initialized():
+        return values
+    stacked = torch.tensor(list(values.values()), dtype=torch.float64)
+    dist.all_reduce(stacked)
+    return dict(zip(values, (stacked / dist.get_world_size()).tolist(), strict=True))

@@ -1,0 +1,119 @@
+"""Data-parallel training: torchrun with 2 gloo ranks takes the steps one process takes."""
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+from test_storage import demonstrations
+
+from autospeed_rl.data.storage import write_demonstrations
+from autospeed_rl.distributed import ShardSampler
+from autospeed_rl.makers import make_training_buffer
+from autospeed_rl.spec import SpeedSpec
+
+ROOT = Path(__file__).resolve().parents[1]
+CONFIG = ROOT / "recipes" / "configs" / "metaworld_quick.yaml"
+
+
+def train(data, out, ranks, *overrides):
+    """train.py on ``ranks`` processes (torchrun when more than one)."""
+    launcher = [sys.executable]
+    if ranks > 1:
+        launcher += ["-m", "torch.distributed.run", "--standalone", f"--nproc_per_node={ranks}"]
+    command = [
+        *launcher, str(ROOT / "recipes" / "train.py"), "--config", str(CONFIG),
+        f"out_dir={out}", f"data.dir={data}", "data.source=imported", "env.name=none",
+        "method=autospeed", "train.batch_size=8", "train.log_every=1",
+        "train.checkpoint_every=3", "progress=false", *overrides,
+    ]  # fmt: skip
+    return subprocess.run(command, capture_output=True, text=True, cwd=ROOT, timeout=600)
+
+
+def trained(out):
+    state = torch.load(out / "autospeed" / "checkpoint.pt", weights_only=True)
+    return state["step"], {**state["policy"], **state["ratio_head"]}
+
+
+def test_the_shares_of_the_ranks_are_the_one_process_batch():
+    from torchrl.data import LazyTensorStorage, RandomSampler
+
+    storage = LazyTensorStorage(50)
+    storage.set(torch.arange(50), torch.arange(50))
+    torch.manual_seed(3)
+    whole, _ = RandomSampler().sample(storage, 12)
+    shares = []
+    for rank in range(3):
+        torch.manual_seed(3)  # every rank is seeded alike
+        shares.append(ShardSampler(rank, 3).sample(storage, 4)[0])
+    torch.testing.assert_close(torch.cat(shares), whole, rtol=0, atol=0)
+    with pytest.raises(ValueError, match="need 0 <= rank < world_size, got rank=2, 2"):
+        ShardSampler(2, 2)
+
+
+def test_each_rank_samples_its_share_of_the_training_batch():
+    rows, meta = demonstrations(lengths=(30, 40))
+    spec = SpeedSpec(ratios=(1.0, 2.0), horizon=4, action_dim=2)
+    torch.manual_seed(0)
+    whole = make_training_buffer(rows, spec, 8).sample()
+    for rank in range(2):
+        torch.manual_seed(0)
+        share = make_training_buffer(rows, spec, 8, rank=rank, world_size=2).sample()
+        assert share.batch_size == (4,)
+        for key in (("vla_action", "chunk"), "observation"):
+            torch.testing.assert_close(share[key], whole[key][4 * rank : 4 * rank + 4])
+
+
+@pytest.mark.slow
+def test_two_gloo_ranks_train_and_resume_as_one_process(tmp_path):
+    rows, meta = demonstrations(lengths=(30, 40, 35))
+    data = write_demonstrations(rows, meta, tmp_path / "data")
+
+    one = train(data, tmp_path / "one", 1, "train.steps=6")
+    assert one.returncode == 0, one.stderr[-2000:]
+    two = train(data, tmp_path / "two", 2, "train.steps=3")  # stopped at step 3 ...
+    assert two.returncode == 0, two.stderr[-2000:]
+    assert trained(tmp_path / "two")[0] == 3
+    two = train(data, tmp_path / "two", 2, "train.steps=6")  # ... and resumed by both ranks
+    assert two.returncode == 0, two.stderr[-2000:]
+
+    (step_one, weights_one), (step_two, weights_two) = (
+        trained(tmp_path / "one"),
+        trained(tmp_path / "two"),
+    )
+    assert step_one == step_two == 6 and weights_one.keys() == weights_two.keys()
+    for name, value in weights_one.items():
+        torch.testing.assert_close(weights_two[name], value, rtol=1e-5, atol=1e-6, msg=name)
+    # the logged losses are the whole batch's (the ranks' shares averaged)
+    logs = [
+        sorted((out / "autospeed" / "logs").rglob("loss_policy.csv"))
+        for out in (tmp_path / "one", tmp_path / "two")
+    ]
+    losses = [
+        [float(line.split(",")[1]) for f in files for line in f.read_text().split()]
+        for files in logs
+    ]
+    torch.testing.assert_close(
+        torch.tensor(losses[1]), torch.tensor(losses[0]), rtol=1e-5, atol=1e-6
+    )
+    assert len(losses[0]) == 6
+
+
+def test_a_batch_that_does_not_split_into_equal_shares_is_refused(tmp_path):
+    rows, meta = demonstrations(lengths=(30, 30))
+    data = write_demonstrations(rows, meta, tmp_path / "data")
+    refused = train(data, tmp_path / "out", 2, "train.steps=2", "train.batch_size=7")
+    assert refused.returncode != 0
+    assert "train.batch_size=7 must divide into 2 equal shares" in refused.stderr
+
+
+@pytest.mark.slow
+def test_every_stage_of_a_generative_head_trains_on_two_ranks(tmp_path):
+    # the follow stage trains no ratio head: DDP must be told which parameters sat out
+    rows, meta = demonstrations(lengths=(30, 40))
+    data = write_demonstrations(rows, meta, tmp_path / "data")
+    result = train(data, tmp_path / "out", 2, "train.steps=10", "model.head=flow")
+    assert result.returncode == 0, result.stderr[-2000:]
+    state = torch.load(tmp_path / "out" / "autospeed" / "checkpoint.pt", weights_only=True)
+    assert state["step"] == 10 and state["schedule"]
