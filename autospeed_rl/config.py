@@ -163,7 +163,9 @@ class EvalConfig:
     max_steps: int = 500
     high_gain: bool = False  # ALOHA: evaluate once more with env.high_gain=true
     allow_incomplete: bool = False  # evaluate a checkpoint short of its train.steps
-    workers: int = 1  # processes the episodes are dealt out to (the results are the same)
+    workers: int = 1  # workers the episodes are dealt out to (the results are the same)
+    engine: str = "processes"  # processes | ray (eval.ray_address: null starts a local Ray)
+    ray_address: str | None = None
 
 
 @dataclass
@@ -194,6 +196,7 @@ _CHOICES = {
     "autospeed.error_space": ERROR_SPACES,
     "execution.ratio_rule": RATIO_RULES,
     "demospeedup.proxy_head": ("flow", "diffusion"),
+    "eval.engine": ("processes", "ray"),
 }
 _AT_LEAST_ONE = (
     "data.num_demos",

@@ -10,11 +10,15 @@ expert on a recipe config's tasks and seeds.
 
 from __future__ import annotations
 
+import atexit
 import contextlib
+import functools
 import math
+import multiprocessing
 import sys
 import warnings
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from statistics import NormalDist
@@ -346,12 +350,13 @@ Player = tuple[str, ...]
 def _evaluate_tasks(
     cfg: DictConfig, meta: dict, player: Player, label: str, *, progress: bool
 ) -> dict[str, list[EpisodeResult]]:
-    """``{task: episodes}`` of ``player`` on :func:`eval_seeds`, in ``eval.workers`` processes.
+    """``{task: episodes}`` of ``player`` on :func:`eval_seeds`, in ``eval.workers`` workers.
 
     With several workers, each task's seeds are dealt out in ``eval.workers`` blocks, and a
-    block runs in a spawned process exactly as the serial loop runs it (its own env, policy
-    and execution transform, each episode from its own seed), with one torch thread per
-    worker; the episodes come back in the serial order.
+    block runs in a worker exactly as the serial loop runs it (its own env, policy and
+    execution transform, each episode from its own seed), with one torch thread; the
+    episodes come back in the serial order. The workers are spawned processes
+    (``eval.engine=processes``) or Ray tasks (``eval.engine=ray``).
     """
     tasks, workers = meta["tasks"], cfg.eval.workers
     if workers == 1:
@@ -362,32 +367,68 @@ def _evaluate_tasks(
             for task_id, task in enumerate(tasks)
         }  # fmt: skip
 
-    import multiprocessing
-    from concurrent.futures import ProcessPoolExecutor, as_completed
-
     config = OmegaConf.to_container(cfg, resolve=True)
-    blocks = [
-        (task_id, seeds[i::workers])
+    jobs = [
+        (config, meta, player, task_id, seeds[i::workers])
         for task_id in range(len(tasks))
         for seeds in [eval_seeds(cfg, task_id)]
         for i in range(min(workers, len(seeds)))
     ]
+    run = _ray_jobs if cfg.eval.engine == "ray" else _process_jobs
     episodes: dict[int, EpisodeResult] = {}
-    context = multiprocessing.get_context("spawn")  # no forked MuJoCo/GL or torch threads
-    with ProcessPoolExecutor(workers, mp_context=context, initializer=_one_thread) as pool:
-        with _main_script_hidden():  # the workers start as the blocks are submitted
-            futures = [pool.submit(_play_block, config, meta, player, *b) for b in blocks]
-        bar = tqdm(total=sum(len(b[1]) for b in blocks), desc=f"eval {label} x{workers}",
-                   disable=not progress, leave=False)  # fmt: skip
-        with bar:
-            for future in as_completed(futures):
-                block = future.result()
-                episodes.update((r.seed, r) for r in block)
-                bar.update(len(block))
+    bar = tqdm(total=sum(len(job[-1]) for job in jobs), desc=f"eval {label} x{workers}",
+               disable=not progress, leave=False)  # fmt: skip
+    with bar:
+        for block in run(cfg, jobs):
+            episodes.update((r.seed, r) for r in block)
+            bar.update(len(block))
     return {
         task: [episodes[seed] for seed in eval_seeds(cfg, task_id)]
         for task_id, task in enumerate(tasks)
     }
+
+
+def _process_jobs(cfg: DictConfig, jobs: list[tuple]) -> Iterator[list[EpisodeResult]]:
+    """:func:`_play_block` of each job in ``eval.workers`` spawned processes, as they finish."""
+    pool = _process_pool(cfg.eval.workers)
+    with _main_script_hidden():  # the workers start as the jobs are submitted
+        futures = [pool.submit(_play_block, *job) for job in jobs]
+    for future in as_completed(futures):
+        yield future.result()
+
+
+@functools.lru_cache(maxsize=1)
+def _process_pool(workers: int) -> ProcessPoolExecutor:
+    """The pool of ``workers`` processes, kept for the next evaluation (``compare.py`` runs
+    several): a worker's start (importing torch and the simulators) costs seconds."""
+    context = multiprocessing.get_context("spawn")  # no forked MuJoCo/GL or torch threads
+    pool = ProcessPoolExecutor(workers, mp_context=context)
+    atexit.register(pool.shutdown)
+    return pool
+
+
+def _ray_jobs(cfg: DictConfig, jobs: list[tuple]) -> Iterator[list[EpisodeResult]]:
+    """:func:`_play_block` of each job as a Ray task (one CPU each), as they finish.
+
+    ``eval.ray_address`` null starts a local Ray with ``eval.workers`` CPUs (once per
+    process); an address (``auto``, ``ray://host:10001``) joins that cluster, whose nodes
+    need this package installed and the checkpoint's path readable.
+    """
+    try:
+        import ray
+    except ImportError:
+        raise ImportError(
+            "eval.engine=ray needs Ray: pip install -c constraints.txt -e '.[cluster]'."
+        ) from None
+    if not ray.is_initialized():
+        address = cfg.eval.ray_address
+        cpus = cfg.eval.workers if address is None else None
+        ray.init(address=address, num_cpus=cpus, include_dashboard=False, log_to_driver=False)
+    play = ray.remote(num_cpus=1)(_play_block)
+    pending = [play.remote(*job) for job in jobs]
+    while pending:
+        done, pending = ray.wait(pending, num_returns=1)
+        yield ray.get(done[0])
 
 
 def _make_player(
@@ -426,14 +467,12 @@ def _play(
 def _play_block(
     config: dict, meta: dict, player: Player, task_id: int, seeds: list[int]
 ) -> list[EpisodeResult]:
-    """A worker's block of episodes (the config travels as a plain container)."""
+    """A worker's block of episodes (the config travels as a plain container), on one torch
+    thread: the workers share the machine's cores."""
+    torch.set_num_threads(1)
     cfg = OmegaConf.create(config)
     policy_for, execution = _make_player(cfg, player)
     return _play(cfg, meta, policy_for, execution, task_id, seeds, progress_bar=False)
-
-
-def _one_thread() -> None:
-    torch.set_num_threads(1)
 
 
 @contextlib.contextmanager

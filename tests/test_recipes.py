@@ -235,3 +235,23 @@ def test_predictability_reports_each_stage_and_error_space(tmp_path):
     assert "the cost picks" in printed
     refused = run("predictability.py", out, "autospeed.ratios=[0.8,1.5]", returncode=1)
     assert "must hold 1.0" in refused
+
+
+@pytest.mark.slow
+def test_ray_tasks_play_the_serial_episodes():
+    pytest.importorskip("ray")
+    import ray
+
+    from autospeed_rl.config import make_config
+    from autospeed_rl.eval import evaluate_expert
+
+    meta = {"tasks": ["reach-v3", "drawer-close-v3"], "obs_dim": 39, "fps": 80}
+    serial = make_config(CONFIG, TINY)
+    on_ray = make_config(CONFIG, [*TINY, "eval.workers=2", "eval.engine=ray"])
+    try:
+        assert evaluate_expert(on_ray, meta, progress=False) == evaluate_expert(
+            serial, meta, progress=False
+        )
+        assert ray.cluster_resources()["CPU"] == 2  # the local Ray that eval.workers asked for
+    finally:
+        ray.shutdown()
