@@ -5,8 +5,8 @@
 The same PointMassEnv is stepped bare (one action per step) and through
 TransformedEnv(env, NonlinearTemporalAggregation(H)) with a new chunk and ratio every step
 (the most work NTA does: a full ring of 4 H chunks once warm), interleaved, for B = 1 and
-B = 16. Printed: median microseconds per step of each and the overhead (issue floor:
-<= 0.3 ms per step at B = 1).
+B = 16. Printed: median microseconds per step of each and the overhead (issue 18's floor:
+<= 0.15 ms per step at B = 1).
 """
 
 import argparse
