@@ -1,6 +1,7 @@
 """Meta-World: the env, human-paced demonstrations on disk, the training buffer."""
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -286,12 +287,12 @@ def test_oversampled_collection_records_the_finer_rate(tmp_path):
 
 
 def test_the_expert_reference_runs_the_evaluation_seeds_at_full_speed():
+    from autospeed_rl.config import make_config
     from autospeed_rl.data.metaworld_demos import ScriptedExpert
     from autospeed_rl.eval import eval_seeds, evaluate_expert
 
-    cfg = OmegaConf.create(
-        {"env": {"name": "metaworld"}, "eval": {"seed": 7, "episodes": 2, "max_steps": 200}}
-    )
+    config = Path(__file__).resolve().parents[1] / "recipes" / "configs" / "metaworld_quick.yaml"
+    cfg = make_config(config, ["eval.seed=7", "eval.episodes=2", "eval.max_steps=200"])
     meta = {"tasks": ["reach-v3", "drawer-close-v3"], "obs_dim": 39, "fps": 80}
     results = evaluate_expert(cfg, meta, progress=False)
     for task_id, task in enumerate(meta["tasks"]):
