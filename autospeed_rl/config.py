@@ -111,6 +111,9 @@ class AutoSpeedConfig:
     error_space: str = "action"
     average: float = 0.2  # the three-stage schedule's fractions, generative heads only
     follow: float = 0.2
+    # score a row's candidates again only once its stored errors are this many steps old
+    # (objectives.ScoreCache); null: every sampled row every step, the paper's
+    rescore_every: int | None = None
 
 
 @dataclass
@@ -228,6 +231,9 @@ def check_config(cfg: DictConfig) -> None:
         raise ValueError(f"train.lr must be >= 0, got {cfg.train.lr}.")
     if not math.isfinite(cfg.autospeed.w):
         raise ValueError(f"autospeed.w must be finite, got {cfg.autospeed.w}.")
+    every = cfg.autospeed.rescore_every
+    if every is not None and every < 1:
+        raise ValueError(f"autospeed.rescore_every must be >= 1 or null, got {every}.")
     if not (math.isfinite(cfg.constant.ratio) and cfg.constant.ratio > 0):
         raise ValueError(f"constant.ratio must be finite and > 0, got {cfg.constant.ratio}.")
     if cfg.demospeedup.samples < 2 or cfg.demospeedup.min_cluster_size < 2:

@@ -24,7 +24,7 @@ from autospeed_rl.data import load_demonstrations
 from autospeed_rl.distributed import ShardSampler
 from autospeed_rl.keys import RATIO_KEY
 from autospeed_rl.modules import ACTChunkPolicy, RatioHead, make_chunk_policy
-from autospeed_rl.objectives import AutoSpeedLoss, AutoSpeedSchedule
+from autospeed_rl.objectives import AutoSpeedLoss, AutoSpeedSchedule, ScoreCache
 from autospeed_rl.spec import SpeedSpec
 from autospeed_rl.transforms import NonlinearTemporalAggregation, SpeedCandidates, TemporalEnsemble
 
@@ -144,10 +144,23 @@ def make_policy(
 
 
 def make_loss(
-    cfg: DictConfig, policy: torch.nn.Module, ratio_head: RatioHead | None, spec: SpeedSpec
+    cfg: DictConfig,
+    policy: torch.nn.Module,
+    ratio_head: RatioHead | None,
+    spec: SpeedSpec,
+    *,
+    num_rows: int | None = None,
 ) -> AutoSpeedLoss:
     """AutoSpeed's loss of the spec with ``autospeed.ratio_coef``, ``ratio_detach`` and
-    ``error_space``."""
+    ``error_space``, and with ``autospeed.rescore_every`` a
+    :class:`~autospeed_rl.objectives.ScoreCache` over the ``num_rows`` rows of the
+    training buffer (a single ratio has nothing to score)."""
+    every = cfg.autospeed.rescore_every
+    cache = None
+    if every is not None and len(spec.ratios) > 1:
+        if num_rows is None:
+            raise ValueError("autospeed.rescore_every needs the training buffer's num_rows.")
+        cache = ScoreCache(num_rows, len(spec.ratios), every=every)
     return AutoSpeedLoss.from_spec(
         policy,
         ratio_head,
@@ -155,6 +168,7 @@ def make_loss(
         ratio_coef=cfg.autospeed.ratio_coef,
         ratio_detach=cfg.autospeed.ratio_detach,
         error_space=cfg.autospeed.error_space,
+        score_cache=cache,
     )
 
 

@@ -77,7 +77,7 @@ except ValueError as error:
 torch.manual_seed(cfg.seed)
 loc, scale = observation_stats(rows["observation"])
 policy, ratio_head = make_policy(cfg, meta, spec, loc, scale)
-loss_fn = make_loss(cfg, policy, ratio_head, spec)
+loss_fn = make_loss(cfg, policy, ratio_head, spec, num_rows=len(buffer))
 optimizer = make_optimizer(cfg, loss_fn)
 schedule = make_schedule(cfg, policy, spec)
 # the ranks start alike (the same seed) and DDP averages their gradients

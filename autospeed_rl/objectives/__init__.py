@@ -2,12 +2,14 @@
 
 from autospeed_rl.objectives.autospeed_loss import STAGES, AutoSpeedLoss
 from autospeed_rl.objectives.schedule import AutoSpeedSchedule
+from autospeed_rl.objectives.score_cache import ScoreCache
 from autospeed_rl.objectives.selection import composite_cost, select_candidates
 
 __all__ = [
     "STAGES",
     "AutoSpeedLoss",
     "AutoSpeedSchedule",
+    "ScoreCache",
     "composite_cost",
     "select_candidates",
 ]

@@ -24,6 +24,7 @@ from autospeed_rl.keys import (
     FEASIBLE_KEY,
     RATIO_LOGITS_KEY,
 )
+from autospeed_rl.objectives.score_cache import ScoreCache
 from autospeed_rl.objectives.selection import composite_cost, select_candidates
 from autospeed_rl.retiming import check_finite, check_ratios
 from autospeed_rl.spec import SpeedSpec, check_cost_denominator
@@ -134,6 +135,14 @@ class AutoSpeedLoss(LossModule):
         reduction: ``"none"`` | ``"mean"`` | ``"sum"`` over the batch; None is ``"mean"``,
             as in torchrl's losses.
         stage: ``"average"`` | ``"select"`` | ``"follow"``. Defaults to ``"select"``.
+        score_cache: a :class:`~autospeed_rl.objectives.ScoreCache` of the replay buffer's
+            rows: a sample's candidates are scored only when its row's stored errors are
+            stale, and selected from the stored ones otherwise (the average stage, which
+            scores every candidate anyway, fills it). Reads the sample's ``row`` key and
+            writes ``scored_fraction`` (of this batch), ``stale_agreed`` and
+            ``stale_compared`` (over the run: re-scored rows whose stored errors selected
+            the candidate their new ones select). None (default): every sample is scored
+            at every step, the paper's.
 
     Examples:
         >>> import torch
@@ -172,6 +181,9 @@ class AutoSpeedLoss(LossModule):
             candidate_ratios (NestedKey): the ratio of each candidate ``[*B, M]``, as
                 SpeedCandidates writes it; checked against the loss's ratios when present.
                 Default ``("autospeed", "candidate_ratios")``.
+            row (NestedKey): each sample's row in the replay buffer ``[*B]`` (what a
+                torchrl replay buffer's sample holds); read with a ``score_cache`` only.
+                Default ``"index"``.
         """
 
         candidates: NestedKey = CANDIDATES_KEY
@@ -180,6 +192,7 @@ class AutoSpeedLoss(LossModule):
         action_chunk: NestedKey = ACTION_CHUNK_KEY
         ratio_logits: NestedKey = RATIO_LOGITS_KEY
         candidate_ratios: NestedKey = CANDIDATE_RATIOS_KEY
+        row: NestedKey = "index"
 
     default_keys = _AcceptedKeys
 
@@ -204,6 +217,7 @@ class AutoSpeedLoss(LossModule):
         delta_dims: Sequence[int] | None = None,
         reduction: str | None = "mean",
         stage: str = "select",
+        score_cache: ScoreCache | None = None,
     ) -> None:
         self._in_keys = None
         self._out_keys = None
@@ -241,6 +255,12 @@ class AutoSpeedLoss(LossModule):
             self.convert_to_functional(ratio_head, "ratio_head")
         else:
             self.ratio_head = None
+        if score_cache is not None and score_cache.errors.shape[1] != len(ratio_values):
+            raise ValueError(
+                f"the score cache holds {score_cache.errors.shape[1]} candidates per row but "
+                f"the loss has {len(ratio_values)} ratios."
+            )
+        self.score_cache = score_cache
         self.stage = stage
 
     @classmethod
@@ -276,6 +296,7 @@ class AutoSpeedLoss(LossModule):
                 keys.candidates_is_pad,
                 keys.feasible,
                 keys.candidate_ratios,
+                *([keys.row] if self.score_cache is not None else []),
             ]
         return self._in_keys
 
@@ -287,6 +308,8 @@ class AutoSpeedLoss(LossModule):
     def out_keys(self) -> list[str]:
         if self._out_keys is None:
             ratio = ["loss_ratio", "ratio_accuracy"] if self.ratio_head is not None else []
+            cache = ["scored_fraction", "stale_agreed", "stale_compared"]
+            ratio += cache if self.score_cache is not None else []
             self._out_keys = [
                 "loss_policy",
                 *ratio,
@@ -333,16 +356,35 @@ class AutoSpeedLoss(LossModule):
         if missing:
             raise KeyError(f"{type(self).__name__}: the policy's input {missing} is missing.")
 
+        cache = self.score_cache
+        if cache is not None:
+            cache.tick()
+            rows = tensordict.get(self.tensor_keys.row, default=None)
+            if rows is None:
+                raise KeyError(
+                    f"{type(self).__name__}: a score cache needs each sample's buffer row "
+                    f"{self.tensor_keys.row!r} (a replay buffer's sample holds it)."
+                )
+            rows = rows.reshape(-1)
+            cache.check_rows(rows)
+            stale = cache.stale(rows)
         with self.policy_params.to_module(self.policy):
             scorer = self._scorer(policy_input)
             if self.stage == "average":
                 errors = scorer.errors(candidates, pad, self.ratios)
-            else:
+                if cache is not None:
+                    cache.store(rows, errors)
+            elif cache is None:
                 # Selection needs every candidate's error but the gradient only the selected
                 # one's: scoring all M without autograd and training on m* alone keeps the
                 # backward pass as cheap as with a single target.
                 with torch.no_grad():
                     errors = scorer.errors(candidates, pad, self.ratios)
+            else:
+                with torch.no_grad():
+                    errors = self._cached_errors(
+                        tensordict, scorer, rows, stale, candidates, pad, feasible
+                    )
             cost = composite_cost(errors.detach(), self._ratio_values, self.horizon, self.w)
             index = select_candidates(cost, feasible, ratios=self._ratio_values)
             logits = self._ratio_logits(policy_input, index.shape)
@@ -384,6 +426,10 @@ class AutoSpeedLoss(LossModule):
             )
             / max(index.numel(), 1),
         }
+        if cache is not None:
+            out["scored_fraction"] = stale.to(selected_ratio.dtype).mean()
+            out["stale_agreed"] = cache.agreed.to(selected_ratio.dtype)
+            out["stale_compared"] = cache.compared.to(selected_ratio.dtype)
         if logits is not None:
             out["ratio_accuracy"] = (logits.detach().argmax(-1) == index).float().mean()
             if self.stage != "follow":
@@ -392,6 +438,45 @@ class AutoSpeedLoss(LossModule):
                 ).view(index.shape)  # reshape: an unbatched sample has no dim to flatten
                 out["loss_ratio"] = self.ratio_coef * self._reduce(cross_entropy)
         return TensorDict(out, batch_size=[])
+
+    def _cached_errors(
+        self,
+        tensordict: TensorDictBase,
+        scorer: CandidateScorer,
+        rows: torch.Tensor,
+        stale: torch.Tensor,
+        candidates: torch.Tensor,
+        pad: torch.Tensor | None,
+        feasible: torch.Tensor,
+    ) -> torch.Tensor:
+        """``E_m`` ``[B, M]`` with a score cache: the stale rows scored (by the batch's
+        scorer when every row is stale, else by a scorer of those rows alone, under its own
+        draw), the others read from the cache; each re-scored row's old selection is counted
+        against its new one."""
+        cache = self.score_cache
+        errors = cache.errors[rows].to(candidates.dtype)
+        if bool(stale.any()):
+            if bool(stale.all()):
+                fresh = scorer.errors(candidates, pad, self.ratios)
+            else:
+                inputs = tensordict[stale].select(*self.policy.in_keys, strict=False).copy()
+                fresh = self._scorer(inputs).errors(
+                    candidates[stale], None if pad is None else pad[stale], self.ratios
+                )
+            again = cache.scored(rows[stale])
+            if bool(again.any()):
+                before, after = (
+                    select_candidates(
+                        composite_cost(e, self._ratio_values, self.horizon, self.w),
+                        feasible[stale][again],
+                        ratios=self._ratio_values,
+                    )
+                    for e in (cache.errors[rows[stale][again]].to(fresh.dtype), fresh[again])
+                )
+                cache.count((before == after).sum(), again.sum())
+            cache.store(rows[stale], fresh)
+            errors[stale] = fresh  # each sample its own (a row drawn twice keeps one of them)
+        return errors
 
     def _scorer(self, policy_input: TensorDictBase) -> CandidateScorer:
         """The policy's scorer of this batch (its ``candidate_scorer``), or, for any other
