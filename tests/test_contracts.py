@@ -18,7 +18,7 @@ from torchrl.envs.utils import check_env_specs
 
 from autospeed_rl.envs import PointMassEnv
 from autospeed_rl.modules import RatioHead, make_chunk_policy
-from autospeed_rl.objectives import AutoSpeedLoss
+from autospeed_rl.objectives import AutoSpeedLoss, ScoreCache
 from autospeed_rl.transforms import NonlinearTemporalAggregation, SpeedCandidates, TemporalEnsemble
 
 H, D, OBS = 4, 2, 5
@@ -224,6 +224,15 @@ class TestAutoSpeedLoss:
     def test_out_keys_are_what_forward_writes(self):
         loss_fn = self.loss()
         assert set(loss_fn(self.batch()).keys()) == set(loss_fn.out_keys)
+
+    def test_a_score_cache_adds_its_key_and_outputs(self):
+        loss_fn = self.loss(score_cache=ScoreCache(10, len(RATIOS), every=2))
+        batch = self.batch().set("sample_row", torch.arange(5))
+        loss_fn.set_keys(row="sample_row")
+        assert "sample_row" in loss_fn.in_keys
+        out = loss_fn(batch)
+        assert set(out.keys()) == set(loss_fn.out_keys) >= {"scored_fraction", "stale_agreed"}
+        assert loss_fn.score_cache.scored(torch.arange(5)).all()
 
     def test_a_policy_writing_another_chunk_key_is_named(self):
         from tensordict.nn import TensorDictModule

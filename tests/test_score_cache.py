@@ -113,6 +113,8 @@ def test_bad_cache_input_is_named():
     outside["index"] = torch.tensor([0, 5, ROWS])
     with pytest.raises(ValueError, match=r"must lie in \[0, 20\).*got 0\.\.20"):
         loss(outside)
+    with pytest.raises(ValueError, match=r"batched along one dim \[B\].*got batch size \(\)"):
+        loss(dataset()[0])
     with pytest.raises(ValueError, match="holds 3 candidates per row but the loss has 4"):
         AutoSpeedLoss(policy, ratios=RATIOS, horizon=H, score_cache=ScoreCache(ROWS, 3, every=2))
     for bad in (0, 1.5, True):

@@ -365,7 +365,11 @@ class AutoSpeedLoss(LossModule):
                     f"{type(self).__name__}: a score cache needs each sample's buffer row "
                     f"{self.tensor_keys.row!r} (a replay buffer's sample holds it)."
                 )
-            rows = rows.reshape(-1)
+            if tensordict.batch_dims != 1:
+                raise ValueError(
+                    f"{type(self).__name__}: a score cache reads samples batched along one dim "
+                    f"[B] (a replay buffer's), got batch size {tuple(tensordict.batch_size)}."
+                )
             cache.check_rows(rows)
             stale = cache.stale(rows)
         with self.policy_params.to_module(self.policy):
