@@ -167,7 +167,8 @@ class EvalConfig:
     high_gain: bool = False  # ALOHA: evaluate once more with env.high_gain=true
     allow_incomplete: bool = False  # evaluate a checkpoint short of its train.steps
     workers: int = 1  # workers the episodes are dealt out to (the results are the same)
-    engine: str = "processes"  # processes | ray (eval.ray_address: null starts a local Ray)
+    # with workers > 1: processes | ray (eval.ray_address: null starts a local Ray)
+    engine: str = "processes"
     ray_address: str | None = None
 
 

@@ -3,9 +3,11 @@
 ``torchrun --nproc_per_node=N recipes/train.py ...`` starts N copies of the training script;
 each joins the process group (:func:`init_distributed`), draws the same global batch of
 indices (the same seed on every rank) and trains on its share of it
-(:class:`ShardSampler`), and :class:`~torch.nn.parallel.DistributedDataParallel` averages
-the gradients, so that N ranks take the step one process takes on the whole batch (the
-loss is a mean over samples). Rank 0 writes the logs and checkpoints.
+(:class:`ShardSampler`), drawing its own noise for it (:func:`rank_random_stream`), and
+:class:`~torch.nn.parallel.DistributedDataParallel` averages the gradients. A deterministic
+loss (the regression head) then takes the step one process takes on the whole batch (the
+loss is a mean over samples); a sampling one takes it in distribution, its draws being
+other ones. Rank 0 writes the logs and checkpoints.
 """
 
 from __future__ import annotations
@@ -25,6 +27,7 @@ __all__ = [
     "data_parallel",
     "init_distributed",
     "mean_over_ranks",
+    "rank_random_stream",
     "rank_zero_first",
 ]
 
@@ -46,7 +49,11 @@ def data_parallel(loss: torch.nn.Module) -> DistributedDataParallel:
     schedule may leave parameters out (the follow stage trains no ratio head), and DDP
     finds the graph's outputs in a dict (not in a TensorDict) to tell which.
     """
-    return DistributedDataParallel(_LossTerms(loss), find_unused_parameters=True)
+    # no buffer broadcast: the loss's buffers are constants or each rank's own (a score
+    # cache of the rows that rank sampled), never rank 0's to copy
+    return DistributedDataParallel(
+        _LossTerms(loss), find_unused_parameters=True, broadcast_buffers=False
+    )
 
 
 class _LossTerms(torch.nn.Module):
@@ -92,6 +99,25 @@ class ShardSampler(RandomSampler):
     def sample(self, storage: Storage, batch_size: int) -> tuple[torch.Tensor, dict]:
         index, info = super().sample(storage, batch_size * self.world_size)
         return index[self.rank * batch_size : (self.rank + 1) * batch_size], info
+
+
+@contextlib.contextmanager
+def rank_random_stream() -> Iterator[None]:
+    """Draws the block's random numbers (noise, dropout) from this rank's own stream.
+
+    Every rank keeps torch's global generator in step with the others, so that they sample
+    one global batch; the loss's draws must differ between ranks instead (each rank's share
+    its own noise, as one process would draw it). The block runs on a fork of the global
+    generator seeded from it and the rank, and the global generator is left as it was.
+    Without a process group the block runs as is, on the global generator.
+    """
+    if not dist.is_initialized():
+        yield
+        return
+    with torch.random.fork_rng(devices=[]):
+        shared = int(torch.randint(2**62, ()))  # the same on every rank
+        torch.manual_seed(shared + dist.get_rank())
+        yield
 
 
 def any_rank(flag: bool) -> bool:

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import atexit
 import contextlib
-import functools
 import math
 import multiprocessing
 import sys
@@ -375,40 +374,55 @@ def _evaluate_tasks(
         for i in range(min(workers, len(seeds)))
     ]
     run = _ray_jobs if cfg.eval.engine == "ray" else _process_jobs
-    episodes: dict[int, EpisodeResult] = {}
+    episodes: dict[tuple[int, int], EpisodeResult] = {}  # by (task id, seed)
     bar = tqdm(total=sum(len(job[-1]) for job in jobs), desc=f"eval {label} x{workers}",
                disable=not progress, leave=False)  # fmt: skip
     with bar:
-        for block in run(cfg, jobs):
-            episodes.update((r.seed, r) for r in block)
+        for task_id, block in run(cfg, jobs):
+            episodes.update(((task_id, r.seed), r) for r in block)
             bar.update(len(block))
     return {
-        task: [episodes[seed] for seed in eval_seeds(cfg, task_id)]
+        task: [episodes[task_id, seed] for seed in eval_seeds(cfg, task_id)]
         for task_id, task in enumerate(tasks)
     }
 
 
-def _process_jobs(cfg: DictConfig, jobs: list[tuple]) -> Iterator[list[EpisodeResult]]:
-    """:func:`_play_block` of each job in ``eval.workers`` spawned processes, as they finish."""
+def _process_jobs(cfg: DictConfig, jobs: list[tuple]) -> Iterator[tuple[int, list]]:
+    """``(task id, episodes)`` of each job, run in ``eval.workers`` spawned processes, as
+    they finish."""
     pool = _process_pool(cfg.eval.workers)
-    with _main_script_hidden():  # the workers start as the jobs are submitted
-        futures = [pool.submit(_play_block, *job) for job in jobs]
-    for future in as_completed(futures):
-        yield future.result()
+    try:
+        with _main_script_hidden():  # the workers start as the jobs are submitted
+            futures = {pool.submit(_play_block, *job): job[3] for job in jobs}
+        for future in as_completed(futures):
+            yield futures[future], future.result()
+    except BaseException:  # a failed job, or the caller gone: nothing more runs, no pool kept
+        _close_process_pool()
+        raise
 
 
-@functools.lru_cache(maxsize=1)
+_POOL: dict[int, ProcessPoolExecutor] = {}  # the one kept pool, by its number of workers
+
+
 def _process_pool(workers: int) -> ProcessPoolExecutor:
     """The pool of ``workers`` processes, kept for the next evaluation (``compare.py`` runs
     several): a worker's start (importing torch and the simulators) costs seconds."""
-    context = multiprocessing.get_context("spawn")  # no forked MuJoCo/GL or torch threads
-    pool = ProcessPoolExecutor(workers, mp_context=context)
-    atexit.register(pool.shutdown)
-    return pool
+    if workers not in _POOL:
+        _close_process_pool()
+        context = multiprocessing.get_context("spawn")  # no forked MuJoCo/GL or torch threads
+        _POOL[workers] = ProcessPoolExecutor(workers, mp_context=context)
+    return _POOL[workers]
 
 
-def _ray_jobs(cfg: DictConfig, jobs: list[tuple]) -> Iterator[list[EpisodeResult]]:
-    """:func:`_play_block` of each job as a Ray task (one CPU each), as they finish.
+@atexit.register
+def _close_process_pool() -> None:
+    for pool in _POOL.values():
+        pool.shutdown(wait=False, cancel_futures=True)
+    _POOL.clear()
+
+
+def _ray_jobs(cfg: DictConfig, jobs: list[tuple]) -> Iterator[tuple[int, list]]:
+    """``(task id, episodes)`` of each job, run as a Ray task (one CPU each), as they finish.
 
     ``eval.ray_address`` null starts a local Ray with ``eval.workers`` CPUs (once per
     process); an address (``auto``, ``ray://host:10001``) joins that cluster, whose nodes
@@ -425,10 +439,10 @@ def _ray_jobs(cfg: DictConfig, jobs: list[tuple]) -> Iterator[list[EpisodeResult
         cpus = cfg.eval.workers if address is None else None
         ray.init(address=address, num_cpus=cpus, include_dashboard=False, log_to_driver=False)
     play = ray.remote(num_cpus=1)(_play_block)
-    pending = [play.remote(*job) for job in jobs]
+    pending = {play.remote(*job): job[3] for job in jobs}
     while pending:
-        done, pending = ray.wait(pending, num_returns=1)
-        yield ray.get(done[0])
+        (done,), _ = ray.wait(list(pending), num_returns=1)
+        yield pending.pop(done), ray.get(done)
 
 
 def _make_player(

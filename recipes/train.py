@@ -13,8 +13,9 @@ vanilla) with a fresh ratio head and optimiser.
 
 Data parallel on N processes: ``torchrun --nproc_per_node=N recipes/train.py ...`` (gloo; see
 :mod:`autospeed_rl.distributed`). Each rank trains on its share of every
-``train.batch_size`` batch and rank 0 writes the logs and checkpoints; the run is the one
-process's run at the same batch, up to float rounding, and it resumes the same way.
+``train.batch_size`` batch and rank 0 writes the logs and checkpoints; with a deterministic
+loss the run is the one process's run at the same batch, up to float rounding (a sampling
+head's draws differ), and it resumes the same way.
 """
 
 import json
@@ -34,6 +35,7 @@ from autospeed_rl.distributed import (
     data_parallel,
     init_distributed,
     mean_over_ranks,
+    rank_random_stream,
     rank_zero_first,
 )
 from autospeed_rl.locks import acquire_folder_lock
@@ -135,7 +137,9 @@ bar = tqdm(
 began = time.perf_counter()
 for step in bar:
     schedule.step(loss_fn)  # the loss's stage: average, select or follow
-    losses = model(buffer.sample())
+    batch = buffer.sample()  # the global generator: every rank draws the same indices
+    with rank_random_stream():  # ... and its own noise for its share
+        losses = model(batch)
     terms = {k: v for k, v in losses.items() if k.startswith("loss_")}
     bad = {k: float(v) for k, v in terms.items() if not torch.isfinite(v).all()}
     if any_rank(bool(bad)):  # before the update: the last checkpoint stays the last good state

@@ -9,7 +9,7 @@ import torch
 from test_storage import demonstrations
 
 from autospeed_rl.data.storage import write_demonstrations
-from autospeed_rl.distributed import ShardSampler
+from autospeed_rl.distributed import ShardSampler, rank_random_stream
 from autospeed_rl.makers import make_training_buffer
 from autospeed_rl.spec import SpeedSpec
 
@@ -117,3 +117,27 @@ def test_every_stage_of_a_generative_head_trains_on_two_ranks(tmp_path):
     assert result.returncode == 0, result.stderr[-2000:]
     state = torch.load(tmp_path / "out" / "autospeed" / "checkpoint.pt", weights_only=True)
     assert state["step"] == 10 and state["schedule"]
+
+
+def _draws(rank, store, out):
+    import torch.distributed as dist
+
+    dist.init_process_group("gloo", init_method=f"file://{store}", rank=rank, world_size=2)
+    torch.manual_seed(0)
+    with rank_random_stream():
+        own = torch.randn(4)
+    torch.save({"own": own, "shared": torch.randn(4)}, f"{out}/{rank}.pt")
+    dist.destroy_process_group()
+
+
+def test_each_rank_draws_its_own_noise_and_the_shared_stream_stays_in_step(tmp_path):
+    torch.multiprocessing.spawn(_draws, args=(tmp_path / "store", tmp_path), nprocs=2)
+    zero, one = (torch.load(tmp_path / f"{r}.pt", weights_only=True) for r in range(2))
+    assert not torch.equal(zero["own"], one["own"])
+    torch.manual_seed(0)  # one process: the shared stream as if nothing had been drawn
+    expected = torch.randn(4)
+    torch.testing.assert_close(zero["shared"], expected, rtol=0, atol=0)
+    torch.testing.assert_close(one["shared"], expected, rtol=0, atol=0)
+    torch.manual_seed(0)
+    with rank_random_stream():  # without a process group: the global stream itself
+        torch.testing.assert_close(torch.randn(4), expected, rtol=0, atol=0)

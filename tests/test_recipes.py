@@ -90,7 +90,10 @@ def test_collect_train_evaluate_compare(tmp_path):
     # episodes dealt out to 2 worker processes are the serial episodes, traces and all
     from autospeed_rl.eval import evaluate_expert
 
-    serial, dealt = (make_config(CONFIG, [*TINY, f"eval.workers={n}"]) for n in (1, 2))
+    # 3 episodes a task on 2 workers: one worker plays 2 episodes in one env
+    serial, dealt = (
+        make_config(CONFIG, [*TINY, "eval.episodes=3", f"eval.workers={n}"]) for n in (1, 2)
+    )
     policy = evaluate_checkpoint(serial, checkpoint, progress=False)
     assert all(r.ratio_trace and r.speed_trace for r in policy["reach-v3"])  # NTA's clock
     assert policy == evaluate_checkpoint(dealt, checkpoint, progress=False)
@@ -98,7 +101,7 @@ def test_collect_train_evaluate_compare(tmp_path):
     assert expert == evaluate_expert(dealt, loaded.meta, progress=False)
     for results in (policy, expert):
         assert list(results) == ["reach-v3", "drawer-close-v3"]
-        assert [r.seed for r in results["drawer-close-v3"]] == [2000, 2001]
+        assert [r.seed for r in results["drawer-close-v3"]] == [2000, 2001, 2002]
 
     report = run(  # the recipe itself with 2 evaluation workers
         "compare.py", out, "train.steps=30", "methods=[vanilla,autospeed,constant,demospeedup]",

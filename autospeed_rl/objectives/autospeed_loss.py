@@ -358,7 +358,6 @@ class AutoSpeedLoss(LossModule):
 
         cache = self.score_cache
         if cache is not None:
-            cache.tick()
             rows = tensordict.get(self.tensor_keys.row, default=None)
             if rows is None:
                 raise KeyError(
@@ -371,7 +370,9 @@ class AutoSpeedLoss(LossModule):
                     f"[B] (a replay buffer's), got batch size {tuple(tensordict.batch_size)}."
                 )
             cache.check_rows(rows)
-            stale = cache.stale(rows)
+            cache.tick()
+            # the average stage scores every row (and stores them all)
+            stale = cache.stale(rows) if self.stage != "average" else torch.ones_like(rows) > 0
         with self.policy_params.to_module(self.policy):
             scorer = self._scorer(policy_input)
             if self.stage == "average":

@@ -7,9 +7,11 @@ slowly with the weights, and a row is sampled again only every ``N / B`` steps o
 cache scores a sampled row only when its stored errors are ``every`` or more steps old (or
 were never computed), and selects from the stored errors otherwise, with the paper's
 criterion (:func:`~autospeed_rl.objectives.composite_cost`,
-:func:`~autospeed_rl.objectives.select_candidates`). In the steady state a fraction of
-about ``N / (every B)`` of each batch is scored, so the step costs about
-``1 + (M - 1) N / (every B)`` single-target passes' worth of denoising instead of ``M``.
+:func:`~autospeed_rl.objectives.select_candidates`). A row is then scored once per
+``every + N / B`` steps (``every`` steps fresh, then ``N / B`` on average until it is next
+sampled), so in the steady state a fraction ``f = 1 / (1 + every B / N)`` of each batch is
+scored and the step costs about ``1 + (M - 1) f`` single-target passes' worth of denoising
+instead of ``M``.
 
 When a row is scored again, the candidate its old errors selected is compared with the one
 its new errors select: ``agreed / compared`` over the run is how often a selection up to
@@ -75,7 +77,7 @@ class ScoreCache(nn.Module):
         self.step += 1
 
     def check_rows(self, rows: torch.Tensor) -> None:
-        if rows.is_floating_point() or rows.dim() != 1:
+        if rows.is_floating_point() or rows.dtype == torch.bool or rows.dim() != 1:
             raise ValueError(
                 f"ScoreCache: the rows must be integer indices [B], got {rows.dtype} shaped "
                 f"{tuple(rows.shape)}."
