@@ -31,7 +31,7 @@ from tensordict.utils import NestedKey
 from torchrl.envs import EnvBase, TransformedEnv
 from tqdm import tqdm
 
-from autospeed_rl.checkpoint import load_checkpoint
+from autospeed_rl.checkpoint import load_checkpoint, read_checkpoint
 from autospeed_rl.keys import PROGRESS_KEY
 from autospeed_rl.makers import make_eval_env, make_execution
 
@@ -310,8 +310,9 @@ def evaluate_checkpoint(
     unless ``eval.allow_incomplete``. Each task runs the seeds of :func:`eval_seeds` in
     :func:`~autospeed_rl.makers.make_eval_env`'s env.
     """
-    run = load_checkpoint(checkpoint)
-    step, steps = run.state["step"], run.config.train.steps
+    # the checks read the file's state; the policy is built once, where it plays
+    state = read_checkpoint(checkpoint)
+    step, steps = state["step"], state["config"]["train"]["steps"]
     if step < steps:
         if not cfg.eval.allow_incomplete:
             raise ValueError(
@@ -319,13 +320,14 @@ def evaluate_checkpoint(
                 "train.py, or set eval.allow_incomplete=true to evaluate it as it is."
             )
         warnings.warn(f"{checkpoint}: evaluating step {step} of {steps}.", stacklevel=2)
-    if cfg.model.horizon != run.spec.horizon:
+    horizon = state["spec"]["horizon"]
+    if cfg.model.horizon != horizon:
         raise ValueError(
             f"model.horizon={cfg.model.horizon} but {checkpoint} was trained with "
-            f"model.horizon={run.spec.horizon}: evaluate it with its own."
+            f"model.horizon={horizon}: evaluate it with its own."
         )
     player = ("checkpoint", str(checkpoint))
-    return _evaluate_tasks(cfg, run.meta, player, run.method, progress=progress)
+    return _evaluate_tasks(cfg, state["meta"], player, state["method"], progress=progress)
 
 
 def evaluate_expert(
