@@ -10,7 +10,7 @@ import functools
 
 import torch
 
-from autospeed_rl.retiming import cosine_basis
+from autospeed_rl.retiming import interpolation_matrix, path_interpolation_matrix
 
 __all__ = ["aggregate_step"]
 
@@ -19,13 +19,12 @@ _INDEX_SLACK = 1e-6
 
 
 def aggregate_step(
-    coefficients: torch.Tensor,
+    chunks: torch.Tensor,
     ratios: torch.Tensor,
     elapsed: torch.Tensor,
     *,
     decay: float,
     oldest: int = 0,
-    path_coefficients: torch.Tensor | None = None,
     is_delta: torch.Tensor | None = None,
     speed_limits: tuple[torch.Tensor, torch.Tensor] | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -43,9 +42,13 @@ def aggregate_step(
     ``[0, cumsum(C_c)]``. A ``rho`` below the chunks' ratios executes them slower than they
     were predicted: each covers less of its path per step.
 
+    Both are linear in the chunks: the step builds the weight of every stored sample
+    (:func:`~autospeed_rl.retiming.interpolation_matrix` and
+    :func:`~autospeed_rl.retiming.path_interpolation_matrix` at ``k_c``, times ``w_c``) and
+    contracts them with the chunks in one product.
+
     Args:
-        coefficients: ``[N, K, H, D]`` DCT-II coefficients of each chunk along time
-            (``dct_matrix(H) @ chunk``).
+        chunks: ``[N, K, H, D]`` the stored chunks (any values in empty slots).
         ratios: ``[N, K]`` each chunk's ratio.
         elapsed: ``[N, K]`` progress since each chunk was issued; ``-inf``: no chunk.
 
@@ -54,9 +57,7 @@ def aggregate_step(
         oldest: the slot of the oldest chunk, the same for every env: the slots
             ``oldest, ..., K - 1, 0, ..., oldest - 1`` are in issue order (a ring buffer
             whose cursor is ``oldest``). Defaults to 0.
-        path_coefficients: ``[N, K, H + 1, D]`` DCT-II coefficients of each chunk's path
-            ``[0, cumsum(chunk)]`` (needed with delta dims).
-        is_delta: ``[D]`` bool, the delta dims.
+        is_delta: ``[D]`` bool, the delta dims (None: none).
         speed_limits: ``([N], [N])`` the lowest and highest executed speed of each env.
 
     All floating inputs share one dtype (NTA uses float64).
@@ -64,13 +65,24 @@ def aggregate_step(
     Returns:
         ``action`` ``[N, D]``, ``speed`` ``[N]`` (the executed ratio ``rho``) and ``covered``
         ``[N]`` (False where no chunk covers the step: ``action`` and ``speed`` are 0 there).
+
+    Examples:
+        >>> import torch
+        >>> chunks = torch.arange(4.0, dtype=torch.float64).reshape(1, 1, 4, 1)  # one chunk
+        >>> elapsed = torch.tensor([[3.0]], dtype=torch.float64)  # issued 3 progress ago
+        >>> ratios = torch.tensor([[2.0]], dtype=torch.float64)  # at speed 2: k = 1.5
+        >>> action, speed, covered = aggregate_step(chunks, ratios, elapsed, decay=0.01)
+        >>> action.round(decimals=6), speed, covered
+        (tensor([[1.5000]], dtype=torch.float64), tensor([2.], dtype=torch.float64), tensor([True]))
     """
     # Written for few tensor ops: at one env this runs every control step, and each op's
     # dispatch costs more than its arithmetic.
-    num, slots, horizon, dims = coefficients.shape
-    half = (horizon - 1) / 2
-    index = elapsed / ratios
-    covers = (index - half).abs_() <= half + _INDEX_SLACK
+    num, slots, horizon, dims = chunks.shape
+    unclamped = elapsed / ratios
+    # the index clamped to the chunk (with slack for rounding) equals it where the chunk
+    # covers the step, and keeps empty slots (-inf) finite where the basis is evaluated
+    index = unclamped.clamp(-_INDEX_SLACK, horizon - 1 + _INDEX_SLACK)
+    covers = index == unclamped
     # ACT's exp(-m i): i is a rank in issue order, which on a ring is the cumulative count
     # of covering slots plus, for the slots written after the wrap (before ``oldest``),
     # the count over all slots; the offset common to every slot cancels in the softmax.
@@ -82,28 +94,26 @@ def aggregate_step(
     covered = covers.any(-1)
     speed = torch.linalg.vecdot(weights, ratios)
     if speed_limits is not None:
-        speed = torch.minimum(torch.maximum(speed, speed_limits[0]), speed_limits[1])
+        speed = speed.clamp(speed_limits[0], speed_limits[1])
 
-    index = index.clamp_(0, horizon - 1)  # uncovered slots have zero weight: keep them finite
-    # sum_c w_c B(k_c) C_c as one [N, 1, K H] x [N, K H, D] product
-    basis = cosine_basis(index.unsqueeze(-1), horizon).mul_(weights[..., None, None])
-    action = (
-        basis.view(num, 1, slots * horizon) @ coefficients.reshape(num, slots * horizon, dims)
-    ).squeeze(-2)
+    # w_c B(k_c) D: the weight of every stored sample in the absolute action, [N, K, H]
+    sample_weights = interpolation_matrix(index, horizon).mul_(weights.unsqueeze(-1))
+    samples = chunks.reshape(num, slots * horizon, dims)
     if is_delta is None or not is_delta.any():
-        return action, speed, covered
+        return (sample_weights.view(num, 1, -1) @ samples).squeeze(-2), speed, covered
 
     step = speed.unsqueeze(-1) / ratios
-    on_path = covers * (index + step <= horizon + _INDEX_SLACK)
-    path_weights = on_path * weights
+    end = index + step
+    path_weights = weights * (covers & (end <= horizon + _INDEX_SLACK))  # on their path
     path_weights = path_weights / path_weights.sum(-1, keepdim=True).clamp_min(
         torch.finfo(weights.dtype).tiny
     )
-    ends = torch.stack([index, (index + step).clamp(max=horizon)], dim=-1)  # [N, K, 2]
-    points = cosine_basis(ends, horizon + 1) @ path_coefficients  # [N, K, 2, D]
-    increments = points[..., 1, :] - points[..., 0, :]
-    moved = (path_weights.unsqueeze(-1) * increments).sum(-2)
-    return torch.where(is_delta, moved, action), speed, covered
+    # X_c(end) - X_c(k_c) = (P(end) - P(k_c)) C_c, weighted into every sample's weight
+    ends = torch.stack([index, end.clamp_(max=horizon)], dim=-1)  # [N, K, 2]
+    at = path_interpolation_matrix(ends, horizon)  # [N, K, 2, H]
+    increment_weights = (at[..., 1, :] - at[..., 0, :]).mul_(path_weights.unsqueeze(-1))
+    both = torch.stack([sample_weights, increment_weights], dim=1).view(num, 2, -1) @ samples
+    return torch.where(is_delta, both[:, 1], both[:, 0]), speed, covered
 
 
 @functools.lru_cache(maxsize=256)

@@ -45,6 +45,7 @@ __all__ = [
     "delta_dims_of",
     "dims_mask",
     "interpolation_matrix",
+    "path_interpolation_matrix",
     "resample",
     "retime",
     "retiming_operator",
@@ -171,10 +172,7 @@ def cosine_basis(times: torch.Tensor, n: int) -> torch.Tensor:
 def _basis_constants(
     n: int, dtype: torch.dtype, device: torch.device
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """``pi k / n``, ``0.5 pi k / n`` and ``sqrt(2 / n) a_k`` for ``k < n``.
-
-    Cached because NTA evaluates the basis at every control step.
-    """
+    """``pi k / n``, ``0.5 pi k / n`` and ``sqrt(2 / n) a_k`` for ``k < n`` (cached)."""
     with torch.inference_mode(False), torch.no_grad():
         k = torch.arange(n, dtype=torch.float64)
         scale = torch.full((n,), math.sqrt(2.0 / n), dtype=torch.float64)
@@ -190,8 +188,41 @@ def interpolation_matrix(times: torch.Tensor, n: int) -> torch.Tensor:
     ``interpolation_matrix(t, n) @ x`` evaluates at ``t`` the cosine series
     that passes through the samples ``x[0..n-1]``: ``B(t) D``.
     """
-    basis = cosine_basis(times, n)
-    return basis @ dct_matrix(n, dtype=basis.dtype, device=basis.device)
+    return _interpolate(times, n, path=False)
+
+
+def path_interpolation_matrix(times: torch.Tensor, n: int) -> torch.Tensor:
+    """The linear map ``[..., T, n]`` from ``n`` deltas to their path's DCT interpolant at ``times``.
+
+    ``path_interpolation_matrix(t, n) @ x`` evaluates at ``t`` the cosine series through
+    the ``n + 1`` points of the path ``X = [0, cumsum(x)]``: ``B(t) D L`` with ``L`` the
+    ``[n + 1, n]`` cumulative sum.
+    """
+    return _interpolate(times, n, path=True)
+
+
+def _interpolate(times: torch.Tensor, n: int, *, path: bool) -> torch.Tensor:
+    if not times.is_floating_point():
+        raise TypeError(f"times must be floating point, got dtype {times.dtype}.")
+    frequency, phase, operator = _interpolation_constants(int(n), path, times.dtype, times.device)
+    # B(t) D as cos(pi k (t + 0.5) / n) @ (diag(sqrt(2 / n) a_k) D): three ops, because NTA
+    # evaluates it at every control step, where each op's dispatch costs more than its maths
+    return torch.cos(torch.addcmul(phase, times.unsqueeze(-1), frequency)) @ operator
+
+
+@functools.lru_cache(maxsize=64)
+def _interpolation_constants(
+    n: int, path: bool, dtype: torch.dtype, device: torch.device
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The basis' ``pi k / m`` and ``0.5 pi k / m`` and the operator ``diag(scale) D`` (times
+    ``L`` for a path) over the ``m`` points interpolated (``n``, or ``n + 1`` for a path)."""
+    points = n + 1 if path else n
+    with torch.inference_mode(False), torch.no_grad():
+        frequency, phase, scale = _basis_constants(points, torch.float64, torch.device("cpu"))
+        operator = scale.unsqueeze(-1) * dct_matrix(points)
+        if path:
+            operator = operator @ torch.tril(torch.ones(n + 1, n, dtype=torch.float64), -1)
+        return tuple(x.to(dtype=dtype, device=device) for x in (frequency, phase, operator))
 
 
 def resample(signal: torch.Tensor, times: torch.Tensor) -> torch.Tensor:
@@ -259,8 +290,7 @@ def _cached_operator(
             operator = interpolation_matrix(times, window)
         else:
             times = r * torch.arange(horizon + 1, dtype=torch.float64)
-            integrate = torch.tril(torch.ones(window + 1, window, dtype=torch.float64), -1)
-            path = interpolation_matrix(times, window + 1) @ integrate
+            path = path_interpolation_matrix(times, window)
             operator = path[:, 1:] - path[:, :-1]
         # Stored as [H0, M * H] in memory (a transposed view is returned) because that is
         # the layout _apply_operator multiplies by: no copy on the hot path.

@@ -5,12 +5,12 @@ import functools
 import numpy as np
 import pytest
 import torch
-from reference import act_temporal_ensemble
+from reference import act_temporal_ensemble, paper_retime
 from torchrl.envs import ParallelEnv, SerialEnv, TransformedEnv
 from torchrl.envs.utils import check_env_specs
 
 from autospeed_rl.envs import PointMassEnv
-from autospeed_rl.transforms import NonlinearTemporalAggregation, TemporalEnsemble
+from autospeed_rl.transforms import NonlinearTemporalAggregation, TemporalEnsemble, aggregate_step
 
 H, D = 8, 3
 CHUNK, RATIO, PROGRESS = ("vla_action", "chunk"), ("autospeed", "ratio"), ("autospeed", "progress")
@@ -53,6 +53,53 @@ class RandomChunks:
             self.issued[self.step] = chunk
         self.step += 1
         return td
+
+
+def naive_aggregate(chunks, ratios, elapsed, decay, oldest, is_delta):
+    """aggregate_step's formula, one env and one chunk at a time, in issue order."""
+    slots, horizon, dims = chunks.shape
+    order = [(oldest + i) % slots for i in range(slots)]
+    covering = [c for c in order if 0 <= elapsed[c] / ratios[c] <= horizon - 1]
+    if not covering:
+        return np.zeros(dims), 0.0
+    weights = np.exp(-decay * np.arange(len(covering)))
+    weights /= weights.sum()
+    index = {c: elapsed[c] / ratios[c] for c in covering}
+    action = sum(w * paper_retime(chunks[c], [index[c]], 2)[0, 1] for w, c in zip(weights, covering))
+    speed = float(sum(w * ratios[c] for w, c in zip(weights, covering)))
+    moved, total = np.zeros(dims), 0.0
+    for w, c in zip(weights, covering):
+        end = index[c] + speed / ratios[c]
+        if end <= horizon:  # the increment stays on the chunk's path
+            path = np.concatenate([np.zeros((1, dims)), np.cumsum(chunks[c], axis=0)])
+            at = paper_retime(path, [index[c], end], 2)[:, 1]  # the path at k_c and at end
+            moved, total = moved + w * (at[1] - at[0]), total + w
+    # no increment on its path: the delta dims command no motion
+    return np.where(is_delta, moved / total if total > 0 else 0.0, action), speed
+
+
+@pytest.mark.parametrize("oldest", [0, 5])
+@pytest.mark.parametrize("decay", [0.0, 0.3])
+def test_aggregate_step_matches_a_loop_over_the_chunks(oldest, decay):
+    gen = torch.Generator().manual_seed(oldest)
+    num, slots, dims = 3, 12, 4
+    chunks = torch.randn(num, slots, H, dims, generator=gen, dtype=torch.float64)
+    ratios = 0.7 + 1.5 * torch.rand(num, slots, generator=gen, dtype=torch.float64)
+    elapsed = 12 * torch.rand(num, slots, generator=gen, dtype=torch.float64) - 1
+    elapsed[0, ::3] = -torch.inf  # empty slots
+    elapsed[2] = -torch.inf  # an env that nothing covers
+    is_delta = torch.tensor([True, False, True, False])
+    action, speed, covered = aggregate_step(
+        chunks, ratios, elapsed, decay=decay, oldest=oldest, is_delta=is_delta
+    )
+    for n in range(num):
+        expected, expected_speed = naive_aggregate(
+            chunks[n].numpy(), ratios[n].numpy(), elapsed[n].numpy(), decay, oldest,
+            is_delta.numpy(),
+        )
+        np.testing.assert_allclose(action[n].numpy(), expected, atol=1e-10)
+        assert speed[n].item() == pytest.approx(expected_speed, abs=1e-12)
+    assert covered.tolist() == [True, True, False]
 
 
 @pytest.mark.parametrize("every", [1, 3, 11])

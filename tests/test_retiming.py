@@ -10,6 +10,7 @@ from autospeed_rl.retiming import (
     cosine_basis,
     dct_matrix,
     interpolation_matrix,
+    path_interpolation_matrix,
     resample,
     retime,
     retiming_operator,
@@ -54,6 +55,15 @@ def test_interpolation_matrix_reproduces_samples():
     np.testing.assert_allclose(
         interpolation_matrix(torch.arange(7, dtype=torch.float64), 7).numpy(), np.eye(7), atol=1e-12
     )
+
+
+def test_path_interpolation_matrix_is_the_interpolant_of_the_cumulative_path():
+    deltas = np.random.default_rng(4).normal(size=(8, 3))
+    path = np.concatenate([np.zeros((1, 3)), np.cumsum(deltas, axis=0)])
+    times = [0.0, 2.5, 7.3, 8.0]
+    ours = path_interpolation_matrix(torch.tensor(times, dtype=torch.float64), 8).numpy() @ deltas
+    expected = [paper_retime(path, [t], 2)[0, 1] for t in times]  # the path's sample at t
+    np.testing.assert_allclose(ours, expected, atol=1e-10)
 
 
 @pytest.mark.parametrize("horizon", [1, 5, 16])

@@ -15,7 +15,7 @@ from torchrl.envs.transforms.utils import _get_reset
 
 from autospeed_rl.aggregation import aggregate_step
 from autospeed_rl.keys import CHUNK_ID_KEY, PROGRESS_KEY, RATIO_KEY
-from autospeed_rl.retiming import check_finite, dct_matrix, dims_mask
+from autospeed_rl.retiming import check_finite, dims_mask
 from autospeed_rl.spec import SpeedSpec
 
 __all__ = ["NonlinearTemporalAggregation"]
@@ -245,8 +245,7 @@ class NonlinearTemporalAggregation(Transform):
         if chunk is None:
             fresh = torch.zeros_like(history.has_last)
         else:
-            chunk = chunk.reshape(-1, self.horizon, chunk.shape[-1]).to(torch.float64)
-            ratio = torch.ones_like(history.progress) if ratio is None else ratio
+            chunk = chunk.reshape(-1, self.horizon, chunk.shape[-1])
             fresh = history.fresh(chunk_id)
         # None: every env got a new chunk (the usual case, checked without a tensor op)
         if fresh is not None and bool(fresh.all()):
@@ -259,13 +258,12 @@ class NonlinearTemporalAggregation(Transform):
         history.store(chunk, ratio, chunk_id, fresh)
 
         action, speed, covered = aggregate_step(
-            history.coefficients,
+            history.chunks,
             history.ratios,
             history.progress.unsqueeze(-1) - history.starts,
             decay=self.decay,
             oldest=history.cursor,
-            path_coefficients=history.path_coefficients,
-            is_delta=history.is_delta if history.path_coefficients is not None else None,
+            is_delta=history.is_delta if history.has_delta else None,
             speed_limits=history.speed_limits(self.max_speed_change),
         )
         history.advance(action, speed, covered)
@@ -298,8 +296,7 @@ class NonlinearTemporalAggregation(Transform):
             raise KeyError(
                 f"{type(self).__name__}: a chunk came without its ratio {self.ratio_key!r}."
             )
-        ratio = ratio.to(torch.float64)
-        low, high = (float(x) for x in ratio.aminmax())
+        low, high = torch.stack(ratio.aminmax()).tolist()
         # float32 rounding of the range's ends is in range (2.2 is 2.2000000477 in float32)
         lowest, highest = self.ratio_range[0] * (1 - 1e-6), self.ratio_range[1] * (1 + 1e-6)
         if not (low >= lowest and high <= highest):  # NaN fails both
@@ -411,15 +408,12 @@ class _History(torch.nn.Module):
         num, device, f64 = batch_shape.numel(), is_delta.device, torch.float64
         self.batch_shape, self.window, self.horizon = batch_shape, window, horizon
         self.action_dtype = action_dtype
+        self.has_delta = bool(is_delta.any())
         self.cursor = 0
+        self.all_have_last = False  # has_last.all(), kept in Python: no tensor op a step
         buffers = {
             "is_delta": is_delta,
-            "coefficients": torch.zeros(num, window, horizon, dims, dtype=f64, device=device),
-            "path_coefficients": (
-                torch.zeros(num, window, horizon + 1, dims, dtype=f64, device=device)
-                if is_delta.any()
-                else None
-            ),
+            "chunks": torch.zeros(num, window, horizon, dims, dtype=f64, device=device),
             "ratios": torch.ones(num, window, dtype=f64, device=device),
             "starts": torch.full((num, window), math.inf, dtype=f64, device=device),
             "progress": torch.zeros(num, dtype=f64, device=device),
@@ -441,6 +435,7 @@ class _History(torch.nn.Module):
         self.starts[rows] = math.inf
         self.progress[rows] = 0.0
         self.has_last[rows] = False
+        self.all_have_last = False
 
     def fresh(self, chunk_id: torch.Tensor | None) -> torch.Tensor | None:
         """``[N]``: which envs got a new chunk (unnumbered, or numbered unlike the newest);
@@ -456,24 +451,23 @@ class _History(torch.nn.Module):
         chunk_id: torch.Tensor | None,
         fresh: torch.Tensor | None,
     ) -> None:
-        """Fills this step's slot: the new chunk of the ``fresh`` envs (None: all), empty
-        for the others."""
+        """Fills this step's slot: the new chunk ``[N, H, D]`` and ratio ``[N]`` (None: 1) of
+        the ``fresh`` envs (None: all), empty for the others."""
         slot = self.cursor
         self.cursor = (slot + 1) % self.window
+        starts = self.starts.select(1, slot)
         if fresh is not None and not fresh.any():
-            self.starts[:, slot] = math.inf
+            starts.fill_(math.inf)
             return
-        device = chunk.device
-        self.coefficients[:, slot] = dct_matrix(self.horizon, device=device) @ chunk
-        if self.path_coefficients is not None:
-            path = torch.cat([torch.zeros_like(chunk[:, :1]), chunk.cumsum(dim=-2)], dim=-2)
-            operator = dct_matrix(self.horizon + 1, device=device)
-            self.path_coefficients[:, slot] = operator @ path
-        self.ratios[:, slot] = ratio
-        if fresh is None:  # the usual case, without the masking
-            self.starts[:, slot] = self.progress
+        self.chunks.select(1, slot).copy_(chunk)  # to float64 in the copy
+        if ratio is None:
+            self.ratios.select(1, slot).fill_(1.0)
         else:
-            self.starts[:, slot] = torch.where(fresh, self.progress, math.inf)
+            self.ratios.select(1, slot).copy_(ratio)
+        if fresh is None:  # the usual case, without the masking
+            starts.copy_(self.progress)
+        else:
+            starts.copy_(torch.where(fresh, self.progress, math.inf))
         if chunk_id is not None:
             if fresh is None:
                 self.newest_id.copy_(chunk_id)
@@ -499,4 +493,6 @@ class _History(torch.nn.Module):
             self.last.copy_(torch.where(covered.unsqueeze(-1), action, held))
             self.speed.copy_(torch.where(covered, speed, self.speed))
             self.progress += torch.where(covered, speed, 0.0)
-        self.has_last.fill_(True)
+        if not self.all_have_last:
+            self.has_last.fill_(True)
+            self.all_have_last = True
