@@ -108,6 +108,8 @@ class AutoSpeedConfig:
     w: float = 0.0
     ratio_coef: float = 1.0
     ratio_detach: bool = False
+    # the ratio head's hidden layer sizes ([]: a linear classifier over the features)
+    ratio_cells: list[int] = field(default_factory=lambda: [128])
     error_space: str = "action"
     average: float = 0.2  # the three-stage schedule's fractions, generative heads only
     follow: float = 0.2
@@ -232,6 +234,11 @@ def check_config(cfg: DictConfig) -> None:
         raise ValueError(f"train.lr must be >= 0, got {cfg.train.lr}.")
     if not math.isfinite(cfg.autospeed.w):
         raise ValueError(f"autospeed.w must be finite, got {cfg.autospeed.w}.")
+    if not all(cells >= 1 for cells in cfg.autospeed.ratio_cells):
+        raise ValueError(
+            f"autospeed.ratio_cells must be sizes >= 1 (or [] for a linear head), got "
+            f"{list(cfg.autospeed.ratio_cells)}."
+        )
     every = cfg.autospeed.rescore_every
     if every is not None and every < 1:
         raise ValueError(f"autospeed.rescore_every must be >= 1 or null, got {every}.")

@@ -106,7 +106,8 @@ def observation_dims(cfg: DictConfig, obs_dim: int) -> list[int] | None:
 def make_policy(
     cfg: DictConfig, meta: dict, spec: SpeedSpec, obs_loc=None, obs_scale=None
 ) -> tuple[torch.nn.Module, RatioHead | None]:
-    """The chunk policy of ``cfg.model`` and, for more than one ratio, its ratio head.
+    """The chunk policy of ``cfg.model`` and, for more than one ratio, its ratio head (of
+    hidden sizes ``autospeed.ratio_cells``).
 
     ``model.head``: ``"mlp"``, ``"diffusion"`` or ``"flow"`` (a :class:`ChunkPolicy`), or
     ``"act"`` (an :class:`ACTChunkPolicy` of the sizes in ``model.act``). Either reads the
@@ -139,8 +140,11 @@ def make_policy(
             trunk_cells=tuple(cfg.model.trunk_cells),
             **shared,
         )
-    ratio_head = RatioHead(policy.feature_dim, spec.ratios) if len(spec.ratios) > 1 else None
-    return policy, ratio_head
+    if len(spec.ratios) == 1:
+        return policy, None
+    return policy, RatioHead(
+        policy.feature_dim, spec.ratios, num_cells=tuple(cfg.autospeed.ratio_cells)
+    )
 
 
 def make_loss(

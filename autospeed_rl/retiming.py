@@ -192,7 +192,7 @@ def interpolation_matrix(times: torch.Tensor, n: int) -> torch.Tensor:
 
 
 def path_interpolation_matrix(times: torch.Tensor, n: int) -> torch.Tensor:
-    """The linear map ``[..., T, n]`` from ``n`` deltas to their path's DCT interpolant at ``times``.
+    """The linear map ``[..., T, n]`` from ``n`` deltas to their path's interpolant at ``times``.
 
     ``path_interpolation_matrix(t, n) @ x`` evaluates at ``t`` the cosine series through
     the ``n + 1`` points of the path ``X = [0, cumsum(x)]``: ``B(t) D L`` with ``L`` the

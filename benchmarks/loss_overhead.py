@@ -1,38 +1,54 @@
 """Optimisation-step time of a chunk policy under AutoSpeedLoss (M = 8) against vanilla (M = 1).
 
     python benchmarks/loss_overhead.py [--batch 256] [--horizon 16] [--dims 14] [--steps 60]
+        [--ratio-detach]
 
-One step = loss forward, backward and an Adam step. Four set-ups, timed interleaved (one
-step each, in turn) so that machine noise hits all alike: M = 1 (ratios=[1.0], vanilla) and
-M = 8, each without and with a ratio head. Printed: the median step times and the ratios
-M = 8 / M = 1 at equal modules (the cost of selection; issue floor: <= 1.10) and AutoSpeed
-with its ratio head against vanilla behaviour cloning with none (the whole method's cost).
+One step = loss forward, backward and the recipes' optimiser step (``make_optimizer``: AdamW).
+Five set-ups, timed interleaved (one step each, in turn) so that machine noise hits all
+alike: M = 1 (ratios=[1.0], vanilla) and M = 8, each without and with the default ratio head
+(one hidden layer of 128), and M = 8 with a linear ratio head (``autospeed.ratio_cells=[]``).
+Printed: the median step times, the ratios M = 8 / M = 1 at equal modules (the cost of
+selection) and each full method (M = 8 and its ratio head) against vanilla behaviour cloning
+with none (issue floor: <= 1.15). ``--ratio-detach`` stops the ratio loss at the features, as
+the Meta-World configs do.
 """
 
 import argparse
 
 import torch
+from omegaconf import OmegaConf
 from tensordict import TensorDict
 from timing import interleaved_medians
 
+from autospeed_rl.makers import make_optimizer
 from autospeed_rl.modules import ChunkPolicy, RatioHead
 from autospeed_rl.objectives import AutoSpeedLoss
 
+RATIOS = [0.8, 1.0, 1.2, 1.4, 1.6, 1.8, 2.0, 2.2]
+# the ratio head's hidden sizes: none for vanilla, the default head, a linear one
+HEADS = {"no": None, "default": (128,), "linear": ()}
 
-def make_step(ratios, batch, obs_dim, horizon, dims, with_head):
+
+def make_step(ratios, head_cells, args, detach):
     torch.manual_seed(0)
-    policy = ChunkPolicy(obs_dim, dims, horizon)
-    head = RatioHead(policy.feature_dim, ratios) if with_head else None
-    loss_fn = AutoSpeedLoss(policy, head, ratios=ratios, horizon=horizon)
-    optimizer = torch.optim.Adam(loss_fn.parameters(), lr=1e-4)
+    policy = ChunkPolicy(args.obs_dim, args.dims, args.horizon)
+    head = (
+        None if head_cells is None else RatioHead(policy.feature_dim, ratios, num_cells=head_cells)
+    )
+    loss_fn = AutoSpeedLoss(policy, head, ratios=ratios, horizon=args.horizon, ratio_detach=detach)
+    optimizer = make_optimizer(OmegaConf.create({"train": {"lr": 1e-4}}), loss_fn)
     data = TensorDict(
         {
-            "observation": torch.randn(batch, obs_dim),
-            ("autospeed", "candidates"): torch.randn(batch, len(ratios), horizon, dims),
-            ("autospeed", "candidates_is_pad"): torch.zeros(batch, len(ratios), horizon).bool(),
-            ("autospeed", "feasible"): torch.ones(batch, len(ratios)).bool(),
+            "observation": torch.randn(args.batch, args.obs_dim),
+            ("autospeed", "candidates"): torch.randn(
+                args.batch, len(ratios), args.horizon, args.dims
+            ),
+            ("autospeed", "candidates_is_pad"): torch.zeros(
+                args.batch, len(ratios), args.horizon
+            ).bool(),
+            ("autospeed", "feasible"): torch.ones(args.batch, len(ratios)).bool(),
         },
-        [batch],
+        [args.batch],
     )
 
     def step():
@@ -52,29 +68,32 @@ def main() -> None:
     parser.add_argument("--horizon", type=int, default=16)
     parser.add_argument("--dims", type=int, default=14)
     parser.add_argument("--steps", type=int, default=60)
+    parser.add_argument("--ratio-detach", action="store_true")
     args = parser.parse_args()
 
-    sizes = (args.batch, args.obs_dim, args.horizon, args.dims)
-    ratios = [0.8, 1.0, 1.2, 1.4, 1.6, 1.8, 2.0, 2.2]
+    setups = [(1, "no"), (8, "no"), (1, "default"), (8, "default"), (8, "linear")]
     methods = {
-        (m, head): make_step([1.0] if m == 1 else ratios, *sizes, with_head=head)
-        for head in (False, True)
-        for m in (1, 8)
+        (m, head): make_step(
+            [1.0] if m == 1 else RATIOS, HEADS[head], args, detach=args.ratio_detach
+        )
+        for m, head in setups
     }
     medians = interleaved_medians(methods, args.steps, warmup=5)
 
     print(
         f"B={args.batch} H={args.horizon} D={args.dims} obs_dim={args.obs_dim} "
-        f"steps={args.steps} torch_threads={torch.get_num_threads()}"
+        f"steps={args.steps} ratio_detach={args.ratio_detach} "
+        f"torch_threads={torch.get_num_threads()}"
     )
     for (m, head), median in medians.items():
-        label = f"M={m}, {'with' if head else 'no'} ratio head"
+        label = f"M={m}, {head} ratio head"
         print(f"{label:26s} {median * 1e3:8.3f} ms/step (median)")
-    for head in (False, True):
+    for head in ("no", "default"):
         ratio = medians[8, head] / medians[1, head]
-        print(f"selection overhead M=8 / M=1, {'with' if head else 'no'} ratio head: {ratio:.3f}")
-    whole = medians[8, True] / medians[1, False]
-    print(f"autospeed (M=8 + ratio head) / vanilla (M=1, no head): {whole:.3f}")
+        print(f"selection overhead M=8 / M=1, {head} ratio head: {ratio:.3f}")
+    for head in ("default", "linear"):
+        whole = medians[8, head] / medians[1, "no"]
+        print(f"autospeed (M=8 + {head} ratio head) / vanilla (M=1, no head): {whole:.3f}")
 
 
 if __name__ == "__main__":

@@ -65,10 +65,11 @@ def naive_aggregate(chunks, ratios, elapsed, decay, oldest, is_delta):
     weights = np.exp(-decay * np.arange(len(covering)))
     weights /= weights.sum()
     index = {c: elapsed[c] / ratios[c] for c in covering}
-    action = sum(w * paper_retime(chunks[c], [index[c]], 2)[0, 1] for w, c in zip(weights, covering))
-    speed = float(sum(w * ratios[c] for w, c in zip(weights, covering)))
+    weighted = list(zip(weights, covering, strict=True))
+    action = sum(w * paper_retime(chunks[c], [index[c]], 2)[0, 1] for w, c in weighted)
+    speed = float(sum(w * ratios[c] for w, c in weighted))
     moved, total = np.zeros(dims), 0.0
-    for w, c in zip(weights, covering):
+    for w, c in weighted:
         end = index[c] + speed / ratios[c]
         if end <= horizon:  # the increment stays on the chunk's path
             path = np.concatenate([np.zeros((1, dims)), np.cumsum(chunks[c], axis=0)])
@@ -94,7 +95,11 @@ def test_aggregate_step_matches_a_loop_over_the_chunks(oldest, decay):
     )
     for n in range(num):
         expected, expected_speed = naive_aggregate(
-            chunks[n].numpy(), ratios[n].numpy(), elapsed[n].numpy(), decay, oldest,
+            chunks[n].numpy(),
+            ratios[n].numpy(),
+            elapsed[n].numpy(),
+            decay,
+            oldest,
             is_delta.numpy(),
         )
         np.testing.assert_allclose(action[n].numpy(), expected, atol=1e-10)

@@ -6,9 +6,12 @@ import sys
 from pathlib import Path
 
 import pytest
+import torch
 import yaml
 
 from autospeed_rl.config import RecipeConfig, config_of, make_config
+from autospeed_rl.makers import make_policy
+from autospeed_rl.spec import SpeedSpec
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIGS = sorted((ROOT / "recipes" / "configs").glob("*.yaml"))
@@ -66,11 +69,26 @@ def test_every_committed_config_loads_and_keeps_its_values(path):
         ("train.checkpoint_every=0", "train.checkpoint_every must be >= 1, got 0"),
         ("train.batch_size=0", "train.batch_size must be >= 1, got 0"),
         ("train.steps=abc", r"'abc' .* could not be converted to Integer \(train.steps\)"),
+        ("autospeed.ratio_cells=[128,0]", r"autospeed.ratio_cells must be sizes >= 1.*\[128, 0\]"),
     ],
 )
 def test_a_bad_override_names_the_key(override, message):
     with pytest.raises(ValueError, match=message):
         make_config(QUICK, [override])
+
+
+def test_the_ratio_head_has_the_hidden_sizes_of_the_config():
+    meta = {"obs_dim": 39, "tasks": ["reach-v3"], "action_dim": 4}
+    spec = SpeedSpec(ratios=(1.0, 2.0), horizon=4, action_dim=4)
+    for cells, layers in (
+        ("[128]", [(256, 128), (128, 2)]),
+        ("[]", [(256, 2)]),
+        ("[8,4]", [(256, 8), (8, 4), (4, 2)]),
+    ):
+        cfg = make_config(QUICK, [f"autospeed.ratio_cells={cells}"])
+        _, head = make_policy(cfg, meta, spec)
+        linear = [m for m in head.modules() if isinstance(m, torch.nn.Linear)]
+        assert [(m.in_features, m.out_features) for m in linear] == layers
 
 
 def test_a_generative_head_takes_every_error_space():
