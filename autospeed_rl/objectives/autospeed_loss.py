@@ -476,7 +476,7 @@ class AutoSpeedLoss(LossModule):
                         feasible[stale][again],
                         ratios=self._ratio_values,
                     )
-                    for e in (cache.errors[rows[stale][again]].to(fresh.dtype), fresh[again])
+                    for e in (errors[stale][again], fresh[again])  # the stored, the new
                 )
                 cache.count((before == after).sum(), again.sum())
             cache.store(rows[stale], fresh)
