@@ -7,11 +7,15 @@ are asked for (gym_aloha's own env renders three cameras every step, about 5 ste
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
+
+from autospeed_rl.envs.cameras import PIXELS_KEY, CameraRenderer, camera_names
 
 __all__ = [
     "ALOHA_TASKS",
@@ -122,8 +126,12 @@ class AlohaEnv(EnvBase):
       socket, 2 both lifted, 3 peg touches socket in the air, 4 peg touches the pin).
     - ``"success"`` ``[1]``: reward 4. It is an observation, not a done key; the episode
       terminates on success when ``end_on_success`` and is truncated after ``max_steps``.
-    - ``"task"`` ``[1]`` (long): ``task_id``; ``"pixels"`` ``[480, 640, 3]`` uint8, the top
-      camera, only when ``pixels=True`` (then set ``MUJOCO_GL=egl`` on a headless machine).
+    - ``"task"`` ``[1]`` (long): ``task_id``.
+    - ``("pixels", camera)`` ``[3, h, w]`` uint8 for each of ``camera``, only when
+      ``pixels=True``: rendered straight at ``size`` (ACT's 480 x 640 by default) by a
+      :class:`~autospeed_rl.envs.cameras.CameraRenderer` (headless: ``MUJOCO_GL=egl``).
+      The scene's cameras: ``top``, ``angle``, ``front_close``, ``left_pillar``,
+      ``right_pillar``, ``left_wrist``, ``right_wrist``.
     - Seeding: :meth:`set_seed` seeds a numpy Generator from which each reset draws the object
       placement (:func:`sample_object_poses`, ACT's ranges); an env is seeded with 0 when
       built. Equal seeds give equal placements, and the rest is deterministic.
@@ -161,7 +169,9 @@ class AlohaEnv(EnvBase):
         high_gain: stiffer arm servos (above). Defaults to False.
         max_steps: truncation. Defaults to 400 (ACT's episode length).
         end_on_success: terminate at success. Defaults to True.
-        pixels: also return the top camera image. Defaults to False.
+        pixels: also return camera images. Defaults to False.
+        camera: the camera, or cameras, whose images are returned. Defaults to ``"top"``.
+        size: the images' ``(height, width)``. Defaults to ``(480, 640)``.
         task_id: the integer written as ``"task"``. Defaults to 0.
 
     Examples:
@@ -199,6 +209,8 @@ class AlohaEnv(EnvBase):
         max_steps: int = 400,
         end_on_success: bool = True,
         pixels: bool = False,
+        camera: str | Sequence[str] = "top",
+        size: tuple[int, int] = (480, 640),
         task_id: int = 0,
     ) -> None:
         from dm_control import mujoco
@@ -210,7 +222,6 @@ class AlohaEnv(EnvBase):
         super().__init__(batch_size=torch.Size([]))
         self.task, self.task_id, self.high_gain = task, int(task_id), bool(high_gain)
         self.max_steps, self.end_on_success = int(max_steps), bool(end_on_success)
-        self.pixels = bool(pixels)
         self.physics = mujoco.Physics.from_xml_path(str(model_path))
         self._task_model = task_class()
         self._substeps = round(DT / self.physics.model.opt.timestep)
@@ -232,8 +243,12 @@ class AlohaEnv(EnvBase):
             task=Unbounded(shape=(1,), dtype=torch.int64),
             success=Categorical(2, shape=(1,), dtype=torch.bool),
         )
-        if self.pixels:
-            observation["pixels"] = Bounded(0, 255, shape=(480, 640, 3), dtype=torch.uint8)
+        self._cameras = None
+        if pixels:
+            self._cameras = CameraRenderer(
+                self.physics.model.ptr, self.physics.data.ptr, camera_names(camera), size
+            )
+            observation[PIXELS_KEY] = self._cameras.spec()
         self.observation_spec = observation
         self.reward_spec = Unbounded(shape=(1,))
         self.full_done_spec = Composite(
@@ -253,10 +268,16 @@ class AlohaEnv(EnvBase):
             "task": torch.tensor([self.task_id]),
             "success": torch.tensor([success]),
         }
-        if self.pixels:
-            image = self.physics.render(height=480, width=640, camera_id="top")
-            values["pixels"] = torch.from_numpy(image.copy())
+        if self._cameras is not None:
+            values[PIXELS_KEY] = self._cameras.render()
         return values
+
+    def close(self, *, raise_if_closed: bool = True) -> None:
+        """Also frees the cameras' OpenGL context."""
+        if self._cameras is not None:
+            self._cameras.close()
+            self._cameras = None
+        super().close(raise_if_closed=raise_if_closed)
 
     def _reset(self, tensordict: TensorDictBase | None, **kwargs) -> TensorDictBase:
         from gym_aloha.tasks.sim import BOX_POSE

@@ -2,11 +2,15 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
+
+from autospeed_rl.envs.cameras import PIXELS_KEY, CameraRenderer, camera_names
 
 __all__ = [
     "FREE_RADIUS",
@@ -54,6 +58,11 @@ class MetaWorldEnv(EnvBase):
       when ``end_on_success`` (so that steps to success can be counted) and is truncated at
       ``max_steps``.
     - ``"task"`` ``[1]`` (long): ``task_id``, for multi-task policies (one env per task).
+    - ``("pixels", camera)`` ``[3, h, w]`` uint8 for each of ``camera``, only when
+      ``pixels=True``: rendered straight at ``size`` (84 x 84 by default, as BAKU's
+      Meta-World policies see it) by a :class:`~autospeed_rl.envs.cameras.CameraRenderer`
+      (headless: ``MUJOCO_GL=egl``). Meta-World's cameras: ``corner``, ``corner2``,
+      ``corner3``, ``topview``, ``behindGripper``, ``gripperPOV``.
     - Seeded resets: :meth:`set_seed` reseeds both the choice among the benchmark's goal
       variations and the simulator. Those variations are drawn once from
       ``benchmark_seed`` when the env is built, so keep it fixed to compare methods.
@@ -66,6 +75,10 @@ class MetaWorldEnv(EnvBase):
         end_on_success: terminate at success. Defaults to True.
         max_steps: truncation. Defaults to 500 (Meta-World's episode length).
         benchmark_seed: seeds the benchmark's goal variations. Defaults to 0.
+        pixels: also return camera images. Defaults to False.
+        camera: the camera, or cameras, whose images are returned. Defaults to
+            ``"corner2"``.
+        size: the images' ``(height, width)``. Defaults to ``(84, 84)``.
 
     The class knows its rate and how its states are read: ``fps`` (Meta-World's 80 Hz
     control), :meth:`stage` and :meth:`hand`.
@@ -76,6 +89,9 @@ class MetaWorldEnv(EnvBase):
         >>> check_env_specs(env)
         >>> env.rollout(3)["next", "observation"].shape
         torch.Size([3, 39])
+        >>> env = MetaWorldEnv("reach-v3", pixels=True, camera=["corner2", "topview"])
+        >>> env.reset()["pixels", "topview"].shape
+        torch.Size([3, 84, 84])
     """
 
     #: Control steps per second.
@@ -100,6 +116,9 @@ class MetaWorldEnv(EnvBase):
         end_on_success: bool = True,
         max_steps: int = 500,
         benchmark_seed: int = 0,
+        pixels: bool = False,
+        camera: str | Sequence[str] = "corner2",
+        size: tuple[int, int] = (84, 84),
     ) -> None:
         import gymnasium
         import metaworld  # noqa: F401  (registers the Meta-World/* ids)
@@ -129,6 +148,13 @@ class MetaWorldEnv(EnvBase):
             terminated=Categorical(2, shape=(1,), dtype=torch.bool),
             truncated=Categorical(2, shape=(1,), dtype=torch.bool),
         )
+        self._cameras = None
+        if pixels:
+            simulation = self.unwrapped
+            self._cameras = CameraRenderer(
+                simulation.model, simulation.data, camera_names(camera), size
+            )
+            self.observation_spec[PIXELS_KEY] = self._cameras.spec()
 
     @property
     def unwrapped(self):
@@ -158,6 +184,7 @@ class MetaWorldEnv(EnvBase):
                 "terminated": false.clone(),
                 "truncated": false.clone(),
                 "success": false.clone(),
+                **self._images(),
             },
             batch_size=[],
         )
@@ -176,9 +203,21 @@ class MetaWorldEnv(EnvBase):
                 "terminated": torch.tensor([terminated]),
                 "truncated": torch.tensor([bool(truncated)]),
                 "success": torch.tensor([success]),
+                **self._images(),
             },
             batch_size=[],
         )
+
+    def close(self, *, raise_if_closed: bool = True) -> None:
+        """Also frees the cameras' OpenGL context."""
+        if self._cameras is not None:
+            self._cameras.close()
+            self._cameras = None
+        super().close(raise_if_closed=raise_if_closed)
+
+    def _images(self) -> dict:
+        """``{"pixels": {camera: [3, h, w]}}`` of the current state, or nothing."""
+        return {} if self._cameras is None else {PIXELS_KEY: self._cameras.render()}
 
 
 def hand_position(observation: np.ndarray | torch.Tensor):
