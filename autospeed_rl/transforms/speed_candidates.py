@@ -110,7 +110,8 @@ class SpeedCandidates(Transform):
         >>> t = Compose(ActionChunkTransform(candidates.window_length), candidates)
         >>> td = TensorDict({"action": torch.arange(6.0).view(1, 6, 1)}, batch_size=[1, 6])
         >>> td = t(td)
-        >>> td["autospeed", "candidates"][0, 0, :, :, 0].round(decimals=3)  # step 0: r=1, r=2
+        >>> step0 = td["autospeed", "candidates"][0, 0, :, :, 0]  # step 0: r=1, then r=2
+        >>> step0.round(decimals=3).abs()  # abs: a value within rounding of 0 may be -0.
         tensor([[0., 1., 2.],
                 [0., 2., 4.]])
         >>> td["autospeed", "candidates_is_pad"][0, 3]  # step 3: steps 3..5 are left
