@@ -48,7 +48,7 @@ def aggregate_step(
     contracts them with the chunks in one product.
 
     Args:
-        chunks: ``[N, K, H, D]`` the stored chunks (any values in empty slots).
+        chunks: ``[N, K, H, D]`` the stored chunks (any finite values in empty slots).
         ratios: ``[N, K]`` each chunk's ratio.
         elapsed: ``[N, K]`` progress since each chunk was issued; ``-inf``: no chunk.
 

@@ -12,18 +12,18 @@ import argparse
 import os
 import time
 
-os.environ.setdefault("MUJOCO_GL", "egl")  # before MuJoCo is imported
-
-import torch  # noqa: E402
+import torch
 
 SIZES = [(84, 84), (128, 128), (240, 320), (480, 640)]
 
 
-def steps_per_second(env, steps: int, act) -> float:
+def steps_per_second(env, steps: int, act, *, warmup: int = 5) -> float:
+    """Steps per second over ``steps`` steps, after ``warmup`` untimed ones."""
     env.set_seed(0)
     td = env.reset()
-    start = time.perf_counter()
-    for _ in range(steps):
+    for step in range(warmup + steps):
+        if step == warmup:
+            start = time.perf_counter()
         td = env.step(act(env, td))
         if td["next", "done"].item():
             td = env.reset()
@@ -51,7 +51,7 @@ def main() -> None:
             lambda env, td: td.set("action", td["observation"][:14]),
         ),
     }
-    print(f"steps={args.steps} MUJOCO_GL={os.environ['MUJOCO_GL']}")
+    print(f"steps={args.steps} MUJOCO_GL={os.environ.get('MUJOCO_GL')}")
     for name, (make, act) in simulators.items():
         state = steps_per_second(make(), args.steps, act)
         print(f"{name}: state only {state:8.1f} steps/s")
