@@ -57,7 +57,7 @@ def aggregate_step(
         oldest: the slot of the oldest chunk, the same for every env: the slots
             ``oldest, ..., K - 1, 0, ..., oldest - 1`` are in issue order (a ring buffer
             whose cursor is ``oldest``). Defaults to 0.
-        is_delta: ``[D]`` bool, the delta dims (None: none).
+        is_delta: ``[D]`` bool, the delta dims (None: none, which skips their work).
         speed_limits: ``([N], [N])`` the lowest and highest executed speed of each env.
 
     All floating inputs share one dtype (NTA uses float64).
@@ -99,7 +99,7 @@ def aggregate_step(
     # w_c B(k_c) D: the weight of every stored sample in the absolute action, [N, K, H]
     sample_weights = interpolation_matrix(index, horizon).mul_(weights.unsqueeze(-1))
     samples = chunks.reshape(num, slots * horizon, dims)
-    if is_delta is None or not is_delta.any():
+    if is_delta is None:  # the caller knows: is_delta.any() would sync every step
         return (sample_weights.view(num, 1, -1) @ samples).squeeze(-2), speed, covered
 
     step = speed.unsqueeze(-1) / ratios

@@ -162,10 +162,19 @@ def cosine_basis(times: torch.Tensor, n: int) -> torch.Tensor:
         ``B[..., i, k] = sqrt(2 / n) a_k cos(pi k (t_i + 0.5) / n)``; at integer
         times ``0..n-1`` it is the inverse DCT-II matrix.
     """
+    _check_times(times)
+    frequency, phase, scale = _basis_constants(int(n), times.dtype, times.device)
+    return scale * _cosines(times, frequency, phase)
+
+
+def _check_times(times: torch.Tensor) -> None:
     if not times.is_floating_point():
         raise TypeError(f"times must be floating point, got dtype {times.dtype}.")
-    frequency, phase, scale = _basis_constants(int(n), times.dtype, times.device)
-    return scale * torch.cos(torch.addcmul(phase, times.unsqueeze(-1), frequency))
+
+
+def _cosines(times: torch.Tensor, frequency: torch.Tensor, phase: torch.Tensor) -> torch.Tensor:
+    """``cos(pi k (t + 0.5) / n)`` ``[..., T, n]``, the basis without its scale."""
+    return torch.cos(torch.addcmul(phase, times.unsqueeze(-1), frequency))
 
 
 @functools.lru_cache(maxsize=64)
@@ -202,12 +211,11 @@ def path_interpolation_matrix(times: torch.Tensor, n: int) -> torch.Tensor:
 
 
 def _interpolate(times: torch.Tensor, n: int, *, path: bool) -> torch.Tensor:
-    if not times.is_floating_point():
-        raise TypeError(f"times must be floating point, got dtype {times.dtype}.")
+    _check_times(times)
     frequency, phase, operator = _interpolation_constants(int(n), path, times.dtype, times.device)
     # B(t) D as cos(pi k (t + 0.5) / n) @ (diag(sqrt(2 / n) a_k) D): three ops, because NTA
     # evaluates it at every control step, where each op's dispatch costs more than its maths
-    return torch.cos(torch.addcmul(phase, times.unsqueeze(-1), frequency)) @ operator
+    return _cosines(times, frequency, phase) @ operator
 
 
 @functools.lru_cache(maxsize=64)

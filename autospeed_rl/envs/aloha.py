@@ -15,7 +15,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
-from autospeed_rl.envs.cameras import PIXELS_KEY, CameraRenderer, camera_names
+from autospeed_rl.envs.cameras import CameraObservations
 
 __all__ = [
     "ALOHA_TASKS",
@@ -94,7 +94,7 @@ def observation_of(task_model, physics) -> np.ndarray:
     )
 
 
-class AlohaEnv(EnvBase):
+class AlohaEnv(CameraObservations, EnvBase):
     """ACT's bimanual ALOHA simulation tasks (gym_aloha's physics and rewards) as a TorchRL env.
 
     Two ViperX 300s arms under joint position control at 50 Hz (``DT = 0.02`` s, ten MuJoCo
@@ -243,13 +243,9 @@ class AlohaEnv(EnvBase):
             task=Unbounded(shape=(1,), dtype=torch.int64),
             success=Categorical(2, shape=(1,), dtype=torch.bool),
         )
-        self._cameras = None
-        if pixels:
-            self._cameras = CameraRenderer(
-                self.physics.model.ptr, self.physics.data.ptr, camera_names(camera), size
-            )
-            observation[PIXELS_KEY] = self._cameras.spec()
         self.observation_spec = observation
+        if pixels:
+            self._add_cameras(self.physics.model.ptr, self.physics.data.ptr, camera, size)
         self.reward_spec = Unbounded(shape=(1,))
         self.full_done_spec = Composite(
             done=Categorical(2, shape=(1,), dtype=torch.bool),
@@ -268,16 +264,7 @@ class AlohaEnv(EnvBase):
             "task": torch.tensor([self.task_id]),
             "success": torch.tensor([success]),
         }
-        if self._cameras is not None:
-            values[PIXELS_KEY] = self._cameras.render()
-        return values
-
-    def close(self, *, raise_if_closed: bool = True) -> None:
-        """Also frees the cameras' OpenGL context."""
-        if self._cameras is not None:
-            self._cameras.close()
-            self._cameras = None
-        super().close(raise_if_closed=raise_if_closed)
+        return {**values, **self._images()}
 
     def _reset(self, tensordict: TensorDictBase | None, **kwargs) -> TensorDictBase:
         from gym_aloha.tasks.sim import BOX_POSE

@@ -8,18 +8,10 @@ from collections.abc import Sequence
 import torch
 from torchrl.data import Bounded, Composite
 
-__all__ = ["PIXELS_KEY", "CameraRenderer", "camera_names"]
+__all__ = ["PIXELS_KEY", "CameraObservations", "CameraRenderer"]
 
 #: The observation entry that holds one image per camera: ``("pixels", camera)``.
 PIXELS_KEY = "pixels"
-
-
-def camera_names(camera: str | Sequence[str]) -> tuple[str, ...]:
-    """One camera name or several, as a tuple (a name is not split into letters)."""
-    names = (camera,) if isinstance(camera, str) else tuple(camera)
-    if not names or len(set(names)) != len(names):
-        raise ValueError(f"camera must name one or more distinct cameras, got {camera!r}.")
-    return names
 
 
 class CameraRenderer:
@@ -33,7 +25,7 @@ class CameraRenderer:
     Args:
         model: the ``mujoco.MjModel``.
         data: its ``mujoco.MjData`` (read at each render).
-        cameras: the camera names (in the model's XML).
+        cameras: a camera name or several (in the model's XML).
         size: ``(height, width)``; at most the model's offscreen buffer
             (``<visual><global offheight offwidth>``, 480 x 640 by default).
 
@@ -48,9 +40,12 @@ class CameraRenderer:
         torch.Size([3, 24, 32])
     """
 
-    def __init__(self, model, data, cameras: Sequence[str], size: tuple[int, int]) -> None:
+    def __init__(self, model, data, cameras: str | Sequence[str], size: tuple[int, int]) -> None:
         import mujoco
 
+        names = (cameras,) if isinstance(cameras, str) else tuple(cameras)
+        if not names or len(set(names)) != len(names):
+            raise ValueError(f"camera must name one or more distinct cameras, got {cameras!r}.")
         height, width = (int(s) for s in size)
         limit = (model.vis.global_.offheight, model.vis.global_.offwidth)
         if not (0 < height <= limit[0] and 0 < width <= limit[1]):
@@ -59,7 +54,7 @@ class CameraRenderer:
                 f"got {tuple(size)}."
             )
         known = [mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_CAMERA, i) for i in range(model.ncam)]
-        unknown = [name for name in cameras if name not in known]
+        unknown = [name for name in names if name not in known]
         if unknown:
             raise ValueError(f"no camera {unknown} in the model; its cameras: {known}.")
         try:
@@ -71,7 +66,7 @@ class CameraRenderer:
                 "machine without a display set MUJOCO_GL=egl (or osmesa) before importing "
                 "MuJoCo."
             ) from error
-        self.data, self.cameras, self.size = data, tuple(cameras), (height, width)
+        self.data, self.cameras, self.size = data, names, (height, width)
 
     def spec(self) -> Composite:
         """``Composite`` of one uint8 ``[3, h, w]`` image per camera."""
@@ -91,3 +86,29 @@ class CameraRenderer:
 
     def close(self) -> None:
         self._renderer.close()
+
+
+class CameraObservations:
+    """A MuJoCo :class:`~torchrl.envs.EnvBase`'s optional camera images, as a mixin.
+
+    :meth:`_add_cameras` (after the observation spec is set) adds ``("pixels", camera)`` to
+    it, :meth:`_images` is the entry of each reset and step (empty without cameras), and
+    :meth:`close` frees the GL context.
+    """
+
+    _cameras: CameraRenderer | None = None
+
+    def _add_cameras(self, model, data, camera: str | Sequence[str], size: tuple[int, int]):
+        self._cameras = CameraRenderer(model, data, camera, size)
+        self.observation_spec[PIXELS_KEY] = self._cameras.spec()
+
+    def _images(self) -> dict:
+        """``{"pixels": {camera: [3, h, w]}}`` of the current state, or nothing."""
+        return {} if self._cameras is None else {PIXELS_KEY: self._cameras.render()}
+
+    def close(self, *, raise_if_closed: bool = True) -> None:
+        """Also frees the cameras' OpenGL context."""
+        if self._cameras is not None:
+            self._cameras.close()
+            self._cameras = None
+        super().close(raise_if_closed=raise_if_closed)

@@ -10,7 +10,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
-from autospeed_rl.envs.cameras import PIXELS_KEY, CameraRenderer, camera_names
+from autospeed_rl.envs.cameras import CameraObservations
 
 __all__ = [
     "FREE_RADIUS",
@@ -46,7 +46,7 @@ LIFT_HEIGHT = 0.01
 FREE_RADIUS = 0.10
 
 
-class MetaWorldEnv(EnvBase):
+class MetaWorldEnv(CameraObservations, EnvBase):
     """A Meta-World v3 task (``gymnasium.make("Meta-World/MT1", ...)``) as a TorchRL env.
 
     - ``"observation"`` ``[39]`` float32: hand position, gripper opening, object poses, the
@@ -148,13 +148,8 @@ class MetaWorldEnv(EnvBase):
             terminated=Categorical(2, shape=(1,), dtype=torch.bool),
             truncated=Categorical(2, shape=(1,), dtype=torch.bool),
         )
-        self._cameras = None
         if pixels:
-            simulation = self.unwrapped
-            self._cameras = CameraRenderer(
-                simulation.model, simulation.data, camera_names(camera), size
-            )
-            self.observation_spec[PIXELS_KEY] = self._cameras.spec()
+            self._add_cameras(self.unwrapped.model, self.unwrapped.data, camera, size)
 
     @property
     def unwrapped(self):
@@ -207,17 +202,6 @@ class MetaWorldEnv(EnvBase):
             },
             batch_size=[],
         )
-
-    def close(self, *, raise_if_closed: bool = True) -> None:
-        """Also frees the cameras' OpenGL context."""
-        if self._cameras is not None:
-            self._cameras.close()
-            self._cameras = None
-        super().close(raise_if_closed=raise_if_closed)
-
-    def _images(self) -> dict:
-        """``{"pixels": {camera: [3, h, w]}}`` of the current state, or nothing."""
-        return {} if self._cameras is None else {PIXELS_KEY: self._cameras.render()}
 
 
 def hand_position(observation: np.ndarray | torch.Tensor):
