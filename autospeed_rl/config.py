@@ -19,8 +19,10 @@ from pathlib import Path
 from omegaconf import MISSING, DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
+from autospeed_rl.envs.cameras import RENDER_QUALITIES
 from autospeed_rl.errors import ERROR_SPACES
 from autospeed_rl.modules.factory import HEADS
+from autospeed_rl.modules.image_encoders import IMAGE_ENCODERS
 from autospeed_rl.modules.ratio_head import RATIO_RULES
 from autospeed_rl.spec import DEFAULT_HORIZON, DEFAULT_RATIOS
 
@@ -68,6 +70,12 @@ class DataConfig:
     pace_min: float = 0.15
     max_steps: int = 500
     oversample: int = 1
+    # the simulator's cameras whose frames are recorded, at image_size (height, width)
+    cameras: list[str] = field(default_factory=list)
+    image_size: list[int] | None = (
+        None  # null: the simulator's (Meta-World 84 x 84, ALOHA 480 x 640)
+    )
+    render_quality: str = "full"  # full | fast (no shadows, reflections, multisampling)
     contact_pace_max: float = 0.6  # ALOHA only
     free_pace_min: float = 0.7  # ALOHA only
 
@@ -86,6 +94,21 @@ class ACTConfig:
 
 
 @dataclass
+class ImageConfig:
+    """The camera encoder (:class:`~autospeed_rl.modules.CameraEncoder`) of a policy that
+    sees the dataset's cameras."""
+
+    # the recorded cameras the policy sees (null: every one the dataset has; []: none)
+    cameras: list[str] | None = None
+    encoder: str = "conv"  # conv (a small convnet) | resnet18
+    features: int = 64  # the conv encoder's features per camera (resnet18: 512)
+    # a state_dict file of the encoder to start from (torch.load(weights_only=True), e.g.
+    # torchvision's resnet18 weights saved where torchvision runs); null: random init
+    weights: str | None = None
+    shift: int = 0  # random-shift augmentation while training, in pixels (DrQ, BAKU: 4)
+
+
+@dataclass
 class ModelConfig:
     """The chunk policy (``head``: ``mlp`` | ``diffusion`` | ``flow`` | ``act``)."""
 
@@ -97,6 +120,7 @@ class ModelConfig:
     trunk_cells: list[int] = field(default_factory=lambda: [256])
     # half-open [start, stop) ranges of the state dims the policy reads (null: all)
     observation_ranges: list[list[int]] | None = None
+    image: ImageConfig = field(default_factory=ImageConfig)
     act: ACTConfig = field(default_factory=ACTConfig)
 
 
@@ -199,6 +223,8 @@ _CHOICES = {
     "env.name": ENVS,
     "data.source": DATA_SOURCES,
     "model.head": POLICY_HEADS,
+    "model.image.encoder": IMAGE_ENCODERS,
+    "data.render_quality": RENDER_QUALITIES,
     "autospeed.error_space": ERROR_SPACES,
     "execution.ratio_rule": RATIO_RULES,
     "demospeedup.proxy_head": ("flow", "diffusion"),
@@ -209,6 +235,7 @@ _AT_LEAST_ONE = (
     "data.max_steps",
     "data.oversample",
     "model.horizon",
+    "model.image.features",
     "train.steps",
     "train.batch_size",
     "eval.workers",
@@ -230,6 +257,11 @@ def check_config(cfg: DictConfig) -> None:
     for key in _AT_LEAST_ONE:
         if OmegaConf.select(cfg, key) < 1:
             raise ValueError(f"{key} must be >= 1, got {OmegaConf.select(cfg, key)}.")
+    if cfg.model.image.shift < 0:
+        raise ValueError(f"model.image.shift must be >= 0 pixels, got {cfg.model.image.shift}.")
+    size = cfg.data.image_size
+    if size is not None and (len(size) != 2 or min(size) < 1):
+        raise ValueError(f"data.image_size must be [height, width] >= 1 or null, got {list(size)}.")
     if not cfg.train.lr >= 0:
         raise ValueError(f"train.lr must be >= 0, got {cfg.train.lr}.")
     if not math.isfinite(cfg.autospeed.w):

@@ -30,3 +30,6 @@ PROGRESS_KEY: NestedKey = (AUTOSPEED_KEY, "progress")
 FEATURES_KEY: NestedKey = "features"
 #: ``[*B]`` or ``[*B, 1]`` integer task id of multi-task policies.
 TASK_KEY: NestedKey = "task"
+#: Camera frames, one entry per camera: ``(PIXELS_KEY, camera)`` uint8 ``[*B, 3, h, w]``,
+#: as the simulators return them and the demonstrations store them.
+PIXELS_KEY: NestedKey = "pixels"

@@ -12,6 +12,8 @@ vanilla): one code path with different settings, so that the comparison is fair.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import torch
 from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDict
@@ -22,14 +24,21 @@ from torchrl.envs.transforms import ActionChunkTransform, Transform
 from autospeed_rl.config import DATA_SOURCES, ENVS, METHODS
 from autospeed_rl.data import load_demonstrations
 from autospeed_rl.distributed import ShardSampler
-from autospeed_rl.keys import RATIO_KEY
-from autospeed_rl.modules import ACTChunkPolicy, RatioHead, make_chunk_policy
+from autospeed_rl.keys import PIXELS_KEY, RATIO_KEY
+from autospeed_rl.modules import (
+    ACTChunkPolicy,
+    CameraEncoder,
+    RatioHead,
+    image_stats,
+    make_chunk_policy,
+)
 from autospeed_rl.objectives import AutoSpeedLoss, AutoSpeedSchedule, ScoreCache
 from autospeed_rl.spec import SpeedSpec
 from autospeed_rl.transforms import NonlinearTemporalAggregation, SpeedCandidates, TemporalEnsemble
 
 __all__ = [
     "env_class",
+    "image_statistics",
     "episode_probes",
     "make_demonstrations",
     "make_eval_env",
@@ -40,6 +49,7 @@ __all__ = [
     "make_schedule",
     "make_training_buffer",
     "observation_dims",
+    "policy_cameras",
     "speed_spec",
 ]
 
@@ -103,22 +113,60 @@ def observation_dims(cfg: DictConfig, obs_dim: int) -> list[int] | None:
     return dims
 
 
+def policy_cameras(cfg: DictConfig, meta: dict) -> dict[str, list[int]]:
+    """``{camera: [h, w]}``: the recorded cameras (meta.json's ``cameras``) the policy sees,
+    ``model.image.cameras`` of them (null: all; ``[]``: none), in that order."""
+    recorded = meta.get("cameras", {})
+    chosen = cfg.model.image.cameras
+    if chosen is None:
+        return dict(recorded)
+    unknown = [name for name in chosen if name not in recorded]
+    if unknown or len(set(chosen)) != len(chosen):
+        raise ValueError(
+            f"model.image.cameras must be distinct cameras the dataset recorded "
+            f"({sorted(recorded) or 'none'}), got {list(chosen)}."
+        )
+    return {name: recorded[name] for name in chosen}
+
+
+def image_statistics(cfg: DictConfig, rows: TensorDict, meta: dict) -> dict:
+    """``{camera: (loc, scale)}`` of the frames of each camera the policy sees
+    (:func:`~autospeed_rl.modules.image_stats`), what :func:`make_policy` normalises by."""
+    return {name: image_stats(rows[PIXELS_KEY, name]) for name in policy_cameras(cfg, meta)}
+
+
 def make_policy(
-    cfg: DictConfig, meta: dict, spec: SpeedSpec, obs_loc=None, obs_scale=None
+    cfg: DictConfig, meta: dict, spec: SpeedSpec, obs_loc=None, obs_scale=None, camera_stats=None
 ) -> tuple[torch.nn.Module, RatioHead | None]:
     """The chunk policy of ``cfg.model`` and, for more than one ratio, its ratio head (of
     hidden sizes ``autospeed.ratio_cells``).
 
     ``model.head``: ``"mlp"``, ``"diffusion"`` or ``"flow"`` (a :class:`ChunkPolicy`), or
     ``"act"`` (an :class:`ACTChunkPolicy` of the sizes in ``model.act``). Either reads the
-    state dims of :func:`observation_dims`, normalised by ``obs_loc`` / ``obs_scale``.
+    state dims of :func:`observation_dims`, normalised by ``obs_loc`` / ``obs_scale``, and
+    the cameras of :func:`policy_cameras` through a
+    :class:`~autospeed_rl.modules.CameraEncoder` of ``model.image`` normalised by
+    ``camera_stats`` (:func:`image_statistics`). ``model.image.weights`` is not read here:
+    a new run loads it (``recipes/train.py``), a trained policy has its own weights.
     """
     obs_dims = observation_dims(cfg, meta["obs_dim"])
+    cameras = policy_cameras(cfg, meta)
+    camera_encoder = None
+    if cameras:
+        image = cfg.model.image
+        camera_encoder = CameraEncoder(
+            cameras,
+            backbone=image.encoder,
+            features=image.features,
+            shift=image.shift,
+            stats=camera_stats,
+        )
     shared = {
         "task_count": len(meta["tasks"]),
         "obs_loc": obs_loc,
         "obs_scale": obs_scale,
         "obs_dims": obs_dims,
+        "camera_encoder": camera_encoder,
     }
     if cfg.model.head == "act":
         policy = ACTChunkPolicy(
@@ -177,15 +225,22 @@ def make_loss(
 
 
 def make_training_buffer(
-    rows: TensorDict, spec: SpeedSpec, batch_size: int, *, rank: int = 0, world_size: int = 1
+    rows: TensorDict,
+    spec: SpeedSpec,
+    batch_size: int,
+    *,
+    cameras: Sequence[str] = (),
+    rank: int = 0,
+    world_size: int = 1,
 ) -> TensorDictReplayBuffer:
     """Demonstration steps with their future windows; sampling yields the M candidates.
 
     The windows are gathered once over the whole flat dataset: ``ActionChunkTransform``
     cuts them at the episode ends that ``("next", "done")`` marks, so no window crosses
-    into the next episode. Under data parallelism each of the ``world_size`` ranks samples
-    its share of every ``batch_size`` batch
-    (:class:`~autospeed_rl.distributed.ShardSampler`).
+    into the next episode. The frames of ``cameras`` are kept as the rows hold them
+    (memory-mapped by :func:`~autospeed_rl.data.load_demonstrations`): a batch reads its
+    own. Under data parallelism each of the ``world_size`` ranks samples its share of
+    every ``batch_size`` batch (:class:`~autospeed_rl.distributed.ShardSampler`).
     """
     if batch_size % world_size:
         raise ValueError(
@@ -198,6 +253,8 @@ def make_training_buffer(
     flat = rows.select(*kept, "action", ("next", "done")).unsqueeze(0)
     windowed = ActionChunkTransform(candidates.window_length)(flat).squeeze(0)
     data = windowed.select(*kept, ("vla_action", "chunk"), "action_is_pad").contiguous()
+    for name in cameras:  # after the copies above: the frames stay on disk
+        data.set((PIXELS_KEY, name), rows.get((PIXELS_KEY, name)))
     return TensorDictReplayBuffer(
         storage=TensorStorage(data),
         sampler=ShardSampler(rank, world_size),
@@ -250,6 +307,7 @@ def make_eval_env(cfg: DictConfig, meta: dict, task_id: int) -> tuple[EnvBase, d
     """
     cls, task = env_class(cfg), meta["tasks"][task_id]
     options = {"high_gain": cfg.env.high_gain} if cfg.env.name == "aloha" else {}
+    options.update(camera_options(cfg, meta))
     env = cls(task, task_id=task_id, max_steps=cfg.eval.max_steps, **options)
     obs_dim = env.observation_spec["observation"].shape[-1]
     if obs_dim != meta["obs_dim"] or cls.fps != meta["fps"]:
@@ -259,6 +317,28 @@ def make_eval_env(cfg: DictConfig, meta: dict, task_id: int) -> tuple[EnvBase, d
             f"(oversample={meta.get('oversample', 1)})."
         )
     return env, episode_probes(cls, task)
+
+
+def camera_options(cfg: DictConfig, meta: dict) -> dict:
+    """The simulator's keyword arguments that render the policy's cameras as the dataset's
+    frames were rendered: their size and meta.json's ``render_quality`` (none without
+    cameras)."""
+    cameras = policy_cameras(cfg, meta) if meta.get("cameras") else {}
+    if not cameras:
+        return {}
+    sizes = {tuple(size) for size in cameras.values()}
+    if len(sizes) != 1 or "render_quality" not in meta:
+        raise ValueError(
+            f"the policy sees the cameras {cameras}, which the simulator cannot render as "
+            "recorded: it renders its cameras at one size, and needs meta.json's "
+            f"render_quality (recorded: {meta.get('render_quality')!r})."
+        )
+    return {
+        "pixels": True,
+        "camera": list(cameras),
+        "size": sizes.pop(),
+        "render_quality": meta["render_quality"],
+    }
 
 
 def episode_probes(cls: type[EnvBase], task: str) -> dict:

@@ -31,6 +31,9 @@ DEFAULTS = {
     "ratios": list(DEFAULT_RATIOS),
     "min_length": None,  # null: that window's length
     "observation_columns": ["observation.state"],  # lerobot
+    "cameras": [],  # lerobot: video features decoded into frames, e.g. [observation.images.top]
+    "image_size": None,  # lerobot: [height, width] of the frames (null: as recorded)
+    "video_tolerance_s": 1e-4,  # lerobot: the largest timestamp-to-frame distance
     "observation_keys": ["qpos", "qvel"],  # act_hdf5
     "fps": 50,  # act_hdf5 (LeRobot records its own)
     "task": None,  # act_hdf5: the task's name (null: the folder's)
@@ -66,7 +69,13 @@ with warnings.catch_warnings(record=True) as assumed:
     warnings.simplefilter("always")
     if args.format == "lerobot":
         out = import_lerobot(
-            args.src, cfg.out_dir, settings, observation_columns=list(cfg.observation_columns)
+            args.src,
+            cfg.out_dir,
+            settings,
+            observation_columns=list(cfg.observation_columns),
+            cameras=list(cfg.cameras),
+            image_size=as_tuple(cfg.image_size),
+            tolerance_s=cfg.video_tolerance_s,
         )
     else:
         out = import_act_hdf5(
@@ -86,5 +95,6 @@ print(
     f"{out}: {meta.episodes} episodes, {meta.steps} steps at {meta.fps} Hz "
     f"(oversample {meta.oversample}), observation {meta.obs_dim} dims, "
     f"action {meta.action_dim} dims {list(meta.action_kinds)}, "
-    f"bounds from {meta.action_bounds_from}, tasks {list(meta.tasks)}"
+    f"bounds from {meta.action_bounds_from}, tasks {list(meta.tasks)}, cameras "
+    f"{dict(meta.cameras) or 'none'}"
 )

@@ -40,15 +40,17 @@ from autospeed_rl.distributed import (
 )
 from autospeed_rl.locks import acquire_folder_lock
 from autospeed_rl.makers import (
+    image_statistics,
     make_demonstrations,
     make_loss,
     make_optimizer,
     make_policy,
     make_schedule,
     make_training_buffer,
+    policy_cameras,
     speed_spec,
 )
-from autospeed_rl.modules import observation_stats
+from autospeed_rl.modules import load_backbone_weights, observation_stats
 
 # ---- config ----------------------------------------------------------------------------
 cfg = load_config(description=__doc__.splitlines()[0])
@@ -69,8 +71,9 @@ with rank_zero_first():  # rank 0 collects them if they are not there; the other
     rows, meta = make_demonstrations(cfg)
 spec = speed_spec(cfg, meta, method)
 try:
+    cameras = policy_cameras(cfg, meta)  # what the policy sees of the recorded cameras
     buffer = make_training_buffer(
-        rows, spec, cfg.train.batch_size, rank=rank, world_size=world_size
+        rows, spec, cfg.train.batch_size, cameras=cameras, rank=rank, world_size=world_size
     )
 except ValueError as error:
     raise SystemExit(str(error)) from None
@@ -78,7 +81,7 @@ except ValueError as error:
 # ---- policy, ratio head, loss, optimiser, schedule -----------------------------------------
 torch.manual_seed(cfg.seed)
 loc, scale = observation_stats(rows["observation"])
-policy, ratio_head = make_policy(cfg, meta, spec, loc, scale)
+policy, ratio_head = make_policy(cfg, meta, spec, loc, scale, image_statistics(cfg, rows, meta))
 loss_fn = make_loss(cfg, policy, ratio_head, spec, num_rows=len(buffer))
 optimizer = make_optimizer(cfg, loss_fn)
 schedule = make_schedule(cfg, policy, spec)
@@ -128,6 +131,13 @@ elif cfg.train.init_from:
             f"train.init_from={cfg.train.init_from}: its policy does not match this "
             f"config's (model.*): {str(error).splitlines()[0]}"
         ) from None
+elif cfg.model.image.weights is not None:  # a pretrained image encoder
+    if not cameras:
+        raise SystemExit("model.image.weights is set, but the policy sees no camera.")
+    try:
+        load_backbone_weights(policy.camera_encoder.backbone, cfg.model.image.weights)
+    except (OSError, ValueError) as error:
+        raise SystemExit(str(error)) from None
 
 # ---- the loop ------------------------------------------------------------------------------
 logger = CSVLogger(exp_name=method, log_dir=str(run_dir / "logs")) if writer else None

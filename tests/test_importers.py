@@ -17,6 +17,7 @@ from autospeed_rl.data import load_demonstrations  # noqa: E402
 from autospeed_rl.data.act_hdf5 import import_act_hdf5  # noqa: E402
 from autospeed_rl.data.importing import ImportSettings  # noqa: E402
 from autospeed_rl.data.lerobot import export_lerobot, import_lerobot  # noqa: E402
+from autospeed_rl.data.video import resize_frames  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 QUICK_CONFIG = ROOT / "recipes/configs/metaworld_quick.yaml"
@@ -41,8 +42,33 @@ def list_column(values):
     return pa.array(list(values.astype(np.float32)), type=pa.list_(pa.float32()))
 
 
-def write_lerobot_v3(root, episodes, *, files=2, fps=30, stats=True):
-    """A LeRobot v3.0 folder with the real layout, episodes spread over ``files`` data files."""
+def synthetic_frames(length, seed, size=(48, 64)):
+    """Smooth frames ``[L, 3, h, w]`` uint8 whose brightness steps by 3 a frame (each frame
+    its own), on a soft pattern of its episode."""
+    y, x = np.mgrid[0 : size[0], 0 : size[1]]
+    pattern = 15 * np.sin(2 * np.pi * (x / size[1] + y / size[0] + seed / 7))
+    levels = 20 + 3 * np.arange(length)[:, None, None, None] + 10 * np.arange(3)[:, None, None]
+    return np.clip(levels + pattern, 0, 255).round().astype(np.uint8)
+
+
+def encode(path, frames, fps, codec="libsvtav1"):
+    """Frames ``[T, 3, h, w]`` into a video, with PyAV as LeRobot's encoder writes it."""
+    import av
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with av.open(str(path), "w") as container:
+        stream = container.add_stream(codec, rate=fps, options={"crf": "20", "g": "2"})
+        stream.height, stream.width, stream.pix_fmt = frames.shape[2], frames.shape[3], "yuv420p"
+        for image in frames:
+            frame = av.VideoFrame.from_ndarray(image.transpose(1, 2, 0).copy(), format="rgb24")
+            container.mux(stream.encode(frame))
+        container.mux(stream.encode())
+
+
+def write_lerobot_v3(root, episodes, *, files=2, fps=30, stats=True, videos=False):
+    """A LeRobot v3.0 folder with the real layout, episodes spread over ``files`` data files;
+    with ``videos``, the camera ``observation.images.top`` as one video per data file (its
+    episodes' :func:`synthetic_frames`, one after the other)."""
     root.mkdir(parents=True)
     features = {
         "observation.state": {"dtype": "float32", "shape": [STATE], "names": None},
@@ -62,6 +88,7 @@ def write_lerobot_v3(root, episodes, *, files=2, fps=30, stats=True):
         "total_frames": sum(len(e[2]) for e in episodes),
         "fps": fps,
         "data_path": "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet",
+        "video_path": "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4",
         "features": features,
     }
     (root / "meta").mkdir()
@@ -70,9 +97,18 @@ def write_lerobot_v3(root, episodes, *, files=2, fps=30, stats=True):
     groups = np.array_split(np.arange(len(episodes)), files)
     for file_index, group in enumerate(groups):
         columns = {name: [] for name in ("state", "env", "action", "frame", "episode", "task")}
+        in_file = 0  # frames of the video before this episode's
         for e in group:
             state, env, action, task = episodes[e]
             length = len(action)
+            if videos:
+                records_video = {
+                    "videos/observation.images.top/chunk_index": 0,
+                    "videos/observation.images.top/file_index": file_index,
+                    "videos/observation.images.top/from_timestamp": in_file / fps,
+                    "videos/observation.images.top/to_timestamp": (in_file + length) / fps,
+                }
+                in_file += length
             columns["state"].append(state)
             columns["env"].append(env)
             columns["action"].append(action)
@@ -88,6 +124,7 @@ def write_lerobot_v3(root, episodes, *, files=2, fps=30, stats=True):
                     "data/file_index": file_index,
                     "dataset_from_index": index,
                     "dataset_to_index": index + length,
+                    **(records_video if videos else {}),
                 }
             )
             index += length
@@ -108,6 +145,10 @@ def write_lerobot_v3(root, episodes, *, files=2, fps=30, stats=True):
         path = root / f"data/chunk-000/file-{file_index:03d}.parquet"
         path.parent.mkdir(parents=True, exist_ok=True)
         pq.write_table(table, path)
+        if videos:
+            frames = np.concatenate([synthetic_frames(len(episodes[e][2]), e) for e in group])
+            video = f"videos/observation.images.top/chunk-000/file-{file_index:03d}.mp4"
+            encode(root / video, frames, fps)
     (root / "meta/episodes/chunk-000").mkdir(parents=True)
     pq.write_table(pa.Table.from_pylist(records), root / "meta/episodes/chunk-000/file-000.parquet")
     # pandas keeps LeRobot's task strings as the table index: "__index_level_0__"
@@ -288,6 +329,120 @@ def test_metaworld_round_trip_through_lerobot(tmp_path):
         torch.testing.assert_close(after[key], before[key], rtol=0, atol=0)
     for key in ("tasks", "fps", "delta_dims", "episodes", "steps", "obs_dim"):
         assert meta_after[key] == meta_before[key], key
+
+
+# ---- camera streams -------------------------------------------------------------------------
+
+
+def assert_frames_match(imported, expected):
+    """Within the codec's error, and frame-accurate: each imported frame nearest its own."""
+    imported, expected = imported.astype(np.float64), expected.astype(np.float64)
+    error = np.abs(imported - expected).mean((1, 2, 3))
+    assert error.max() < 3.0, error.max()  # of 255
+    distance = np.abs(imported[:, None] - expected[None]).mean((2, 3, 4))
+    assert (distance.argmin(1) == np.arange(len(expected))).all()
+
+
+def test_lerobot_v3_video_import_decodes_each_step_frame(tmp_path):
+    pytest.importorskip("av")
+    episodes = make_episodes([40, 37, 45])
+    src = write_lerobot_v3(tmp_path / "lerobot", episodes, videos=True)
+    out = import_lerobot(src, tmp_path / "data", DECLARED, cameras=["observation.images.top"])
+    rows, meta = load_demonstrations(out)
+    assert meta["cameras"] == {"top": [48, 64]} and meta["skipped_features"] == []
+    assert meta["video_features"] == {"top": "observation.images.top"}
+    assert_rows_match(rows, episodes, lambda e: e[0], task_ids=[0, 1])
+    for e in range(3):  # the second data file's video starts with episode 2
+        assert_frames_match(
+            rows["pixels", "top"][rows["episode"] == e].numpy(),
+            synthetic_frames(len(episodes[e][2]), e),
+        )
+    small, _ = load_demonstrations(
+        import_lerobot(
+            src,
+            tmp_path / "small",
+            DECLARED,
+            cameras=["observation.images.top"],
+            image_size=(24, 32),
+        )
+    )
+    expected = resize_frames(synthetic_frames(40, 0), (24, 32))
+    assert small["pixels", "top"].shape == (122, 3, 24, 32)
+    assert_frames_match(small["pixels", "top"][small["episode"] == 0].numpy(), expected)
+
+
+def test_video_and_data_out_of_step_is_an_error_naming_the_frame(tmp_path):
+    pytest.importorskip("av")
+    src = write_lerobot_v3(tmp_path / "lerobot", make_episodes([40, 37]), videos=True)
+    path = src / "meta/episodes/chunk-000/file-000.parquet"
+    table = pq.read_table(path).to_pylist()
+    table[1]["videos/observation.images.top/from_timestamp"] += 0.5 / 30  # half a frame late
+    pq.write_table(pa.Table.from_pylist(table), path)
+    with pytest.raises(ValueError, match=r"file-001.mp4: no frame within 0.0001 s of timestamp"):
+        import_lerobot(src, tmp_path / "data", DECLARED, cameras=["observation.images.top"])
+    assert_nothing_written(tmp_path / "data")
+    with pytest.raises(
+        ValueError, match="cameras must name video features, but 'observation.state'"
+    ):
+        import_lerobot(src, tmp_path / "data", DECLARED, cameras=["observation.state"])
+
+
+def test_frames_round_trip_through_lerobot_video_and_train(tmp_path):
+    pytest.importorskip("av")
+    from tensordict import TensorDict
+
+    from autospeed_rl.data import write_demonstrations
+
+    lengths = [40, 44, 38]
+    frames = np.concatenate([synthetic_frames(n, e, size=(32, 32)) for e, n in enumerate(lengths)])
+    episode = np.concatenate([np.full(n, e) for e, n in enumerate(lengths)])
+    done = np.zeros((sum(lengths), 1), dtype=bool)
+    done[np.cumsum(lengths) - 1] = True
+    state = np.concatenate([e[0] for e in make_episodes(lengths)])
+    action = np.concatenate([e[2] for e in make_episodes(lengths)])
+    rows = TensorDict(
+        {
+            "observation": torch.as_tensor(state),
+            "action": torch.as_tensor(action),
+            "task": torch.zeros(len(episode), 1, dtype=torch.long),
+            "episode": torch.as_tensor(episode),
+            "step": torch.as_tensor(np.concatenate([np.arange(n) for n in lengths])),
+            ("next", "done"): torch.as_tensor(done),
+            ("pixels", "top"): torch.as_tensor(frames),
+        },
+        batch_size=[len(episode)],
+    )
+    meta = {"source": "test", "fps": 20, "tasks": ["t"], "action_kinds": ["absolute"] * 4}
+    meta |= {"action_low": [-1.0] * 4, "action_high": [1.0] * 4}
+    write_demonstrations(rows, meta, tmp_path / "collected")
+    exported = export_lerobot(
+        tmp_path / "collected",
+        tmp_path / "lerobot",
+        episodes_per_file=2,
+        video_options={"crf": "20"},
+    )
+    info = json.loads((exported / "meta/info.json").read_text())
+    assert info["features"]["observation.images.top"]["shape"] == [32, 32, 3]
+    assert info["features"]["observation.images.top"]["info"]["video.codec"] == "av1"
+    assert len(list((exported / "videos").rglob("file-*.mp4"))) == 2
+    imported = import_lerobot(
+        exported, tmp_path / "data", DECLARED, cameras=["observation.images.top"]
+    )
+    after, _ = load_demonstrations(imported)
+    assert_frames_match(after["pixels", "top"].numpy(), frames)
+
+    overrides = ["train.steps=4", "train.batch_size=16", "train.checkpoint_every=2"]
+    overrides += ["model.horizon=8", "model.image.features=8", "model.image.shift=2"]
+    result = train_py(imported, tmp_path / "run", "method=autospeed", *overrides)
+    assert result.returncode == 0, result.stderr[-3000:]
+    state = torch.load(tmp_path / "run/autospeed/checkpoint.pt", weights_only=True)
+    assert "camera_encoder.backbone.project.0.weight" in state["policy"]
+    torch.testing.assert_close(
+        state["policy"]["camera_encoder.image_loc"][0],
+        torch.as_tensor(frames / 255.0).mean((0, 2, 3)).float(),
+        atol=0.01,
+        rtol=0,
+    )
 
 
 # ---- bad input -------------------------------------------------------------------------------

@@ -40,9 +40,17 @@ import numpy as np
 import torch
 from tensordict import TensorDict
 
-from autospeed_rl.data.scripted import collect_successes
+from autospeed_rl.data.scripted import (
+    camera_meta,
+    camera_options,
+    camera_settings,
+    check_cameras,
+    collect_successes,
+    image_size_of,
+)
 from autospeed_rl.data.storage import reuse_collection, write_demonstrations
 from autospeed_rl.envs.aloha import ALOHA_TASKS, AlohaEnv, sample_object_poses
+from autospeed_rl.keys import PIXELS_KEY
 from autospeed_rl.locks import folder_lock
 
 __all__ = [
@@ -88,7 +96,11 @@ SCHEDULES = {
 
 @dataclass(frozen=True)
 class AlohaDemoSettings:
-    """Everything that determines an ALOHA demonstration set (equal settings reuse it)."""
+    """Everything that determines an ALOHA demonstration set (equal settings reuse it).
+
+    ``cameras`` (none by default) are recorded at ``image_size`` and ``render_quality``
+    (:class:`~autospeed_rl.envs.cameras.CameraRenderer`).
+    """
 
     tasks: tuple[str, ...]
     num_demos: int = 50
@@ -99,8 +111,12 @@ class AlohaDemoSettings:
     seed: int = 0
     max_steps: int = 400
     oversample: int = 1
+    cameras: tuple[str, ...] = ()
+    image_size: tuple[int, int] = (480, 640)
+    render_quality: str = "full"
 
     def __post_init__(self) -> None:
+        check_cameras(self.cameras, self.image_size, self.render_quality)
         unknown = [task for task in self.tasks if task not in ALOHA_TASKS]
         if unknown:
             raise ValueError(f"unknown ALOHA tasks {unknown}; choose among {ALOHA_TASKS}.")
@@ -121,7 +137,7 @@ class AlohaDemoSettings:
 
     def to_dict(self) -> dict:
         """The settings as recorded in meta.json."""
-        return {**asdict(self), "tasks": list(self.tasks)}
+        return camera_settings({**asdict(self), "tasks": list(self.tasks)})
 
     @classmethod
     def from_config(cls, cfg) -> AlohaDemoSettings:
@@ -136,6 +152,9 @@ class AlohaDemoSettings:
             seed=cfg.seed,
             max_steps=cfg.data.max_steps,
             oversample=cfg.data.oversample,
+            cameras=tuple(cfg.data.cameras),
+            render_quality=cfg.data.render_quality,
+            **image_size_of(cfg),
         )
 
 
@@ -348,13 +367,20 @@ def record_episode(
     actions, expert = expert_joint_trajectory(task, seed, paces, ee_physics, ee_task)
     horizon = math.ceil(settings.max_steps * expert.length / SCHEDULES[task][0][-1])
     env = AlohaEnv(
-        task, max_steps=horizon, end_on_success=False, task_id=task_id, high_gain=high_gain
+        task,
+        max_steps=horizon,
+        end_on_success=False,
+        task_id=task_id,
+        high_gain=high_gain,
+        **camera_options(settings),
     )
     env.set_seed(seed)
     td = env.reset()
-    observations, successes, first = [], [], None
+    observations, frames, successes, first = [], [], [], None
     for step in range(min(horizon, len(actions))):
         observations.append(td["observation"])
+        if settings.cameras:
+            frames.append(td[PIXELS_KEY])
         td["action"] = torch.as_tensor(actions[step], dtype=torch.float32)
         td = env.step(td)
         successes.append(bool(td["next", "success"]))
@@ -363,14 +389,17 @@ def record_episode(
         if first is not None and step >= first + SUCCESS_HOLD:
             break
         td = td["next"]
+    env.close()
     if first is None:
         return None
     length = len(observations)
     done = torch.zeros(length, 1, dtype=torch.bool)
     done[-1] = True
     segments = [expert.segment(step) for step in range(length)]
+    images = {PIXELS_KEY: torch.stack(frames)} if frames else {}
     return TensorDict(
         {
+            **images,
             "observation": torch.stack(observations),
             "action": torch.as_tensor(actions[:length], dtype=torch.float32),
             "task": torch.full((length, 1), task_id),
@@ -396,8 +425,10 @@ def collect_aloha(
     :class:`AlohaEnv`), ``action`` [14] (absolute joint targets), ``task`` [1], ``episode``,
     ``step``, ``seed`` (the episode's placement seed: ``set_seed(seed)`` then ``reset()``
     recreates it), ``segment``, ``stage``, ``pace``, ``horizon`` (the episode's step limit),
-    ``("next", "done")`` [1] (True on each episode's last step) and ``("next", "success")``
-    [1]. ``out_dir/meta.json`` holds the settings, ``attempts`` and ``successes`` per task,
+    ``("next", "done")`` [1] (True on each episode's last step), ``("next", "success")``
+    [1] and, for each of ``settings.cameras``, its frame ``("pixels", camera)`` uint8
+    [3, h, w] at ``settings.image_size``.
+    ``out_dir/meta.json`` holds the settings, ``attempts`` and ``successes`` per task,
     the action kinds and bounds (the joint ranges, grippers ``[0, 1]``), ``fps`` 50 and
     ``max_episode_steps``. A task whose expert cannot reach ``num_demos`` successes in
     ``MAX_ATTEMPTS_PER_DEMO num_demos`` attempts (:mod:`~autospeed_rl.data.scripted`) is an
@@ -427,6 +458,7 @@ def collect_aloha(
             "action_high": spec.space.high.tolist(),
             "fps": AlohaEnv.fps * settings.oversample,
             "oversample": settings.oversample,
+            **camera_meta(settings),
             "max_episode_steps": int(data["horizon"].max()),
         }
         return write_demonstrations(data, meta, out_dir)

@@ -10,7 +10,7 @@ from __future__ import annotations
 import math
 import warnings
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -24,6 +24,7 @@ from autospeed_rl.data.storage import (
     episode_ends,
     write_demonstrations,
 )
+from autospeed_rl.keys import PIXELS_KEY
 from autospeed_rl.locks import folder_lock
 from autospeed_rl.retiming import window_length
 from autospeed_rl.spec import DEFAULT_HORIZON, DEFAULT_RATIOS
@@ -40,12 +41,15 @@ class RecordedEpisode:
         observation: ``[L, obs_dim]`` the numeric observation columns, concatenated.
         action: ``[L, action_dim]``.
         task: the index of its task in the dataset's task list.
+        frames: ``{camera: [L, 3, h, w]}`` uint8, each camera's frame at each step (every
+            episode the same cameras at the same size).
     """
 
     source: str
     observation: np.ndarray
     action: np.ndarray
     task: int = 0
+    frames: dict[str, np.ndarray] = field(default_factory=dict)
 
 
 @dataclass(frozen=True)
@@ -115,6 +119,10 @@ def write_imported(
                 "episode": torch.full((length,), index),
                 "step": torch.arange(length),
                 ("next", "done"): episode_ends([length]),
+                **{
+                    (PIXELS_KEY, name): torch.as_tensor(images)
+                    for name, images in episode.frames.items()
+                },
             },
             batch_size=[length],
         )
@@ -135,7 +143,7 @@ def write_imported(
 
 def _check_episodes(episodes: Sequence[RecordedEpisode], min_length: int) -> int:
     """The action dim, once every episode is checked: shapes, lengths, finite values."""
-    action_dim = obs_dim = None
+    action_dim = obs_dim = cameras = None
     for episode in episodes:
         action, observation = episode.action, episode.observation
         if action.ndim != 2 or observation.ndim != 2:
@@ -160,6 +168,28 @@ def _check_episodes(episodes: Sequence[RecordedEpisode], min_length: int) -> int
                 f"{episode.source}: action dim {action.shape[1]} and observation dim "
                 f"{observation.shape[1]} differ from the first episode's {action_dim} and "
                 f"{obs_dim}."
+            )
+        sizes = {name: images.shape for name, images in episode.frames.items()}
+        for name, images in episode.frames.items():
+            if (
+                images.dtype != np.uint8
+                or images.ndim != 4
+                or images.shape[:2]
+                != (
+                    action.shape[0],
+                    3,
+                )
+            ):
+                raise ValueError(
+                    f"{episode.source}: the frames of {name!r} must be uint8 "
+                    f"[{action.shape[0]}, 3, h, w], got {images.dtype} {images.shape}."
+                )
+        if cameras is None:
+            cameras = {name: shape[2:] for name, shape in sizes.items()}
+        elif {name: shape[2:] for name, shape in sizes.items()} != cameras:
+            raise ValueError(
+                f"{episode.source}: its cameras {sorted(sizes)} (or their sizes) differ from "
+                f"the first episode's {cameras}."
             )
         for name, values in (("action", action), ("observation", observation)):
             bad = ~np.isfinite(values)

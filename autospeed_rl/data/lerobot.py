@@ -8,11 +8,16 @@ A LeRobot v3.0 dataset is laid out as::
     meta/episodes/chunk-*/file-*.parquet    episode_index, length, tasks, ...
     data/chunk-*/file-*.parquet             one row per frame: action, observation.state,
                                             episode_index, frame_index, task_index, ...
-    videos/<camera>/chunk-*/file-*.mp4      camera streams (skipped here)
+    videos/<camera>/chunk-*/file-*.mp4      camera streams: several episodes a file, each
+                                            from its ``videos/<camera>/from_timestamp`` in
+                                            the episode metadata
 
 v2.1 differs in its metadata (``meta/episodes.jsonl``, ``meta/tasks.jsonl``) and keeps one
-data file per episode (``data/chunk-*/episode_*.parquet``). Column names follow LeRobot's
-(``observation.state``, ...); :func:`export_lerobot` writes v3.0 the same way.
+data file and one video per episode (``data/chunk-*/episode_*.parquet``, ``video_path`` in
+``info.json``). Column names follow LeRobot's (``observation.state``,
+``observation.images.<camera>``, ...); :func:`export_lerobot` writes v3.0 the same way.
+Video features are decoded with PyAV (:mod:`autospeed_rl.data.video`), frame by frame at
+the data's timestamps, into ``("pixels", <camera>)`` frames.
 """
 
 from __future__ import annotations
@@ -23,14 +28,26 @@ from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
+import torch
 
 from autospeed_rl.data.importing import ImportSettings, RecordedEpisode, write_imported
 from autospeed_rl.data.storage import load_demonstrations, read_json, staged
+from autospeed_rl.data.video import read_video_frames, write_video
+from autospeed_rl.keys import PIXELS_KEY
 
-__all__ = ["export_lerobot", "import_lerobot", "is_lerobot_dataset"]
+__all__ = ["camera_name", "export_lerobot", "import_lerobot", "is_lerobot_dataset"]
 
 _INDEX_COLUMNS = ("episode_index", "frame_index", "task_index")
 _CAMERA_DTYPES = ("video", "image")
+#: LeRobot's prefix of camera features: ``observation.images.top`` is camera ``top`` here.
+_CAMERA_PREFIX = "observation.images."
+#: The video encoding of :func:`export_lerobot`: LeRobot's defaults.
+VIDEO_CODEC, VIDEO_OPTIONS = "libsvtav1", {"crf": "30", "g": "2"}
+
+
+def camera_name(feature: str) -> str:
+    """The camera of a LeRobot camera feature: ``observation.images.top`` -> ``top``."""
+    return feature.removeprefix(_CAMERA_PREFIX)
 
 
 def is_lerobot_dataset(path: Path) -> bool:
@@ -44,19 +61,28 @@ def import_lerobot(
     settings: ImportSettings | None = None,
     *,
     observation_columns: Sequence[str] = ("observation.state",),
+    cameras: Sequence[str] = (),
+    image_size: Sequence[int] | None = None,
+    tolerance_s: float = 1e-4,
 ) -> Path:
     """Imports the LeRobot dataset in folder ``src`` into ``out_dir`` (see the module doc).
 
-    ``observation_columns`` are concatenated, in order, into ``"observation"``; camera
-    features (dtype ``video`` or ``image``) are not decoded and are listed in
-    ``meta.json``'s ``skipped_features``. Actions default to absolute (LeRobot's robots
-    record joint or end-effector positions). Bounds come from ``meta/stats.json`` unless
-    ``settings`` gives them. Returns ``out_dir``.
+    ``observation_columns`` are concatenated, in order, into ``"observation"``. The video
+    features named in ``cameras`` (``"observation.images.top"``, ...) are decoded into
+    ``("pixels", "top")`` uint8 ``[3, h, w]`` frames, resized to ``image_size`` (None: as
+    recorded): each step takes the frame at its ``timestamp`` (plus its episode's
+    ``from_timestamp`` in a v3.0 video file), within ``tolerance_s`` (LeRobot's default).
+    The frames are decoded into memory before they are written. The other camera
+    features (dtype ``video`` or ``image``) are listed in ``meta.json``'s
+    ``skipped_features``. Actions default to absolute (LeRobot's robots record joint or
+    end-effector positions). Bounds come from ``meta/stats.json`` unless ``settings``
+    gives them. Returns ``out_dir``.
 
     Raises:
         FileNotFoundError, ValueError: a missing or malformed ``info.json``, a data file
             without a needed column, episode lengths that disagree with the episode
-            metadata, non-finite actions, ...: the message names the file and the field.
+            metadata, non-finite actions, a step whose timestamp no video frame matches,
+            ...: the message names the file and the field (or the frame).
     """
     import pyarrow.parquet as pq
 
@@ -72,14 +98,25 @@ def import_lerobot(
             )
         if features[name].get("dtype") in _CAMERA_DTYPES:
             raise ValueError(f"{name!r} is a camera stream; observation_columns must be numeric.")
+    for name in cameras:
+        dtype = features.get(name, {}).get("dtype")
+        if dtype != "video":
+            raise ValueError(
+                f"{src / 'meta/info.json'}: cameras must name video features, but {name!r} is "
+                f"{'absent' if dtype is None else dtype} (image features, stored in the "
+                "parquet files, are not decoded)."
+            )
+    if len({camera_name(name) for name in cameras}) != len(cameras):
+        raise ValueError(f"cameras must name distinct cameras, got {list(cameras)}.")
     v3 = info["codebase_version"].startswith("v3")
     files = sorted((src / "data").glob("chunk-*/file-*.parquet" if v3 else "chunk-*/*.parquet"))
     if not files:
         raise FileNotFoundError(f"{src / 'data'}: no parquet data file.")
-    frames = {name: [] for name in (*columns, *_INDEX_COLUMNS, "file")}
+    indices = (*_INDEX_COLUMNS, "timestamp") if cameras else _INDEX_COLUMNS
+    frames = {name: [] for name in (*columns, *indices, "file")}
     for file_number, path in enumerate(files):
         table = pq.read_table(path)
-        for name in (*columns, *_INDEX_COLUMNS):
+        for name in (*columns, *indices):
             if name not in table.column_names:
                 raise ValueError(f"{path}: no {name!r} column (it has {table.column_names}).")
             width = _width(features[name]) if name in columns else None
@@ -87,7 +124,8 @@ def import_lerobot(
         frames["file"].append(np.full(table.num_rows, file_number))
     frames = {name: np.concatenate(parts) for name, parts in frames.items()}
     task_names = _read_tasks(src, v3)
-    lengths = _read_episode_lengths(src, v3)
+    records = _read_episode_records(src, v3)
+    lengths = {index: int(record["length"]) for index, record in records.items()}
     task_ids = {index: position for position, index in enumerate(sorted(task_names))}
 
     episodes = []
@@ -119,6 +157,15 @@ def import_lerobot(
     missing = sorted(set(lengths) - {int(e) for e in episode_ids})
     if missing:
         raise ValueError(f"{src}: episodes {missing} are in the metadata but not in the data.")
+    for name in cameras:
+        steps = [frames["timestamp"][rows] for rows in np.split(order, starts[1:])]
+        videos = _video_requests(src, info, v3, name, episode_ids, steps, records)
+        for path, requests in videos.items():
+            times = np.concatenate([t for _, t in requests])
+            decoded = read_video_frames(path, times, size=image_size, tolerance_s=tolerance_s)
+            bounds = np.cumsum([0] + [len(t) for _, t in requests])
+            for (position, _), first, last in zip(requests, bounds[:-1], bounds[1:], strict=True):
+                episodes[position].frames[camera_name(name)] = decoded[first:last]
     meta = {
         "source": "lerobot",
         "src": str(src),
@@ -129,8 +176,11 @@ def import_lerobot(
             {"name": name, "dim": _width(features[name])} for name in observation_columns
         ],
         "skipped_features": sorted(
-            name for name, f in features.items() if f.get("dtype") in _CAMERA_DTYPES
+            name
+            for name, f in features.items()
+            if f.get("dtype") in _CAMERA_DTYPES and name not in cameras
         ),
+        "video_features": {camera_name(name): name for name in cameras},
     }
     return write_imported(
         episodes,
@@ -148,11 +198,17 @@ def export_lerobot(
     *,
     episodes_per_file: int = 1000,
     robot_type: str = "unknown",
+    video_codec: str = VIDEO_CODEC,
+    video_options: dict[str, str] | None = None,
 ) -> Path:
     """Writes demonstrations of :mod:`autospeed_rl.data.storage` as a LeRobot v3.0 dataset.
 
     ``observation`` becomes ``observation.state``, ``task`` the ``task_index`` into
-    ``meta.json``'s task names; ``episodes_per_file`` episodes go into each data file.
+    ``meta.json``'s task names; ``episodes_per_file`` episodes go into each data file, and
+    each camera's frames into a video of the same episodes
+    (``videos/observation.images.<camera>/chunk-000/file-*.mp4``, encoded with
+    ``video_codec`` and ``video_options``: LeRobot's SVT-AV1 at crf 30 with a key frame
+    every 2 frames by default).
     Written to a staging folder renamed into place; an existing ``dst`` is replaced only if
     it is a LeRobot dataset (``meta/info.json``), never ``data_dir`` or a folder above it.
     Returns ``dst``.
@@ -171,11 +227,20 @@ def export_lerobot(
         "action": rows["action"].numpy(),
         "task_index": rows["task"][:, 0].numpy().astype(np.int64),
     }
+    cameras = meta.get("cameras", {})
+    options = dict(VIDEO_OPTIONS if video_options is None else video_options)
     with staged(dst, replaceable=is_lerobot_dataset, sources=[data_dir]) as staging:
         episode_rows = []
         for file_index, first in enumerate(range(0, len(starts), episodes_per_file)):
             chosen = range(first, min(first + episodes_per_file, len(starts)))
             index = np.concatenate([np.arange(starts[e], ends[e]) for e in chosen])
+            for camera in cameras:
+                video = staging / (
+                    f"videos/{_CAMERA_PREFIX}{camera}/chunk-000/file-{file_index:03d}.mp4"
+                )
+                video.parent.mkdir(parents=True, exist_ok=True)
+                images = rows[PIXELS_KEY, camera][torch.as_tensor(index)].numpy()
+                write_video(video, images, fps, codec=video_codec, options=options)
             frame = np.concatenate([np.arange(ends[e] - starts[e]) for e in chosen])
             episode = np.concatenate([np.full(ends[e] - starts[e], e) for e in chosen])
             table = pa.table(
@@ -193,17 +258,23 @@ def export_lerobot(
             path.parent.mkdir(parents=True, exist_ok=True)
             pq.write_table(table, path)
             for e in chosen:
-                episode_rows.append(
-                    {
-                        "episode_index": e,
-                        "tasks": [meta["tasks"][int(arrays["task_index"][starts[e]])]],
-                        "length": int(ends[e] - starts[e]),
-                        "data/chunk_index": 0,
-                        "data/file_index": file_index,
-                        "dataset_from_index": int(starts[e]),
-                        "dataset_to_index": int(ends[e]),
-                    }
-                )
+                record = {
+                    "episode_index": e,
+                    "tasks": [meta["tasks"][int(arrays["task_index"][starts[e]])]],
+                    "length": int(ends[e] - starts[e]),
+                    "data/chunk_index": 0,
+                    "data/file_index": file_index,
+                    "dataset_from_index": int(starts[e]),
+                    "dataset_to_index": int(ends[e]),
+                }
+                offset = int(starts[e] - starts[chosen[0]])  # frames before it in the file
+                for camera in cameras:
+                    prefix = f"videos/{_CAMERA_PREFIX}{camera}"
+                    record[f"{prefix}/chunk_index"] = 0
+                    record[f"{prefix}/file_index"] = file_index
+                    record[f"{prefix}/from_timestamp"] = offset / fps
+                    record[f"{prefix}/to_timestamp"] = (offset + ends[e] - starts[e]) / fps
+                episode_rows.append(record)
         (staging / "meta/episodes/chunk-000").mkdir(parents=True)
         pq.write_table(
             pa.Table.from_pylist(episode_rows), staging / "meta/episodes/chunk-000/file-000.parquet"
@@ -219,6 +290,23 @@ def export_lerobot(
                 ("action", arrays["action"]),
             )
         }
+        codec = _codec_name(video_codec)
+        for camera, (height, width) in cameras.items():
+            features[f"{_CAMERA_PREFIX}{camera}"] = {
+                "dtype": "video",
+                "shape": [height, width, 3],
+                "names": ["height", "width", "channels"],
+                "info": {
+                    "video.height": height,
+                    "video.width": width,
+                    "video.codec": codec,
+                    "video.pix_fmt": "yuv420p",
+                    "video.is_depth_map": False,
+                    "video.fps": fps,
+                    "video.channels": 3,
+                    "has_audio": False,
+                },
+            }
         for name, dtype in (("timestamp", "float32"),) + tuple(
             (column, "int64") for column in ("frame_index", "episode_index", "index", "task_index")
         ):
@@ -233,7 +321,7 @@ def export_lerobot(
             "fps": fps,
             "splits": {"train": f"0:{len(starts)}"},
             "data_path": "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet",
-            "video_path": None,
+            "video_path": _V3_VIDEO_PATH if cameras else None,
             "features": features,
         }
         (staging / "meta/info.json").write_text(json.dumps(info, indent=2))
@@ -252,6 +340,46 @@ def export_lerobot(
         }
         (staging / "meta/stats.json").write_text(json.dumps(stats, indent=2))
     return dst
+
+
+_V3_VIDEO_PATH = "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4"
+_V21_VIDEO_PATH = "videos/chunk-{episode_chunk:03d}/{video_key}/episode_{episode_index:06d}.mp4"
+
+
+def _codec_name(encoder: str) -> str:
+    """The codec an FFmpeg encoder writes (``libsvtav1`` -> ``av1``), as LeRobot records it."""
+    import av
+
+    return av.codec.Codec(encoder, "w").canonical_name
+
+
+def _video_requests(src, info, v3, feature, episode_ids, steps, records) -> dict:
+    """``{video file: [(episode position, [L] seconds in the file)]}``: where each episode's
+    frames of ``feature`` lie, its steps' ``timestamp`` shifted by its ``from_timestamp`` in
+    a v3.0 file (several episodes a file) or as they are in a v2.1 one (one a file)."""
+    template = info.get("video_path") or (_V3_VIDEO_PATH if v3 else _V21_VIDEO_PATH)
+    requests: dict[Path, list] = {}
+    for position, (episode_id, times) in enumerate(zip(episode_ids, steps, strict=True)):
+        record = records.get(int(episode_id), {})
+        if v3:
+            prefix = f"videos/{feature}"
+            keys = [f"{prefix}/{k}" for k in ("chunk_index", "file_index", "from_timestamp")]
+            if any(key not in record for key in keys):
+                raise ValueError(
+                    f"{src / 'meta/episodes'}: episode {int(episode_id)} lacks {keys}: where "
+                    f"its {feature} frames are is unknown."
+                )
+            chunk, file, start = (record[key] for key in keys)
+            path = src / template.format(
+                video_key=feature, chunk_index=int(chunk), file_index=int(file)
+            )
+        else:
+            chunk, start = int(episode_id) // int(info.get("chunks_size", 1000)), 0.0
+            path = src / template.format(
+                video_key=feature, episode_chunk=chunk, episode_index=int(episode_id)
+            )
+        requests.setdefault(path, []).append((position, np.asarray(times, np.float64) + start))
+    return requests
 
 
 def _read_info(src: Path) -> dict:
@@ -326,7 +454,8 @@ def _read_tasks(src: Path, v3: bool) -> dict[int, str]:
     return tasks
 
 
-def _read_episode_lengths(src: Path, v3: bool) -> dict[int, int]:
+def _read_episode_records(src: Path, v3: bool) -> dict[int, dict]:
+    """``{episode_index: record}`` of the episode metadata, each with its ``length``."""
     import pyarrow.parquet as pq
 
     meta = src / "meta"
@@ -340,14 +469,14 @@ def _read_episode_lengths(src: Path, v3: bool) -> dict[int, int]:
         if not path.exists():
             raise FileNotFoundError(f"{path}: not found.")
         records = _read_jsonl(path)
-    lengths = {}
+    by_index = {}
     for record in records:
         if "episode_index" not in record or "length" not in record:
             raise ValueError(
                 f"{meta}: an episode record lacks episode_index or length: {sorted(record)}."
             )
-        lengths[int(record["episode_index"])] = int(record["length"])
-    return lengths
+        by_index[int(record["episode_index"])] = record
+    return by_index
 
 
 def _stats_bounds(src: Path, action_dim: int) -> tuple[list[float], list[float]] | None:

@@ -62,7 +62,14 @@ import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictBase
 
-from autospeed_rl.data.scripted import collect_successes
+from autospeed_rl.data.scripted import (
+    camera_meta,
+    camera_options,
+    camera_settings,
+    check_cameras,
+    collect_successes,
+    image_size_of,
+)
 from autospeed_rl.data.storage import delta_dims_of, reuse_collection, write_demonstrations
 from autospeed_rl.envs.metaworld import (
     FREE_RADIUS,
@@ -71,6 +78,7 @@ from autospeed_rl.envs.metaworld import (
     contact_distance,
     object_height,
 )
+from autospeed_rl.keys import PIXELS_KEY
 from autospeed_rl.locks import folder_lock
 
 __all__ = ["DemoSettings", "HumanPace", "PaceStep", "ScriptedExpert", "collect_metaworld"]
@@ -88,7 +96,8 @@ class DemoSettings:
     ``pace_model``, ``pace_min``, the radii, ``lift_height`` and the ``"human"`` model's
     ``cruise_range``, ``pause_rate``, ``correction_rate``, ``correction`` and ``gripper_rate``
     are described in the module docstring; ``seed`` seeds both the initial states and the
-    operator of each episode.
+    operator of each episode. ``cameras`` (none by default) are recorded at ``image_size``
+    and ``render_quality`` (:class:`~autospeed_rl.envs.cameras.CameraRenderer`).
     """
 
     tasks: tuple[str, ...]
@@ -106,8 +115,12 @@ class DemoSettings:
     correction: float = 0.3
     gripper_rate: float = 0.1
     oversample: int = 1
+    cameras: tuple[str, ...] = ()
+    image_size: tuple[int, int] = (84, 84)
+    render_quality: str = "full"
 
     def __post_init__(self) -> None:
+        check_cameras(self.cameras, self.image_size, self.render_quality)
         if self.pace_model not in PACE_MODELS:
             raise ValueError(f"pace_model must be one of {PACE_MODELS}, got {self.pace_model!r}.")
         if not 0 < self.pace_min <= 1:
@@ -138,7 +151,12 @@ class DemoSettings:
 
     def to_dict(self) -> dict:
         """The settings as recorded in meta.json."""
-        return {**asdict(self), "tasks": list(self.tasks), "cruise_range": list(self.cruise_range)}
+        values = {
+            **asdict(self),
+            "tasks": list(self.tasks),
+            "cruise_range": list(self.cruise_range),
+        }
+        return camera_settings(values)
 
     @classmethod
     def from_config(cls, cfg) -> DemoSettings:
@@ -151,6 +169,9 @@ class DemoSettings:
             seed=cfg.seed,
             max_steps=cfg.data.max_steps,
             oversample=cfg.data.oversample,
+            cameras=tuple(cfg.data.cameras),
+            render_quality=cfg.data.render_quality,
+            **image_size_of(cfg),
         )
 
 
@@ -282,8 +303,9 @@ def collect_metaworld(
     ``out_dir/buffer`` is a replay buffer on disk (``LazyMemmapStorage``), one row per step:
     ``observation`` [39], ``action`` [4] (what was executed), ``task`` [1], ``episode``,
     ``step``, ``stage``, ``pace``, ``pause``, ``("next", "done")`` [1] (True on each
-    episode's last step)
-    and ``("next", "success")``. ``out_dir/meta.json`` holds the settings, ``attempts`` and
+    episode's last step), ``("next", "success")`` and, for each of ``settings.cameras``,
+    its frame ``("pixels", camera)`` uint8 [3, h, w] at ``settings.image_size``.
+    ``out_dir/meta.json`` holds the settings, ``attempts`` and
     ``successes`` per task, the action kinds (xyz delta, gripper absolute), the action
     bounds and the counts. Only successful episodes are kept; a task whose expert cannot
     reach ``num_demos`` successes in ``MAX_ATTEMPTS_PER_DEMO num_demos`` attempts
@@ -301,7 +323,9 @@ def collect_metaworld(
         experts = [ScriptedExpert(task) for task in settings.tasks]  # unknown tasks fail first
 
         def make_recorder(task_id: int, task: str):
-            env = MetaWorldEnv(task, task_id=task_id, max_steps=settings.max_steps)
+            env = MetaWorldEnv(
+                task, task_id=task_id, max_steps=settings.max_steps, **camera_options(settings)
+            )
             return lambda seed: _run_episode(env, experts[task_id], settings, seed)
 
         data, counts = collect_successes(
@@ -317,6 +341,7 @@ def collect_metaworld(
             "action_high": [1.0] * 4,
             "fps": MetaWorldEnv.fps * settings.oversample,
             "oversample": settings.oversample,
+            **camera_meta(settings),
         }
         return write_demonstrations(data, meta, out_dir)
 
@@ -329,8 +354,11 @@ def _run_episode(
     env.set_seed(seed)
     td = env.reset()
     columns = {"observation": [], "action": [], "stage": [], "pace": [], "pause": []}
+    frames = []
     for step in range(settings.max_steps):
         observation = td["observation"].numpy().astype(np.float64)
+        if settings.cameras:
+            frames.append(td[PIXELS_KEY])
         # clipped first (what the arm would do), then slowed down: slowing the unclipped
         # command would often lose the pace to the clip
         action = expert.action(observation)
@@ -346,8 +374,10 @@ def _run_episode(
             length = step + 1
             done = torch.zeros(length, 1, dtype=torch.bool)
             done[-1] = True
+            images = {PIXELS_KEY: torch.stack(frames)} if frames else {}
             return TensorDict(
                 {
+                    **images,
                     "observation": torch.as_tensor(np.stack(columns["observation"])).float(),
                     "action": torch.as_tensor(np.stack(columns["action"])).float(),
                     "task": torch.full((length, 1), env.task_id),

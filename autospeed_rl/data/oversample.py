@@ -40,7 +40,10 @@ def oversample(
       interpolated and differenced: :math:`a'_k = P(t_k + 1/f) - P(t_k)`. The new
       displacements sum to the recorded ones over every original step;
     - integer and bool entries (task, stage, episode id) repeat each step's value over its
-      ``f`` new steps, except ``"step"``, which is renumbered ``0 .. f L - 1``;
+      ``f`` new steps, except ``"step"``, which is renumbered ``0 .. f L - 1``. Camera
+      frames (uint8) are repeated too: new step ``k`` shows the frame of recorded step
+      :math:`\lfloor k / f \rfloor`, the latest one taken by then (an interpolated image
+      would be a blend of two, which no camera sees);
     - ``("next", *)`` entries must be bool flags (done, success, ...): an original step's
       flag is set on the last of its new steps, since the event happens at its end.
 

@@ -1,4 +1,5 @@
-"""What the scripted collectors share: attempts until enough successes, per task."""
+"""What the scripted collectors share: attempts until enough successes, per task, and the
+cameras they record."""
 
 from __future__ import annotations
 
@@ -9,13 +10,24 @@ from tensordict import TensorDict
 from tqdm import tqdm
 
 from autospeed_rl.data.oversample import oversample
+from autospeed_rl.envs.cameras import RENDER_QUALITIES
 
-__all__ = ["MAX_ATTEMPTS_PER_DEMO", "collect_successes"]
+__all__ = [
+    "MAX_ATTEMPTS_PER_DEMO",
+    "camera_meta",
+    "camera_options",
+    "camera_settings",
+    "check_cameras",
+    "collect_successes",
+    "image_size_of",
+]
 
 #: Attempts allowed per demonstration asked for: peg-insert-side's expert at the human pace
 #: fails in most of its attempts (the README has the rate), and a limit close to that rate
 #: would make a collection succeed or stop by luck.
 MAX_ATTEMPTS_PER_DEMO = 5
+#: The settings of the recorded cameras, left out of a collection's without cameras.
+CAMERA_SETTINGS = ("cameras", "image_size", "render_quality")
 
 
 def collect_successes(
@@ -60,3 +72,54 @@ def collect_successes(
         counts[task] = {"attempts": attempts, "successes": successes}
     totals = {key: sum(c[key] for c in counts.values()) for key in ("attempts", "successes")}
     return torch.cat(rows), {"counts": counts, **totals}
+
+
+def check_cameras(cameras: Sequence[str], image_size: Sequence[int], quality: str) -> None:
+    """Refuses camera names that are not distinct strings, a size that is not two positive
+    ints ``(height, width)`` and an unknown render quality; which cameras exist is the
+    simulator's to say."""
+    if quality not in RENDER_QUALITIES:
+        raise ValueError(f"render_quality must be one of {RENDER_QUALITIES}, got {quality!r}.")
+    names = list(cameras)
+    if not all(isinstance(name, str) and name for name in names) or len(set(names)) != len(names):
+        raise ValueError(f"cameras must be distinct camera names, got {names}.")
+    size = list(image_size)
+    if len(size) != 2 or not all(isinstance(s, int) and not isinstance(s, bool) for s in size):
+        raise ValueError(f"image_size must be (height, width) ints, got {size}.")
+    if min(size) < 1:
+        raise ValueError(f"image_size must be positive, got {size}.")
+
+
+def image_size_of(cfg) -> dict:
+    """``{"image_size": (h, w)}`` of a config's ``data.image_size``, or nothing where it is
+    null (the simulator's own default size, which its settings class holds)."""
+    size = cfg.data.image_size
+    return {} if size is None else {"image_size": tuple(size)}
+
+
+def camera_settings(values: dict) -> dict:
+    """A collection's settings for meta.json: ``cameras`` and ``image_size`` as lists, or
+    left out when no camera is recorded, so that a state-only collection keeps the settings
+    it had before cameras could be recorded (and is reused, not collected again)."""
+    if not values["cameras"]:
+        return {k: v for k, v in values.items() if k not in CAMERA_SETTINGS}
+    return {**values, "cameras": list(values["cameras"]), "image_size": list(values["image_size"])}
+
+
+def camera_options(settings) -> dict:
+    """The simulator's keyword arguments that render ``settings.cameras`` at
+    ``settings.image_size`` (none without cameras: nothing is rendered)."""
+    if not settings.cameras:
+        return {}
+    return {
+        "pixels": True,
+        "camera": list(settings.cameras),
+        "size": tuple(settings.image_size),
+        "render_quality": settings.render_quality,
+    }
+
+
+def camera_meta(settings) -> dict:
+    """meta.json's ``render_quality`` of a collection with cameras (how its frames were
+    rendered, which an evaluation must repeat), or nothing."""
+    return {"render_quality": settings.render_quality} if settings.cameras else {}

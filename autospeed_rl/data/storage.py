@@ -7,14 +7,19 @@ layout, which the recipes train on:
   ``observation`` ``[obs_dim]`` float32, ``action`` ``[action_dim]`` float32, ``task``
   ``[1]`` long, ``episode`` and ``step`` long, ``("next", "done")`` ``[1]`` (True on each
   episode's last step), and whatever else the source records (``stage``, ``pace``, ...);
+  camera frames, when recorded, are uint8 ``("pixels", camera)`` ``[3, h, w]`` columns
+  (a frame per step, as the state: what the camera saw before the step's action);
 - ``DIR/meta.json``: at least the counts (``episodes``, ``steps``), ``fps``, ``tasks``,
   ``obs_dim``, ``action_dim``, and the declared ``action_kinds`` (``"absolute"`` or
-  ``"delta"`` per action dim), ``action_low`` / ``action_high``.
+  ``"delta"`` per action dim), ``action_low`` / ``action_high``, and ``cameras``: the
+  recorded cameras and their image size, ``{camera: [h, w]}`` (empty without frames).
 
 Writes go to a staging folder beside ``DIR`` that is renamed into place at the end, so an
 interrupted or failed write leaves nothing half-written; they replace only a folder of this
 layout (never another folder, the working folder or the source being imported). Loading
-reads plain arrays into memory, each file checked against its declared shape: nothing is
+reads plain arrays, each file checked against its declared shape: the state and actions
+into memory, the frames (tens of kB a step) memory-mapped copy-on-write, so that only the
+frames a batch samples are read and a change to them never reaches the disk. Nothing is
 unpickled, nothing written back.
 """
 
@@ -34,6 +39,7 @@ import torch
 from tensordict import TensorDict
 from torchrl.data import LazyMemmapStorage, TensorDictReplayBuffer
 
+from autospeed_rl.keys import PIXELS_KEY
 from autospeed_rl.retiming import ACTION_KINDS, delta_dims_of
 
 __all__ = [
@@ -92,6 +98,7 @@ def write_demonstrations(rows: TensorDict, meta: dict, out_dir: str | Path) -> P
             f"got {meta.get('action_kinds')}."
         )
     episodes = int(rows["next", "done"].sum())
+    cameras = camera_sizes(rows)
     meta = {
         **meta,
         "episodes": episodes,
@@ -99,6 +106,7 @@ def write_demonstrations(rows: TensorDict, meta: dict, out_dir: str | Path) -> P
         "obs_dim": int(rows["observation"].shape[-1]),
         "action_dim": int(action_dim),
         "delta_dims": delta_dims_of(meta["action_kinds"]),
+        "cameras": cameras,
         "mean_episode_length": float(rows.shape[0] / max(episodes, 1)),
     }
     absent = [key for key in REQUIRED_META if key not in meta]
@@ -112,6 +120,33 @@ def write_demonstrations(rows: TensorDict, meta: dict, out_dir: str | Path) -> P
         buffer.extend(rows)
         (staging / "meta.json").write_text(json.dumps(meta, indent=2))
     return Path(out_dir)
+
+
+def camera_sizes(rows: TensorDict) -> dict[str, list[int]]:
+    """``{camera: [h, w]}`` of the rows' ``("pixels", camera)`` frames (empty without them).
+
+    Each must be uint8 ``[steps, 3, h, w]``: a frame is stored as the camera gave it, not as
+    floats (four times the bytes).
+    """
+    if PIXELS_KEY not in rows.keys():
+        return {}
+    frames = rows.get(PIXELS_KEY)
+    if not isinstance(frames, TensorDict) or not frames.keys():
+        raise ValueError(
+            f"{PIXELS_KEY!r} must hold one uint8 [steps, 3, h, w] entry per camera, got "
+            f"{type(frames).__name__}."
+        )
+    sizes = {}
+    for camera, images in frames.items():
+        if not isinstance(camera, str) or not isinstance(images, torch.Tensor):
+            raise ValueError(f"({PIXELS_KEY!r}, {camera!r}) must be one camera's frames.")
+        if images.dtype != torch.uint8 or images.dim() != 4 or images.shape[1] != 3:
+            raise ValueError(
+                f"({PIXELS_KEY!r}, {camera!r}) must be uint8 [steps, 3, h, w], got "
+                f"{images.dtype} {tuple(images.shape)}."
+            )
+        sizes[camera] = [int(images.shape[2]), int(images.shape[3])]
+    return sizes
 
 
 def is_demonstrations_folder(path: str | Path) -> bool:
@@ -236,7 +271,7 @@ def load_demonstrations(out_dir: str | Path) -> tuple[TensorDict, dict]:
     missing = [key for key in REQUIRED_META if key not in meta]
     if missing:
         raise ValueError(f"{meta_path} lacks {missing}: not a dataset of this library.")
-    rows = _read_arrays(out_dir / "buffer").exclude("index")
+    rows = _read_arrays(out_dir / "buffer", mapped=(PIXELS_KEY,)).exclude("index")
     if rows.batch_dims != 1 or rows.shape[0] != meta["steps"]:
         raise ValueError(
             f"{out_dir}: meta.json counts {meta['steps']} steps but the buffer holds "
@@ -246,13 +281,19 @@ def load_demonstrations(out_dir: str | Path) -> tuple[TensorDict, dict]:
     if absent:
         raise ValueError(f"{out_dir / 'buffer'} lacks the columns {absent}.")
     for key, value in rows.items(include_nested=True, leaves_only=True):
-        if value.is_floating_point() and not torch.isfinite(value).all():
+        if value.is_floating_point() and not torch.isfinite(value).all():  # frames are uint8
             bad = ~torch.isfinite(value).reshape(len(value), -1).all(-1)
             row = int(bad.nonzero()[0])
             raise ValueError(
                 f"{out_dir}: {key!r} holds a non-finite value (first at row {row}, episode "
                 f"{int(rows['episode'][row])}): the dataset is corrupted."
             )
+    recorded = camera_sizes(rows)
+    if recorded != meta.get("cameras", {}):
+        raise ValueError(
+            f"{meta_path} declares the cameras {meta.get('cameras', {})} but the buffer holds "
+            f"frames of {recorded}."
+        )
     return rows, meta
 
 
@@ -264,9 +305,11 @@ def read_json(path: Path):
         raise ValueError(f"{path}: not valid JSON ({error}).") from None
 
 
-def _read_arrays(folder: Path) -> TensorDict:
+def _read_arrays(folder: Path, *, mapped: Sequence[str] = (), map_all: bool = False) -> TensorDict:
     """A memmap folder of tensordict's layout (``meta.json`` per folder, one ``KEY.memmap``
-    per tensor), each file checked against its declared shape and copied into memory."""
+    per tensor), each file checked against its declared shape and copied into memory, but
+    for the columns under the sub-folders ``mapped``: memory-mapped copy-on-write (``mode
+    "c"``: written pages stay in memory, the file is never changed)."""
     declared = read_json(folder / "meta.json")
     if not isinstance(declared, dict) or "shape" not in declared:
         raise ValueError(f"{folder / 'meta.json'}: not a tensordict memmap description.")
@@ -277,7 +320,7 @@ def _read_arrays(folder: Path) -> TensorDict:
         if "/" in key or "\\" in key or key in ("", ".", ".."):
             raise ValueError(f"{folder / 'meta.json'}: {key!r} is not a column name.")
         if entry.get("type") == "TensorDict":
-            columns[key] = _read_arrays(folder / key)
+            columns[key] = _read_arrays(folder / key, map_all=map_all or key in mapped)
             continue
         path = folder / f"{key}.memmap"
         try:
@@ -294,7 +337,10 @@ def _read_arrays(folder: Path) -> TensorDict:
                 f"{path}: {'missing' if actual is None else f'{actual} bytes'}, but its "
                 f"declared shape {shape} of {dtype} needs {expected} bytes."
             )
-        data = torch.from_numpy(np.fromfile(path, dtype=np.uint8))
+        if map_all and expected:
+            data = torch.from_numpy(np.memmap(path, dtype=np.uint8, mode="c"))
+        else:
+            data = torch.from_numpy(np.fromfile(path, dtype=np.uint8))
         columns[key] = data.view(dtype).reshape(shape)
     try:
         return TensorDict(columns, batch_size=declared["shape"])

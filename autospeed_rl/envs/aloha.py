@@ -172,6 +172,9 @@ class AlohaEnv(CameraObservations, EnvBase):
         pixels: also return camera images. Defaults to False.
         camera: the camera, or cameras, whose images are returned. Defaults to ``"top"``.
         size: the images' ``(height, width)``. Defaults to ``(480, 640)``.
+        render_quality: ``"full"`` or ``"fast"`` (without shadows, reflections and
+            multisampling: several times the frame rate on a CPU; see
+            :class:`~autospeed_rl.envs.cameras.CameraRenderer`). Defaults to ``"full"``.
         task_id: the integer written as ``"task"``. Defaults to 0.
 
     Examples:
@@ -211,6 +214,7 @@ class AlohaEnv(CameraObservations, EnvBase):
         pixels: bool = False,
         camera: str | Sequence[str] = "top",
         size: tuple[int, int] = (480, 640),
+        render_quality: str = "full",
         task_id: int = 0,
     ) -> None:
         from dm_control import mujoco
@@ -245,7 +249,9 @@ class AlohaEnv(CameraObservations, EnvBase):
         )
         self.observation_spec = observation
         if pixels:
-            self._add_cameras(self.physics.model.ptr, self.physics.data.ptr, camera, size)
+            self._add_cameras(
+                self.physics.model.ptr, self.physics.data.ptr, camera, size, render_quality
+            )
         self.reward_spec = Unbounded(shape=(1,))
         self.full_done_spec = Composite(
             done=Categorical(2, shape=(1,), dtype=torch.bool),

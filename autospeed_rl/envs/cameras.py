@@ -8,10 +8,14 @@ from collections.abc import Sequence
 import torch
 from torchrl.data import Bounded, Composite
 
-__all__ = ["PIXELS_KEY", "CameraObservations", "CameraRenderer"]
+from autospeed_rl.keys import PIXELS_KEY
 
-#: The observation entry that holds one image per camera: ``("pixels", camera)``.
-PIXELS_KEY = "pixels"
+__all__ = ["RENDER_QUALITIES", "CameraObservations", "CameraRenderer"]
+
+#: ``"full"``: the model's own rendering (shadows, reflections, skybox, multisampling);
+#: ``"fast"``: without them. On a software OpenGL (a CPU-only machine's EGL) the shadow
+#: maps and multisampling cost most of a frame; the README has the frame rates of each.
+RENDER_QUALITIES = ("full", "fast")
 
 
 class CameraRenderer:
@@ -22,12 +26,18 @@ class CameraRenderer:
     ``MUJOCO_GL=egl`` (or ``osmesa``) before MuJoCo is imported; a context that cannot be
     made is an error that says so.
 
+    ``quality="fast"`` leaves out the shadows, reflections, skybox and multisampling (set
+    to 0 in ``model.vis.quality.offsamples``, which only rendering reads). A policy sees
+    the images it was trained on only when it is evaluated at the same quality.
+
     Args:
         model: the ``mujoco.MjModel``.
         data: its ``mujoco.MjData`` (read at each render).
         cameras: a camera name or several (in the model's XML).
         size: ``(height, width)``; at most the model's offscreen buffer
             (``<visual><global offheight offwidth>``, 480 x 640 by default).
+        quality: ``"full"`` or ``"fast"`` (:data:`RENDER_QUALITIES`). Defaults to
+            ``"full"``.
 
     Examples:
         >>> import mujoco
@@ -40,9 +50,19 @@ class CameraRenderer:
         torch.Size([3, 24, 32])
     """
 
-    def __init__(self, model, data, cameras: str | Sequence[str], size: tuple[int, int]) -> None:
+    def __init__(
+        self,
+        model,
+        data,
+        cameras: str | Sequence[str],
+        size: tuple[int, int],
+        *,
+        quality: str = "full",
+    ) -> None:
         import mujoco
 
+        if quality not in RENDER_QUALITIES:
+            raise ValueError(f"quality must be one of {RENDER_QUALITIES}, got {quality!r}.")
         names = (cameras,) if isinstance(cameras, str) else tuple(cameras)
         if not names or len(set(names)) != len(names):
             raise ValueError(f"camera must name one or more distinct cameras, got {cameras!r}.")
@@ -57,6 +77,8 @@ class CameraRenderer:
         unknown = [name for name in names if name not in known]
         if unknown:
             raise ValueError(f"no camera {unknown} in the model; its cameras: {known}.")
+        if quality == "fast":  # read when the context is made
+            model.vis.quality.offsamples = 0
         try:
             self._renderer = mujoco.Renderer(model, height, width)
         except Exception as error:  # each GL backend fails its own way
@@ -66,7 +88,16 @@ class CameraRenderer:
                 "machine without a display set MUJOCO_GL=egl (or osmesa) before importing "
                 "MuJoCo."
             ) from error
-        self.data, self.cameras, self.size = data, names, (height, width)
+        self.data, self.cameras, self.size, self.quality = data, names, (height, width), quality
+        self._effects_off = (
+            (
+                mujoco.mjtRndFlag.mjRND_SHADOW,
+                mujoco.mjtRndFlag.mjRND_REFLECTION,
+                mujoco.mjtRndFlag.mjRND_SKYBOX,
+            )
+            if quality == "fast"
+            else ()
+        )
 
     def spec(self) -> Composite:
         """``Composite`` of one uint8 ``[3, h, w]`` image per camera."""
@@ -80,6 +111,8 @@ class CameraRenderer:
         images = {}
         for name in self.cameras:
             self._renderer.update_scene(self.data, camera=name)
+            for flag in self._effects_off:  # update_scene does not reset them, but is cheap
+                self._renderer.scene.flags[flag] = False
             image = self._renderer.render()  # [h, w, 3], a buffer reused by the next render
             images[name] = torch.from_numpy(image.copy()).permute(2, 0, 1).contiguous()
         return images
@@ -98,8 +131,10 @@ class CameraObservations:
 
     _cameras: CameraRenderer | None = None
 
-    def _add_cameras(self, model, data, camera: str | Sequence[str], size: tuple[int, int]):
-        self._cameras = CameraRenderer(model, data, camera, size)
+    def _add_cameras(
+        self, model, data, camera: str | Sequence[str], size: tuple[int, int], quality: str
+    ):
+        self._cameras = CameraRenderer(model, data, camera, size, quality=quality)
         self.observation_spec[PIXELS_KEY] = self._cameras.spec()
 
     def _images(self) -> dict:

@@ -79,6 +79,9 @@ class MetaWorldEnv(CameraObservations, EnvBase):
         camera: the camera, or cameras, whose images are returned. Defaults to
             ``"corner2"``.
         size: the images' ``(height, width)``. Defaults to ``(84, 84)``.
+        render_quality: ``"full"`` or ``"fast"`` (without shadows, reflections and
+            multisampling: several times the frame rate on a CPU; see
+            :class:`~autospeed_rl.envs.cameras.CameraRenderer`). Defaults to ``"full"``.
 
     The class knows its rate and how its states are read: ``fps`` (Meta-World's 80 Hz
     control), :meth:`stage` and :meth:`hand`.
@@ -119,6 +122,7 @@ class MetaWorldEnv(CameraObservations, EnvBase):
         pixels: bool = False,
         camera: str | Sequence[str] = "corner2",
         size: tuple[int, int] = (84, 84),
+        render_quality: str = "full",
     ) -> None:
         import gymnasium
         import metaworld  # noqa: F401  (registers the Meta-World/* ids)
@@ -149,7 +153,9 @@ class MetaWorldEnv(CameraObservations, EnvBase):
             truncated=Categorical(2, shape=(1,), dtype=torch.bool),
         )
         if pixels:
-            self._add_cameras(self.unwrapped.model, self.unwrapped.data, camera, size)
+            self._add_cameras(
+                self.unwrapped.model, self.unwrapped.data, camera, size, render_quality
+            )
 
     @property
     def unwrapped(self):

@@ -1,4 +1,4 @@
-"""TorchRL modules: chunk policies and their heads, and the ratio head."""
+"""TorchRL modules: chunk policies and their heads, camera encoders, and the ratio head."""
 
 from autospeed_rl.modules.act_policy import ACTChunkPolicy
 from autospeed_rl.modules.chunk_policy import (
@@ -11,6 +11,15 @@ from autospeed_rl.modules.chunk_policy import (
 from autospeed_rl.modules.denoisers import DiTDenoiser, MLPDenoiser, TimeEmbedding
 from autospeed_rl.modules.factory import make_chunk_policy
 from autospeed_rl.modules.generative_heads import DiffusionHead, FlowMatchingHead, beta_schedule
+from autospeed_rl.modules.image_encoders import (
+    IMAGE_ENCODERS,
+    CameraEncoder,
+    ConvNet,
+    ResNet18,
+    image_stats,
+    load_backbone_weights,
+    random_shift,
+)
 from autospeed_rl.modules.ratio_head import (
     RATIO_RULES,
     RatioClassifier,
@@ -19,9 +28,12 @@ from autospeed_rl.modules.ratio_head import (
 )
 
 __all__ = [
+    "IMAGE_ENCODERS",
     "RATIO_RULES",
     "ACTChunkPolicy",
+    "CameraEncoder",
     "ChunkPolicy",
+    "ConvNet",
     "DiTDenoiser",
     "DiffusionHead",
     "FlowMatchingHead",
@@ -29,11 +41,15 @@ __all__ = [
     "RatioClassifier",
     "RatioHead",
     "RegressionHead",
+    "ResNet18",
     "StateEncoder",
     "StateNormalizer",
     "TimeEmbedding",
     "beta_schedule",
+    "image_stats",
+    "load_backbone_weights",
     "make_chunk_policy",
     "observation_stats",
+    "random_shift",
     "ratio_from_logits",
 ]

@@ -14,7 +14,8 @@ from torchrl.modules.models import ACTModel
 
 from autospeed_rl.errors import CandidateScorer, RegressionScorer
 from autospeed_rl.keys import FEATURES_KEY, TASK_KEY
-from autospeed_rl.modules.chunk_policy import StateNormalizer, read_state
+from autospeed_rl.modules.chunk_policy import StateNormalizer, observation_features
+from autospeed_rl.modules.image_encoders import CameraEncoder
 
 __all__ = ["ACTChunkPolicy"]
 
@@ -44,11 +45,15 @@ class ACTChunkPolicy(TensorDictModuleBase):
     vanilla ACT needs the dropout to generalise, so the configs keep ACT's 0.1.
 
     Observations are normalised by ``obs_loc`` / ``obs_scale``; a multi-task policy
-    appends the task's one-hot code to the observation. Actions are not normalised (ACT's
-    sim tasks command joint angles of order 1 and grippers in ``[0, 1]``).
+    appends the task's one-hot code to the observation, and a ``camera_encoder`` its
+    cameras' features (torchrl's ``ACTModel`` reads one observation vector, so each camera
+    enters as its pooled features rather than as ACT's grid of feature-map tokens).
+    Actions are not normalised (ACT's sim tasks command joint angles of order 1 and
+    grippers in ``[0, 1]``).
 
-    Reads ``observation_key`` ``[*B, obs_dim]`` (and ``task_key`` when ``task_count > 1``);
-    writes ``chunk_key`` ``[*B, H, D]`` and ``features_key`` ``[*B, hidden_dim]``.
+    Reads ``observation_key`` ``[*B, obs_dim]`` (and ``task_key`` when ``task_count > 1``,
+    and the camera encoder's ``("pixels", camera)``); writes ``chunk_key`` ``[*B, H, D]``
+    and ``features_key`` ``[*B, hidden_dim]``.
 
     Args:
         obs_dim, action_dim, horizon: sizes of the state, the action and the chunk.
@@ -62,6 +67,8 @@ class ACTChunkPolicy(TensorDictModuleBase):
         obs_loc, obs_scale: ``[obs_dim]`` normalisation statistics. Defaults: 0 and 1.
         obs_dims: the state dims the policy reads (None: all); see
             :class:`~autospeed_rl.modules.StateNormalizer`.
+        camera_encoder: a :class:`~autospeed_rl.modules.CameraEncoder` of the cameras the
+            policy sees (None: state only).
         observation_key, task_key, chunk_key, features_key: the keys.
 
     Examples:
@@ -98,6 +105,7 @@ class ACTChunkPolicy(TensorDictModuleBase):
         obs_loc: torch.Tensor | None = None,
         obs_scale: torch.Tensor | None = None,
         obs_dims: Sequence[int] | None = None,
+        camera_encoder: CameraEncoder | None = None,
         observation_key: NestedKey = OBSERVATION_KEY,
         task_key: NestedKey = TASK_KEY,
         chunk_key: NestedKey = ACTION_CHUNK_KEY,
@@ -118,8 +126,11 @@ class ACTChunkPolicy(TensorDictModuleBase):
             obs_scale=obs_scale,
             obs_dims=obs_dims,
         )
+        self.camera_encoder = camera_encoder
+        cameras = [] if camera_encoder is None else list(camera_encoder.in_keys)
+        image_features = 0 if camera_encoder is None else camera_encoder.out_features
         self.model = ACTModel(
-            self.normalizer.out_features,
+            self.normalizer.out_features + image_features,
             action_dim,
             horizon,
             hidden_dim=hidden_dim,
@@ -130,11 +141,14 @@ class ACTChunkPolicy(TensorDictModuleBase):
             dropout=dropout,
             dim_feedforward=dim_feedforward,
         )
-        self.in_keys = [observation_key] + ([task_key] if self.task_count else [])
+        self.in_keys = [observation_key] + ([task_key] if self.task_count else []) + cameras
         self.out_keys = [chunk_key, features_key]
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        observation = self._model_input(tensordict)
+        return self._prior(tensordict, self._model_input(tensordict))
+
+    def _prior(self, tensordict: TensorDictBase, observation: torch.Tensor) -> TensorDictBase:
+        """Writes the prior chunk and features of the model input ``observation``."""
         # ACTModel returns the chunk, not the decoder's tokens the ratio head reads: a hook
         # held for this one pass catches them (nothing outlives the call)
         decoded: list[torch.Tensor] = []
@@ -160,8 +174,11 @@ class ACTChunkPolicy(TensorDictModuleBase):
         """The candidate scorer of a batch: the prior chunk (:meth:`forward`, run once)
         against each candidate in ``error_space``, and :meth:`conditional_loss` on the
         selected one. Writes the chunk and the features into ``tensordict``."""
-        prediction = self(tensordict).get(self.chunk_key)
-        return _ACTScorer(self, tensordict, prediction, error_space, delta_dims)
+        # the model input once: the CVAE loss on the selected candidate sees the same
+        # (randomly shifted) images as the selection
+        observation = self._model_input(tensordict)
+        prediction = self._prior(tensordict, observation).get(self.chunk_key)
+        return _ACTScorer(self, observation, prediction, error_space, delta_dims)
 
     def conditional_loss(
         self, tensordict: TensorDictBase, target: torch.Tensor, pad: torch.Tensor | None
@@ -170,7 +187,11 @@ class ACTChunkPolicy(TensorDictModuleBase):
 
         ``pad`` ``[*B, H]`` (True: past the demonstration's end) or None.
         """
-        observation = self._model_input(tensordict)
+        return self._conditional_loss(self._model_input(tensordict), target, pad)
+
+    def _conditional_loss(
+        self, observation: torch.Tensor, target: torch.Tensor, pad: torch.Tensor | None
+    ) -> torch.Tensor:
         expected = observation.shape[:-1] + (self.horizon, self.action_dim)
         if target.shape != expected:
             raise ValueError(
@@ -188,17 +209,17 @@ class ACTChunkPolicy(TensorDictModuleBase):
         return reconstruction + self.kl_weight * kl
 
     def _model_input(self, tensordict: TensorDictBase) -> torch.Tensor:
-        return self.normalizer(*read_state(self, tensordict))
+        return observation_features(self, self.normalizer, tensordict)
 
 
 class _ACTScorer(RegressionScorer):
     """Scores like a regression policy; trains the CVAE on the selected target alone."""
 
-    def __init__(self, policy, tensordict, prediction, error_space, delta_dims) -> None:
+    def __init__(self, policy, observation, prediction, error_space, delta_dims) -> None:
         super().__init__(
             prediction, error_space=error_space, delta_dims=delta_dims, chunk_key=policy.chunk_key
         )
-        self.policy, self.tensordict = policy, tensordict
+        self.policy, self.observation = policy, observation
 
     def loss(self, target, pad, ratio):
-        return self.policy.conditional_loss(self.tensordict, target, pad)
+        return self.policy._conditional_loss(self.observation, target, pad)

@@ -1,4 +1,5 @@
-"""A chunk policy for state observations: encoder, trunk, decoupled action head (BAKU's shape)."""
+"""A chunk policy for state (and camera) observations: encoders, trunk, decoupled action head
+(BAKU's shape)."""
 
 from __future__ import annotations
 
@@ -15,12 +16,14 @@ from torchrl.modules import MLP
 
 from autospeed_rl.errors import CandidateScorer, RegressionScorer
 from autospeed_rl.keys import FEATURES_KEY, TASK_KEY
+from autospeed_rl.modules.image_encoders import CameraEncoder
 
 __all__ = [
     "ChunkPolicy",
     "RegressionHead",
     "StateEncoder",
     "StateNormalizer",
+    "observation_features",
     "observation_stats",
     "read_state",
 ]
@@ -187,6 +190,21 @@ def read_state(module, tensordict: TensorDictBase) -> tuple[torch.Tensor, torch.
     return observation, task
 
 
+def observation_features(module, state_encoder, tensordict: TensorDictBase) -> torch.Tensor:
+    """``state_encoder`` of the state (:func:`read_state`), followed by the features of
+    ``module.camera_encoder``'s cameras when it has one: ``[*B, F]``."""
+    state = state_encoder(*read_state(module, tensordict))
+    if module.camera_encoder is None:
+        return state
+    images = module.camera_encoder(tensordict)
+    if images.shape[:-1] != state.shape[:-1]:
+        raise ValueError(
+            f"{type(module).__name__}: the cameras' batch {tuple(images.shape[:-1])} differs "
+            f"from the observation's {tuple(state.shape[:-1])}."
+        )
+    return torch.cat([state, images], -1)
+
+
 class RegressionHead(nn.Module):
     """An MLP from features ``[*B, F]`` to a chunk ``[*B, H, D]``."""
 
@@ -207,10 +225,13 @@ class RegressionHead(nn.Module):
 
 
 class ChunkPolicy(TensorDictModuleBase):
-    r"""A chunk policy for state observations, shaped like BAKU: encoder, trunk, action head.
+    r"""A chunk policy for state and camera observations, shaped like BAKU: encoders, trunk,
+    action head.
 
     ``features = trunk(encoder(normalise(observation), task))`` and
-    ``chunk = head(features)``. The features are written beside the chunk so that a
+    ``chunk = head(features)``; with a ``camera_encoder`` the trunk reads the cameras'
+    features beside the state's, ``trunk([encoder(...), camera_encoder(images)])``.
+    The features are written beside the chunk so that a
     :class:`~autospeed_rl.modules.RatioHead` can read them; the head is decoupled from
     the trunk so that a generative head (:class:`~autospeed_rl.modules.DiffusionHead`,
     :class:`~autospeed_rl.modules.FlowMatchingHead`) can take the regression head's place:
@@ -219,7 +240,8 @@ class ChunkPolicy(TensorDictModuleBase):
     :func:`~autospeed_rl.modules.make_chunk_policy` builds either kind.
 
     Reads ``observation_key`` ``[*B, obs_dim]`` (and ``task_key`` ``[*B]`` or ``[*B, 1]``
-    when ``task_count > 0``); writes ``chunk_key`` ``[*B, H, D]`` and ``features_key``
+    when ``task_count > 0``, and the camera encoder's ``("pixels", camera)`` uint8
+    ``[*B, 3, h, w]``); writes ``chunk_key`` ``[*B, H, D]`` and ``features_key``
     ``[*B, feature_dim]``.
 
     Args:
@@ -231,6 +253,8 @@ class ChunkPolicy(TensorDictModuleBase):
         hidden: encoder width. Defaults to 256.
         feature_dim: trunk output size. Defaults to 256.
         trunk_cells: trunk hidden sizes. Defaults to ``(256,)``.
+        camera_encoder: a :class:`~autospeed_rl.modules.CameraEncoder` of the cameras the
+            policy sees (None: state only).
         task_count, task_encoding, task_dim, obs_loc, obs_scale, obs_dims: see
             :class:`StateNormalizer`.
         observation_key, task_key, chunk_key, features_key: the keys.
@@ -255,6 +279,7 @@ class ChunkPolicy(TensorDictModuleBase):
         hidden: int = 256,
         feature_dim: int = 256,
         trunk_cells: Sequence[int] = (256,),
+        camera_encoder: CameraEncoder | None = None,
         task_count: int = 0,
         task_encoding: str = "learned",
         task_dim: int = 32,
@@ -281,15 +306,17 @@ class ChunkPolicy(TensorDictModuleBase):
             obs_scale=obs_scale,
             obs_dims=obs_dims,
         )
+        self.camera_encoder = camera_encoder
+        cameras = [] if camera_encoder is None else list(camera_encoder.in_keys)
         self.trunk = MLP(
-            in_features=hidden,
+            in_features=hidden + (0 if camera_encoder is None else camera_encoder.out_features),
             out_features=self.feature_dim,
             num_cells=list(trunk_cells),
             activation_class=nn.ReLU,
             activate_last_layer=True,
         )
         self.head = RegressionHead(self.feature_dim, horizon, action_dim) if head is None else head
-        self.in_keys = [observation_key] + ([task_key] if task_count else [])
+        self.in_keys = [observation_key] + ([task_key] if task_count else []) + cameras
         self.out_keys = [chunk_key, features_key]
 
     @property
@@ -327,7 +354,7 @@ class ChunkPolicy(TensorDictModuleBase):
 
     def features(self, tensordict: TensorDictBase) -> torch.Tensor:
         """The latent features ``[*B, feature_dim]`` of the observations in ``tensordict``."""
-        return self.trunk(self.encoder(*read_state(self, tensordict)))
+        return self.trunk(observation_features(self, self.encoder, tensordict))
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         features = self.features(tensordict)

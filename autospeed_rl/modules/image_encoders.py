@@ -1,0 +1,309 @@
+"""Camera images to features: a small convnet for CPU budgets, ResNet-18 as ACT and BAKU use.
+
+:class:`CameraEncoder` is what a policy holds: it reads ``("pixels", camera)`` uint8
+``[*B, 3, h, w]`` for each of its cameras, normalises each image like the state (per-channel
+statistics of the dataset, :func:`image_stats`), shifts it at random while training
+(:func:`random_shift`, DrQ's augmentation, as BAKU uses) and encodes it with one backbone
+shared by the cameras: :class:`ConvNet` or :class:`ResNet18`.
+
+:class:`ResNet18` is torchvision's ``resnet18`` up to its average pool, written out here with
+torchvision's parameter names: the torchvision wheels on the package registry are built for
+CUDA and their operators do not load against the CPU build of torch this project pins. So
+torchvision's pretrained weights load from a local file (``torch.save(resnet18(weights=...)
+.state_dict(), path)`` where torchvision runs); nothing is fetched.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+
+import torch
+import torch.nn.functional as F
+from tensordict import TensorDictBase
+from torch import nn
+
+from autospeed_rl.keys import PIXELS_KEY
+
+__all__ = [
+    "IMAGE_ENCODERS",
+    "CameraEncoder",
+    "ConvNet",
+    "ResNet18",
+    "image_stats",
+    "load_backbone_weights",
+    "random_shift",
+]
+
+#: The backbones :class:`CameraEncoder` builds by name.
+IMAGE_ENCODERS = ("conv", "resnet18")
+
+
+def random_shift(
+    images: torch.Tensor, pad: int, *, generator: torch.Generator | None = None
+) -> torch.Tensor:
+    r"""DrQ's random shift: each image moved by up to ``pad`` pixels in each direction.
+
+    Image ``n`` is padded by ``pad`` pixels on every side (edges replicated) and cropped
+    back to ``h x w`` at an offset :math:`(o_y, o_x)` drawn uniformly in
+    :math:`\{0, \dots, 2\,pad\}^2`: ``out[n, c, i, j] = padded[n, c, o_y + i, o_x + j]``.
+
+    Args:
+        images: ``[*B, C, h, w]`` floating point.
+        pad: the largest shift in pixels, ``>= 0`` (0: the images as they are).
+
+    Keyword Args:
+        generator: the draws' generator (None: torch's global one).
+
+    Returns:
+        ``[*B, C, h, w]``.
+
+    Examples:
+        >>> images = torch.arange(16.0).reshape(1, 1, 4, 4)
+        >>> random_shift(images, 0).equal(images)
+        True
+        >>> random_shift(images, 1).shape
+        torch.Size([1, 1, 4, 4])
+    """
+    if int(pad) != pad or pad < 0:
+        raise ValueError(f"pad must be an integer >= 0, got {pad}.")
+    if images.dim() < 3 or not images.is_floating_point():
+        raise ValueError(
+            f"images must be floating point [*B, C, h, w], got {images.dtype} "
+            f"{tuple(images.shape)}."
+        )
+    if pad == 0:
+        return images
+    *batch, channels, height, width = images.shape
+    flat = images.reshape(-1, channels, height, width)
+    padded = F.pad(flat, (pad, pad, pad, pad), mode="replicate")
+    count = flat.shape[0]
+    offsets = torch.randint(0, 2 * pad + 1, (count, 2), generator=generator)
+    offsets = offsets.to(images.device)
+    rows = offsets[:, :1] + torch.arange(height, device=images.device)  # [N, h]
+    cols = offsets[:, 1:] + torch.arange(width, device=images.device)  # [N, w]
+    n = torch.arange(count, device=images.device)[:, None, None]
+    shifted = padded.permute(0, 2, 3, 1)[n, rows[:, :, None], cols[:, None, :]]  # [N, h, w, C]
+    return shifted.permute(0, 3, 1, 2).reshape(images.shape)
+
+
+def image_stats(
+    frames: torch.Tensor, *, max_frames: int = 4096, min_scale: float = 1e-3
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per-channel ``(loc, scale)`` ``[3]`` of a camera's frames, in units of ``frame / 255``.
+
+    The mean and standard deviation over every pixel of at most ``max_frames`` frames,
+    evenly spaced over the ``N`` (so that memory-mapped frames are read once, in part);
+    a channel of constant value gets scale 1 rather than a division by zero.
+
+    Args:
+        frames: uint8 ``[N, 3, h, w]``.
+    """
+    if frames.dtype != torch.uint8 or frames.dim() != 4 or frames.shape[1] != 3:
+        raise ValueError(
+            f"frames must be uint8 [N, 3, h, w], got {frames.dtype} {tuple(frames.shape)}."
+        )
+    if frames.shape[0] == 0:
+        raise ValueError("frames is empty: no statistics to take.")
+    index = torch.linspace(0, frames.shape[0] - 1, min(max_frames, frames.shape[0])).round()
+    sample = frames[index.long()].to(torch.float64) / 255
+    loc = sample.mean((0, 2, 3))
+    scale = sample.std((0, 2, 3), correction=0)
+    scale = torch.where(scale < min_scale, torch.ones_like(scale), scale)
+    return loc.float(), scale.float()
+
+
+class ConvNet(nn.Module):
+    """A small convnet for CPU budgets: ``[N, 3, h, w]`` to ``[N, out_features]``.
+
+    Four 3x3 convolutions (32, 64, 128, 128 channels; strides 2, 2, 2, 1; ReLU), an
+    adaptive average pool to 4 x 4 (any image size), a linear layer and a LayerNorm.
+
+    Args:
+        out_features: the feature size. Defaults to 64.
+    """
+
+    def __init__(self, out_features: int = 64) -> None:
+        super().__init__()
+        self.out_features = int(out_features)
+        layers, channels = [], 3
+        for width, stride in ((32, 2), (64, 2), (128, 2), (128, 1)):
+            layers += [nn.Conv2d(channels, width, 3, stride=stride, padding=1), nn.ReLU()]
+            channels = width
+        self.convs = nn.Sequential(*layers, nn.AdaptiveAvgPool2d(4), nn.Flatten())
+        self.project = nn.Sequential(
+            nn.Linear(channels * 16, out_features), nn.LayerNorm(out_features)
+        )
+
+    def forward(self, images: torch.Tensor) -> torch.Tensor:
+        return self.project(self.convs(images))
+
+
+class _BasicBlock(nn.Module):
+    """torchvision's ``BasicBlock``: two 3x3 convolutions and a residual connection."""
+
+    def __init__(self, channels_in: int, channels: int, stride: int) -> None:
+        super().__init__()
+        self.conv1 = nn.Conv2d(channels_in, channels, 3, stride=stride, padding=1, bias=False)
+        self.bn1 = nn.BatchNorm2d(channels)
+        self.conv2 = nn.Conv2d(channels, channels, 3, padding=1, bias=False)
+        self.bn2 = nn.BatchNorm2d(channels)
+        self.downsample = None
+        if stride != 1 or channels_in != channels:
+            self.downsample = nn.Sequential(
+                nn.Conv2d(channels_in, channels, 1, stride=stride, bias=False),
+                nn.BatchNorm2d(channels),
+            )
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        out = F.relu(self.bn1(self.conv1(x)))
+        out = self.bn2(self.conv2(out))
+        identity = x if self.downsample is None else self.downsample(x)
+        return F.relu(out + identity)
+
+
+class ResNet18(nn.Module):
+    """ResNet-18 (He et al. 2016) without its classifier: ``[N, 3, h, w]`` to ``[N, 512]``.
+
+    torchvision's ``resnet18`` layer for layer, with its parameter names (``conv1``,
+    ``bn1``, ``layer1.0.conv1``, ...), so that its ``state_dict`` loads here
+    (:func:`load_backbone_weights`), ``fc`` left out. Its BatchNorm layers train as
+    torchvision's do (ACT freezes them; a batch of 64 or more keeps their statistics
+    steady).
+    """
+
+    out_features = 512
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.conv1 = nn.Conv2d(3, 64, 7, stride=2, padding=3, bias=False)
+        self.bn1 = nn.BatchNorm2d(64)
+        self.maxpool = nn.MaxPool2d(3, stride=2, padding=1)
+        channels = 64
+        for index, (width, stride) in enumerate(((64, 1), (128, 2), (256, 2), (512, 2))):
+            blocks = nn.Sequential(
+                _BasicBlock(channels, width, stride), _BasicBlock(width, width, 1)
+            )
+            self.add_module(f"layer{index + 1}", blocks)
+            channels = width
+
+    def forward(self, images: torch.Tensor) -> torch.Tensor:
+        x = self.maxpool(F.relu(self.bn1(self.conv1(images))))
+        x = self.layer4(self.layer3(self.layer2(self.layer1(x))))
+        return x.mean((-2, -1))
+
+
+def load_backbone_weights(backbone: nn.Module, path: str | Path) -> None:
+    """Loads a saved ``state_dict`` into ``backbone`` (``torch.load(weights_only=True)``).
+
+    A classifier's ``fc.*`` entries (torchvision's ResNet) are left out; any other
+    parameter or running statistic missing from the file, or an entry the backbone does not
+    have, is an error naming them.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"model.image.weights: no file {path}.")
+    state = torch.load(path, map_location="cpu", weights_only=True)
+    if not isinstance(state, Mapping) or not all(
+        isinstance(v, torch.Tensor) for v in state.values()
+    ):
+        raise ValueError(f"{path} does not hold a state_dict (a mapping of names to tensors).")
+    state = {k: v for k, v in state.items() if not k.startswith("fc.")}
+    missing, unexpected = backbone.load_state_dict(state, strict=False)
+    # BatchNorm's step counter is absent from files saved before PyTorch 0.4.1 (torchvision's
+    # own ResNet-18 file among them); it only matters to a momentum of None
+    missing = [k for k in missing if not k.endswith("num_batches_tracked")]
+    if missing or unexpected:
+        raise ValueError(
+            f"{path} is not a {type(backbone).__name__} state_dict: missing {missing[:5]}"
+            f"{' ...' if len(missing) > 5 else ''}, unexpected {unexpected[:5]}"
+            f"{' ...' if len(unexpected) > 5 else ''}."
+        )
+
+
+class CameraEncoder(nn.Module):
+    r"""The cameras of a tensordict to one feature vector ``[*B, out_features]``.
+
+    For each camera ``c``, in order, the uint8 image ``I_c`` ``[*B, 3, h_c, w_c]`` is
+    normalised per channel, :math:`x_c = (I_c / 255 - \mu_c) / \sigma_c`, shifted at
+    random by up to ``shift`` pixels while training (:func:`random_shift`), and encoded by
+    the backbone the cameras share; the features are concatenated:
+    ``out_features = len(cameras) * backbone.out_features``.
+
+    Args:
+        cameras: ``{camera: (h, w)}``, the cameras read and their image sizes.
+
+    Keyword Args:
+        backbone: ``"conv"`` (:class:`ConvNet`) or ``"resnet18"`` (:class:`ResNet18`).
+            Defaults to ``"conv"``.
+        features: the :class:`ConvNet`'s output size per camera (ResNet-18 gives 512).
+            Defaults to 64.
+        shift: the random shift while training, in pixels (0: none). Defaults to 0.
+        stats: ``{camera: (loc, scale)}``, each ``[3]`` (:func:`image_stats`); a camera
+            left out gets 0 and 1. Buffers, saved with the policy.
+        pixels_key: the entry that holds the cameras. Defaults to ``"pixels"``.
+
+    Examples:
+        >>> from tensordict import TensorDict
+        >>> encoder = CameraEncoder({"top": (24, 32)}, features=16, shift=2)
+        >>> td = TensorDict({("pixels", "top"): torch.zeros(5, 3, 24, 32, dtype=torch.uint8)}, [5])
+        >>> encoder(td).shape
+        torch.Size([5, 16])
+    """
+
+    def __init__(
+        self,
+        cameras: Mapping[str, Sequence[int]],
+        *,
+        backbone: str = "conv",
+        features: int = 64,
+        shift: int = 0,
+        stats: Mapping[str, tuple[torch.Tensor, torch.Tensor]] | None = None,
+        pixels_key: str = PIXELS_KEY,
+    ) -> None:
+        super().__init__()
+        if not cameras:
+            raise ValueError("cameras must name at least one camera.")
+        if backbone not in IMAGE_ENCODERS:
+            raise ValueError(f"backbone must be one of {IMAGE_ENCODERS}, got {backbone!r}.")
+        if int(shift) != shift or shift < 0:
+            raise ValueError(f"shift must be an integer >= 0, got {shift}.")
+        self.sizes = {name: tuple(int(s) for s in size) for name, size in cameras.items()}
+        self.cameras, self.shift = list(self.sizes), int(shift)
+        self.backbone = ConvNet(features) if backbone == "conv" else ResNet18()
+        self.out_features = len(self.cameras) * self.backbone.out_features
+        stats = dict(stats or {})
+        unknown = sorted(set(stats) - set(self.cameras))
+        if unknown:
+            raise ValueError(f"stats name cameras {unknown} that are not among {self.cameras}.")
+        loc, scale = torch.zeros(len(self.cameras), 3), torch.ones(len(self.cameras), 3)
+        for index, name in enumerate(self.cameras):
+            if name in stats:
+                loc[index], scale[index] = (torch.as_tensor(v).float() for v in stats[name])
+        if not (torch.isfinite(loc).all() and (scale > 0).all() and torch.isfinite(scale).all()):
+            raise ValueError("image stats must be finite with scale > 0.")
+        self.register_buffer("image_loc", loc)
+        self.register_buffer("image_scale", scale)
+        self.in_keys = [(pixels_key, name) for name in self.cameras]
+
+    def forward(self, tensordict: TensorDictBase) -> torch.Tensor:
+        features = []
+        for index, key in enumerate(self.in_keys):
+            images = tensordict.get(key, default=None)
+            if images is None:
+                raise KeyError(f"{type(self).__name__}: the camera images {key!r} are missing.")
+            expected = (3, *self.sizes[key[-1]])
+            if images.dtype != torch.uint8 or tuple(images.shape[-3:]) != expected:
+                shape = ", ".join(map(str, expected))
+                raise ValueError(
+                    f"{type(self).__name__}: {key!r} must be uint8 [*B, {shape}], got "
+                    f"{images.dtype} {tuple(images.shape)}."
+                )
+            batch = images.shape[:-3]
+            x = images.reshape(-1, *expected).float().div_(255)
+            loc = self.image_loc[index].view(3, 1, 1)
+            x = (x - loc) / self.image_scale[index].view(3, 1, 1)
+            if self.training and self.shift:
+                x = random_shift(x, self.shift)
+            features.append(self.backbone(x).reshape(*batch, self.backbone.out_features))
+        return torch.cat(features, -1)
