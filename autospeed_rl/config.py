@@ -105,6 +105,9 @@ class ImageConfig:
     # a state_dict file of the encoder to start from (torch.load(weights_only=True), e.g.
     # torchvision's resnet18 weights saved where torchvision runs); null: random init
     weights: str | None = None
+    # what the images are normalised by: the dataset's frames (per channel) | imagenet (the
+    # statistics pretrained ImageNet weights expect)
+    normalize: str = "dataset"
     shift: int = 0  # random-shift augmentation while training, in pixels (DrQ, BAKU: 4)
 
 
@@ -224,6 +227,7 @@ _CHOICES = {
     "data.source": DATA_SOURCES,
     "model.head": POLICY_HEADS,
     "model.image.encoder": IMAGE_ENCODERS,
+    "model.image.normalize": ("dataset", "imagenet"),
     "data.render_quality": RENDER_QUALITIES,
     "autospeed.error_space": ERROR_SPACES,
     "execution.ratio_rule": RATIO_RULES,
@@ -259,6 +263,12 @@ def check_config(cfg: DictConfig) -> None:
             raise ValueError(f"{key} must be >= 1, got {OmegaConf.select(cfg, key)}.")
     if cfg.model.image.shift < 0:
         raise ValueError(f"model.image.shift must be >= 0 pixels, got {cfg.model.image.shift}.")
+    if cfg.data.source == "imported" and cfg.data.cameras:
+        raise ValueError(
+            f"data.cameras={list(cfg.data.cameras)} records a scripted collection's cameras; "
+            "imported data holds the cameras it was imported with (model.image.cameras "
+            "chooses among them)."
+        )
     size = cfg.data.image_size
     if size is not None and (len(size) != 2 or min(size) < 1):
         raise ValueError(f"data.image_size must be [height, width] >= 1 or null, got {list(size)}.")

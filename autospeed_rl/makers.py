@@ -24,8 +24,10 @@ from torchrl.envs.transforms import ActionChunkTransform, Transform
 from autospeed_rl.config import DATA_SOURCES, ENVS, METHODS
 from autospeed_rl.data import load_demonstrations
 from autospeed_rl.distributed import ShardSampler
+from autospeed_rl.envs.cameras import render_options
 from autospeed_rl.keys import PIXELS_KEY, RATIO_KEY
 from autospeed_rl.modules import (
+    IMAGENET_STATS,
     ACTChunkPolicy,
     CameraEncoder,
     RatioHead,
@@ -130,9 +132,13 @@ def policy_cameras(cfg: DictConfig, meta: dict) -> dict[str, list[int]]:
 
 
 def image_statistics(cfg: DictConfig, rows: TensorDict, meta: dict) -> dict:
-    """``{camera: (loc, scale)}`` of the frames of each camera the policy sees
-    (:func:`~autospeed_rl.modules.image_stats`), what :func:`make_policy` normalises by."""
-    return {name: image_stats(rows[PIXELS_KEY, name]) for name in policy_cameras(cfg, meta)}
+    """``{camera: (loc, scale)}`` that :func:`make_policy` normalises each camera the policy
+    sees by: its frames' (:func:`~autospeed_rl.modules.image_stats`), or ImageNet's with
+    ``model.image.normalize=imagenet``."""
+    cameras = policy_cameras(cfg, meta)
+    if cfg.model.image.normalize == "imagenet":
+        return {name: tuple(map(torch.tensor, IMAGENET_STATS)) for name in cameras}
+    return {name: image_stats(rows[PIXELS_KEY, name]) for name in cameras}
 
 
 def make_policy(
@@ -333,12 +339,7 @@ def camera_options(cfg: DictConfig, meta: dict) -> dict:
             "recorded: it renders its cameras at one size, and needs meta.json's "
             f"render_quality (recorded: {meta.get('render_quality')!r})."
         )
-    return {
-        "pixels": True,
-        "camera": list(cameras),
-        "size": sizes.pop(),
-        "render_quality": meta["render_quality"],
-    }
+    return render_options(list(cameras), sizes.pop(), meta["render_quality"])
 
 
 def episode_probes(cls: type[EnvBase], task: str) -> dict:

@@ -24,9 +24,11 @@ from tensordict import TensorDict
 
 from autospeed_rl.config import make_config
 from autospeed_rl.makers import (
+    image_statistics,
     make_demonstrations,
     make_policy,
     make_training_buffer,
+    policy_cameras,
     speed_spec,
 )
 from autospeed_rl.modules import observation_stats
@@ -45,10 +47,11 @@ torch.manual_seed(0)
 rows, meta = make_demonstrations(cfg)
 spec = speed_spec(cfg, meta, "autospeed")
 loc, scale = observation_stats(rows["observation"])
-policy, ratio_head = make_policy(cfg, meta, spec, loc, scale)
+policy, ratio_head = make_policy(cfg, meta, spec, loc, scale, image_statistics(cfg, rows, meta))
 loss_fn = AutoSpeedLoss.from_spec(policy, ratio_head, spec)
 optimizer = torch.optim.AdamW(loss_fn.parameters(), lr=cfg.train.lr, weight_decay=1e-4)
-buffer = make_training_buffer(rows, spec, cfg.train.batch_size)
+cameras = policy_cameras(cfg, meta)
+buffer = make_training_buffer(rows, spec, cfg.train.batch_size, cameras=cameras)
 began = time.perf_counter()
 for _ in range(args.steps):
     losses = loss_fn(buffer.sample())

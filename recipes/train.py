@@ -124,6 +124,11 @@ if checkpoint_path.exists():
             ) from None
         torch.set_rng_state(state["rng"])
 elif cfg.train.init_from:
+    if cfg.model.image.weights is not None:
+        raise SystemExit(
+            "train.init_from and model.image.weights both set the image encoder's weights: "
+            "choose one."
+        )
     try:
         policy.load_state_dict(read_checkpoint(cfg.train.init_from)["policy"])
     except RuntimeError as error:  # a tensor of another shape, or another architecture

@@ -163,14 +163,19 @@ def write_lerobot_v3(root, episodes, *, files=2, fps=30, stats=True, videos=Fals
     return root
 
 
-def write_lerobot_v21(root, episodes, fps=10):
-    """The v2.1 layout: JSON-lines metadata and one data file per episode."""
+def write_lerobot_v21(root, episodes, fps=10, videos=False):
+    """The v2.1 layout: JSON-lines metadata and one data file (and, with ``videos``, one
+    video of the camera ``observation.images.top``) per episode."""
     (root / "meta").mkdir(parents=True)
     features = {
         "observation.state": {"dtype": "float32", "shape": [STATE]},
         "action": {"dtype": "float32", "shape": [ACTION]},
+        "observation.images.top": {"dtype": "video", "shape": [48, 64, 3]},
     }
-    info = {"codebase_version": "v2.1", "fps": fps, "features": features}
+    info = {"codebase_version": "v2.1", "fps": fps, "features": features, "chunks_size": 1000}
+    info["video_path"] = (
+        "videos/chunk-{episode_chunk:03d}/{video_key}/episode_{episode_index:06d}.mp4"
+    )
     (root / "meta/info.json").write_text(json.dumps(info))
     lines = []
     for e, (state, _, action, task) in enumerate(episodes):
@@ -182,11 +187,15 @@ def write_lerobot_v21(root, episodes, fps=10):
                 "observation.state": list_column(state),
                 "action": list_column(action),
                 "frame_index": pa.array(np.arange(length)),
+                "timestamp": pa.array(np.arange(length) / fps, pa.float32()),
                 "episode_index": pa.array(np.full(length, e)),
                 "task_index": pa.array(np.full(length, task)),
             }
         )
         pq.write_table(table, path)
+        if videos:
+            video = f"videos/chunk-000/observation.images.top/episode_{e:06d}.mp4"
+            encode(root / video, synthetic_frames(length, e), fps)
         lines.append(json.dumps({"episode_index": e, "tasks": ["t"], "length": length}))
     (root / "meta/episodes.jsonl").write_text("\n".join(lines))
     tasks = [{"task_index": 0, "task": "pick the cube"}, {"task_index": 1, "task": "open"}]
@@ -371,6 +380,39 @@ def test_lerobot_v3_video_import_decodes_each_step_frame(tmp_path):
     assert_frames_match(small["pixels", "top"][small["episode"] == 0].numpy(), expected)
 
 
+def test_lerobot_v21_videos_are_one_per_episode(tmp_path):
+    pytest.importorskip("av")
+    episodes = make_episodes([36, 40])
+    src = write_lerobot_v21(tmp_path / "v21", episodes, videos=True)
+    rows, meta = load_demonstrations(
+        import_lerobot(src, tmp_path / "data", DECLARED, cameras=["observation.images.top"])
+    )
+    assert meta["cameras"] == {"top": [48, 64]}
+    for e in range(2):
+        frames = rows["pixels", "top"][rows["episode"] == e].numpy()
+        assert_frames_match(frames, synthetic_frames(len(episodes[e][2]), e))
+
+
+def test_video_frames_are_read_at_timestamps_in_any_order(tmp_path):
+    pytest.importorskip("av")
+    from autospeed_rl.data.video import read_video_frames
+
+    frames = synthetic_frames(12, 3)
+    encode(tmp_path / "v.mp4", frames, 10)
+    each = read_video_frames(tmp_path / "v.mp4", np.arange(12) / 10)
+    assert_frames_match(each, frames)
+    asked = np.array([0.7, 0.0, 0.7, 0.3, 1.1])  # out of order, one twice, the last frame
+    got = read_video_frames(tmp_path / "v.mp4", asked)
+    np.testing.assert_array_equal(got, each[[7, 0, 7, 3, 11]])
+    # a tolerance wider than the frame period still takes the nearest frame
+    wide = read_video_frames(tmp_path / "v.mp4", [0.32, 0.68], tolerance_s=0.2)
+    np.testing.assert_array_equal(wide, each[[3, 7]])
+    with pytest.raises(ValueError, match="tolerance_s must be finite"):
+        read_video_frames(tmp_path / "v.mp4", [0.0], tolerance_s=float("nan"))
+    with pytest.raises(ValueError, match=r"position 1 of 2; nearest frame at 1.1"):
+        read_video_frames(tmp_path / "v.mp4", [0.0, 1.5])
+
+
 def test_video_and_data_out_of_step_is_an_error_naming_the_frame(tmp_path):
     pytest.importorskip("av")
     src = write_lerobot_v3(tmp_path / "lerobot", make_episodes([40, 37]), videos=True)
@@ -378,7 +420,7 @@ def test_video_and_data_out_of_step_is_an_error_naming_the_frame(tmp_path):
     table = pq.read_table(path).to_pylist()
     table[1]["videos/observation.images.top/from_timestamp"] += 0.5 / 30  # half a frame late
     pq.write_table(pa.Table.from_pylist(table), path)
-    with pytest.raises(ValueError, match=r"file-001.mp4: no frame within 0.0001 s of timestamp"):
+    with pytest.raises(ValueError, match=r"episode 1, step 0: .*file-001.mp4: no frame within"):
         import_lerobot(src, tmp_path / "data", DECLARED, cameras=["observation.images.top"])
     assert_nothing_written(tmp_path / "data")
     with pytest.raises(

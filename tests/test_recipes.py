@@ -142,6 +142,31 @@ def test_collect_train_evaluate_compare(tmp_path):
 
 
 @pytest.mark.slow
+def test_pixel_compare_collects_trains_and_evaluates_on_frames(tmp_path):
+    """metaworld_pixels_cpu.yaml at a tiny budget: frames recorded, a camera policy trained
+    on them and evaluated in the simulator rendering the same camera."""
+    out, config = tmp_path / "run", ROOT / "recipes/configs/metaworld_pixels_cpu.yaml"
+    overrides = [
+        f"out_dir={out}", "env.tasks=[button-press-topdown-v3]", "data.num_demos=2",
+        "data.image_size=[32,32]", "train.steps=10", "train.batch_size=16",
+        "train.checkpoint_every=10", "eval.episodes=1", "eval.max_steps=40", "progress=false",
+    ]  # fmt: skip
+    result = subprocess.run(
+        [sys.executable, str(ROOT / "recipes/compare.py"), "--config", str(config), *overrides],
+        capture_output=True, text=True, cwd=ROOT, timeout=900,
+    )  # fmt: skip
+    assert result.returncode == 0, result.stderr[-3000:]
+    meta = json.loads((out / "data" / "meta.json").read_text())
+    assert meta["cameras"] == {"corner2": [32, 32]} and meta["render_quality"] == "fast"
+    for method in ("vanilla", "autospeed"):
+        state = torch.load(out / method / "checkpoint.pt", weights_only=True)
+        assert state["policy"]["camera_encoder.image_loc"].shape == (1, 3)
+        assert state["policy"]["camera_encoder.image_scale"].gt(0).all()
+    results = json.loads((out / "results.json").read_text())
+    assert results["methods"]["autospeed"]["episodes"] == 1
+
+
+@pytest.mark.slow
 def test_aloha_compare_with_act_and_the_high_gain_evaluation(tmp_path):
     pytest.importorskip("gym_aloha")
     config = ROOT / "recipes" / "configs" / "aloha_transfer_cube.yaml"

@@ -1,6 +1,7 @@
 """Camera observations end to end: frames on disk, image encoders, pixel policies."""
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -64,6 +65,9 @@ def test_frames_are_stored_as_uint8_and_mapped_back_copy_on_write(tmp_path):
     assert file.stat().st_size == 6 * 3 * 8 * 10  # one byte a pixel
 
     loaded, _ = load_demonstrations(tmp_path / "data")
+    mapped = Path("/proc/self/maps")
+    if mapped.exists():  # the frames are mapped, not read (Linux says which files are)
+        assert str(file.resolve()) in mapped.read_text()
     for name in ("top", "wrist"):
         assert loaded["pixels", name].dtype == torch.uint8
         assert loaded["pixels", name].equal(rows["pixels", name])
@@ -217,6 +221,30 @@ def test_camera_encoder_normalises_each_camera_by_its_stats():
     torch.testing.assert_close(features[..., 3:], expected_b.mean((-2, -1)).float())
 
 
+def test_act_trains_on_the_images_it_selected_with():
+    from autospeed_rl.modules import ACTChunkPolicy, RatioHead
+    from autospeed_rl.objectives import AutoSpeedLoss
+
+    encoder = CameraEncoder({"a": (12, 12)}, features=3, shift=2)
+    encoder.backbone = Recorder()  # of ConvNet(3)'s output size
+    seen = []
+    encoder.backbone.register_forward_hook(lambda module, args, out: seen.append(args[0]))
+    small = dict(hidden_dim=16, nheads=2, num_encoder_layers=1, num_decoder_layers=1)
+    policy = ACTChunkPolicy(5, 2, 4, camera_encoder=encoder, **small)
+    loss = AutoSpeedLoss(policy, RatioHead(16, [1.0, 2.0]), ratios=[1.0, 2.0], horizon=4)
+    batch = TensorDict(
+        {
+            "observation": torch.randn(6, 5),
+            ("pixels", "a"): torch.randint(0, 256, (6, 3, 12, 12), dtype=torch.uint8),
+            ("autospeed", "candidates"): torch.randn(6, 2, 4, 2),
+        },
+        [6],
+    )
+    loss(batch)
+    # one (randomly shifted) pass: the CVAE's loss reads the images the selection read
+    assert len(seen) == 1
+
+
 def test_camera_encoder_shifts_only_while_training():
     encoder = CameraEncoder({"a": (8, 8)}, features=4, shift=2)
     td = TensorDict(
@@ -241,6 +269,8 @@ def test_camera_encoder_refuses_bad_images():
         CameraEncoder({"a": (8, 8)}, backbone="vit")
     with pytest.raises(ValueError, match="not among"):
         CameraEncoder({"a": (8, 8)}, stats={"b": (torch.zeros(3), torch.ones(3))})
+    with pytest.raises(ValueError, match=r"stats\['a'\] must be \(loc, scale\), each \[3\]"):
+        CameraEncoder({"a": (8, 8)}, stats={"a": (torch.zeros(1), torch.ones(3))})
 
 
 @pytest.mark.parametrize("head", ["mlp", "flow", "act"])
@@ -313,13 +343,18 @@ def test_aloha_frames_are_recorded_with_the_state():
     assert episode is not None
     for name in ("top", "angle"):
         assert episode["pixels", name].shape == (episode.shape[0], 3, 12, 16)
+    length = episode.shape[0]
     env = AlohaEnv(
-        "transfer_cube", pixels=True, camera=["top", "angle"], size=(12, 16), render_quality="fast"
-    )
-    env.set_seed(3)
-    first = env.reset()
-    assert first["pixels", "top"].equal(episode["pixels", "top"][0])
-    assert first["observation"].equal(episode["observation"][0])
+        "transfer_cube", max_steps=length + 1, end_on_success=False, pixels=True,
+        camera=["top", "angle"], size=(12, 16), render_quality="fast",
+    )  # fmt: skip
+    env.set_seed(3)  # replayed from its seed: each frame is the one before the step's action
+    td = env.reset()
+    for step in range(length):
+        for name in ("top", "angle"):
+            assert td["pixels", name].equal(episode["pixels", name][step]), (name, step)
+        td["action"] = episode["action"][step]
+        td = env.step(td)["next"]
     assert not episode["pixels", "top"][-1].equal(episode["pixels", "top"][0])  # the arms moved
     env.close()
 

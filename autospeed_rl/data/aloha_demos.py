@@ -42,7 +42,6 @@ from tensordict import TensorDict
 
 from autospeed_rl.data.scripted import (
     camera_meta,
-    camera_options,
     camera_settings,
     check_cameras,
     collect_successes,
@@ -50,6 +49,7 @@ from autospeed_rl.data.scripted import (
 )
 from autospeed_rl.data.storage import reuse_collection, write_demonstrations
 from autospeed_rl.envs.aloha import ALOHA_TASKS, AlohaEnv, sample_object_poses
+from autospeed_rl.envs.cameras import render_options
 from autospeed_rl.keys import PIXELS_KEY
 from autospeed_rl.locks import folder_lock
 
@@ -372,7 +372,7 @@ def record_episode(
         end_on_success=False,
         task_id=task_id,
         high_gain=high_gain,
-        **camera_options(settings),
+        **render_options(settings.cameras, settings.image_size, settings.render_quality),
     )
     env.set_seed(seed)
     td = env.reset()

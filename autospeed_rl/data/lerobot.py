@@ -28,11 +28,10 @@ from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
-import torch
 
 from autospeed_rl.data.importing import ImportSettings, RecordedEpisode, write_imported
 from autospeed_rl.data.storage import load_demonstrations, read_json, staged
-from autospeed_rl.data.video import read_video_frames, write_video
+from autospeed_rl.data.video import FrameMismatchError, read_video_frames, write_video
 from autospeed_rl.keys import PIXELS_KEY
 
 __all__ = ["camera_name", "export_lerobot", "import_lerobot", "is_lerobot_dataset"]
@@ -162,7 +161,14 @@ def import_lerobot(
         videos = _video_requests(src, info, v3, name, episode_ids, steps, records)
         for path, requests in videos.items():
             times = np.concatenate([t for _, t in requests])
-            decoded = read_video_frames(path, times, size=image_size, tolerance_s=tolerance_s)
+            try:
+                decoded = read_video_frames(path, times, size=image_size, tolerance_s=tolerance_s)
+            except FrameMismatchError as error:  # the episode and step, not the request
+                ends = np.cumsum([len(t) for _, t in requests])
+                number = int(np.searchsorted(ends, error.position, side="right"))
+                step = error.position - (ends[number - 1] if number else 0)
+                episode = int(episode_ids[requests[number][0]])
+                raise ValueError(f"{name}, episode {episode}, step {step}: {error}") from None
             bounds = np.cumsum([0] + [len(t) for _, t in requests])
             for (position, _), first, last in zip(requests, bounds[:-1], bounds[1:], strict=True):
                 episodes[position].frames[camera_name(name)] = decoded[first:last]
@@ -239,8 +245,9 @@ def export_lerobot(
                     f"videos/{_CAMERA_PREFIX}{camera}/chunk-000/file-{file_index:03d}.mp4"
                 )
                 video.parent.mkdir(parents=True, exist_ok=True)
-                images = rows[PIXELS_KEY, camera][torch.as_tensor(index)].numpy()
-                write_video(video, images, fps, codec=video_codec, options=options)
+                frames = rows[PIXELS_KEY, camera]  # memory-mapped: read an episode at a time
+                episodes = (frames[int(starts[e]) : int(ends[e])].numpy() for e in chosen)
+                write_video(video, episodes, fps, codec=video_codec, options=options)
             frame = np.concatenate([np.arange(ends[e] - starts[e]) for e in chosen])
             episode = np.concatenate([np.full(ends[e] - starts[e], e) for e in chosen])
             table = pa.table(
@@ -290,7 +297,7 @@ def export_lerobot(
                 ("action", arrays["action"]),
             )
         }
-        codec = _codec_name(video_codec)
+        codec = _codec_name(video_codec) if cameras else None
         for camera, (height, width) in cameras.items():
             features[f"{_CAMERA_PREFIX}{camera}"] = {
                 "dtype": "video",
@@ -370,6 +377,11 @@ def _video_requests(src, info, v3, feature, episode_ids, steps, records) -> dict
                     f"its {feature} frames are is unknown."
                 )
             chunk, file, start = (record[key] for key in keys)
+            if not (isinstance(start, (int, float)) and math.isfinite(start) and start >= 0):
+                raise ValueError(
+                    f"{src / 'meta/episodes'}: episode {int(episode_id)}'s {keys[2]} must be "
+                    f"finite seconds >= 0, got {start!r}."
+                )
             path = src / template.format(
                 video_key=feature, chunk_index=int(chunk), file_index=int(file)
             )

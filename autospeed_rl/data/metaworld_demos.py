@@ -64,13 +64,13 @@ from tensordict import TensorDict, TensorDictBase
 
 from autospeed_rl.data.scripted import (
     camera_meta,
-    camera_options,
     camera_settings,
     check_cameras,
     collect_successes,
     image_size_of,
 )
 from autospeed_rl.data.storage import delta_dims_of, reuse_collection, write_demonstrations
+from autospeed_rl.envs.cameras import render_options
 from autospeed_rl.envs.metaworld import (
     FREE_RADIUS,
     LIFT_HEIGHT,
@@ -324,7 +324,10 @@ def collect_metaworld(
 
         def make_recorder(task_id: int, task: str):
             env = MetaWorldEnv(
-                task, task_id=task_id, max_steps=settings.max_steps, **camera_options(settings)
+                task,
+                task_id=task_id,
+                max_steps=settings.max_steps,
+                **render_options(settings.cameras, settings.image_size, settings.render_quality),
             )
             return lambda seed: _run_episode(env, experts[task_id], settings, seed)
 

@@ -15,7 +15,6 @@ from autospeed_rl.envs.cameras import RENDER_QUALITIES
 __all__ = [
     "MAX_ATTEMPTS_PER_DEMO",
     "camera_meta",
-    "camera_options",
     "camera_settings",
     "check_cameras",
     "collect_successes",
@@ -104,19 +103,6 @@ def camera_settings(values: dict) -> dict:
     if not values["cameras"]:
         return {k: v for k, v in values.items() if k not in CAMERA_SETTINGS}
     return {**values, "cameras": list(values["cameras"]), "image_size": list(values["image_size"])}
-
-
-def camera_options(settings) -> dict:
-    """The simulator's keyword arguments that render ``settings.cameras`` at
-    ``settings.image_size`` (none without cameras: nothing is rendered)."""
-    if not settings.cameras:
-        return {}
-    return {
-        "pixels": True,
-        "camera": list(settings.cameras),
-        "size": tuple(settings.image_size),
-        "render_quality": settings.render_quality,
-    }
 
 
 def camera_meta(settings) -> dict:

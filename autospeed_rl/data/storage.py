@@ -36,7 +36,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from tensordict import TensorDict
+from tensordict import TensorDict, TensorDictBase
 from torchrl.data import LazyMemmapStorage, TensorDictReplayBuffer
 
 from autospeed_rl.keys import PIXELS_KEY
@@ -131,14 +131,14 @@ def camera_sizes(rows: TensorDict) -> dict[str, list[int]]:
     if PIXELS_KEY not in rows.keys():
         return {}
     frames = rows.get(PIXELS_KEY)
-    if not isinstance(frames, TensorDict) or not frames.keys():
+    if not isinstance(frames, TensorDictBase) or not frames.keys():
         raise ValueError(
             f"{PIXELS_KEY!r} must hold one uint8 [steps, 3, h, w] entry per camera, got "
             f"{type(frames).__name__}."
         )
     sizes = {}
     for camera, images in frames.items():
-        if not isinstance(camera, str) or not isinstance(images, torch.Tensor):
+        if not isinstance(images, torch.Tensor):
             raise ValueError(f"({PIXELS_KEY!r}, {camera!r}) must be one camera's frames.")
         if images.dtype != torch.uint8 or images.dim() != 4 or images.shape[1] != 3:
             raise ValueError(

@@ -11,7 +11,7 @@ here hold them); a frame's time is its presentation timestamp in seconds.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 from fractions import Fraction
 from pathlib import Path
 
@@ -19,7 +19,16 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-__all__ = ["read_video_frames", "resize_frames", "write_video"]
+__all__ = ["FrameMismatchError", "read_video_frames", "resize_frames", "write_video"]
+
+
+class FrameMismatchError(ValueError):
+    """No video frame lies within the tolerance of a requested timestamp; ``position`` is
+    that timestamp's index in the request."""
+
+    def __init__(self, message: str, *, position: int) -> None:
+        super().__init__(message)
+        self.position = position
 
 
 def resize_frames(frames: np.ndarray | torch.Tensor, size: Sequence[int]) -> np.ndarray:
@@ -30,7 +39,10 @@ def resize_frames(frames: np.ndarray | torch.Tensor, size: Sequence[int]) -> np.
     returned as they are.
     """
     frames = torch.as_tensor(frames)
-    height, width = (int(s) for s in size)
+    size = list(size)
+    if len(size) != 2 or not all(isinstance(s, int) and s >= 1 for s in size):
+        raise ValueError(f"image_size must be (height, width), two ints >= 1, got {size}.")
+    height, width = size
     if frames.dtype != torch.uint8 or frames.dim() != 4 or frames.shape[1] != 3:
         raise ValueError(
             f"frames must be uint8 [N, 3, H, W], got {frames.dtype} {tuple(frames.shape)}."
@@ -45,7 +57,7 @@ def resize_frames(frames: np.ndarray | torch.Tensor, size: Sequence[int]) -> np.
 
 def write_video(
     path: str | Path,
-    frames: np.ndarray | torch.Tensor,
+    frames: np.ndarray | torch.Tensor | Iterable[np.ndarray | torch.Tensor],
     fps: float,
     *,
     codec: str = "libsvtav1",
@@ -56,7 +68,9 @@ def write_video(
 
     Args:
         path: the file (``.mp4``); its folder must exist.
-        frames: uint8 ``[T, 3, h, w]``, ``h`` and ``w`` even (4:2:0 chroma subsampling).
+        frames: uint8 ``[T, 3, h, w]``, ``h`` and ``w`` even (4:2:0 chroma subsampling), or
+            an iterable of such blocks (one episode after another, say), encoded in turn so
+            that only one block is in memory at a time.
         fps: the frame rate.
 
     Keyword Args:
@@ -67,25 +81,36 @@ def write_video(
     """
     import av
 
-    frames = np.asarray(frames)
-    if frames.dtype != np.uint8 or frames.ndim != 4 or frames.shape[1] != 3:
-        raise ValueError(f"frames must be uint8 [T, 3, h, w], got {frames.dtype} {frames.shape}.")
-    if frames.shape[2] % 2 or frames.shape[3] % 2:
-        raise ValueError(
-            f"{path}: {pix_fmt} needs an even height and width, got {frames.shape[2:]}."
-        )
+    blocks = [frames] if isinstance(frames, (np.ndarray, torch.Tensor)) else frames
     rate = Fraction(fps).limit_denominator(1001)
     with av.open(str(path), mode="w") as container:
-        stream = container.add_stream(codec, rate=rate, options=dict(options or {}))
-        stream.height, stream.width, stream.pix_fmt = frames.shape[2], frames.shape[3], pix_fmt
-        for image in frames:
-            frame = av.VideoFrame.from_ndarray(
-                np.ascontiguousarray(image.transpose(1, 2, 0)), format="rgb24"
-            )
-            for packet in stream.encode(frame):
-                container.mux(packet)
-        for packet in stream.encode():  # flush
-            container.mux(packet)
+        stream = None
+        for block in blocks:
+            block = np.asarray(block)
+            if block.dtype != np.uint8 or block.ndim != 4 or block.shape[1] != 3:
+                raise ValueError(
+                    f"{path}: frames must be uint8 [T, 3, h, w], got {block.dtype} {block.shape}."
+                )
+            if stream is None:
+                if block.shape[2] % 2 or block.shape[3] % 2:
+                    raise ValueError(
+                        f"{path}: {pix_fmt} needs an even height and width, got {block.shape[2:]}."
+                    )
+                stream = container.add_stream(codec, rate=rate, options=dict(options or {}))
+                stream.height, stream.width, stream.pix_fmt = *block.shape[2:], pix_fmt
+            elif block.shape[2:] != (stream.height, stream.width):
+                raise ValueError(
+                    f"{path}: a block of frames {block.shape[2:]} in a video of "
+                    f"{(stream.height, stream.width)}."
+                )
+            for image in block:
+                frame = av.VideoFrame.from_ndarray(
+                    np.ascontiguousarray(image.transpose(1, 2, 0)), format="rgb24"
+                )
+                container.mux(stream.encode(frame))
+        if stream is None:
+            raise ValueError(f"{path}: no frame to write.")
+        container.mux(stream.encode())  # flush
 
 
 def read_video_frames(
@@ -109,10 +134,15 @@ def read_video_frames(
     Keyword Args:
         size: ``(h, w)`` to resize each frame to (:func:`resize_frames`); None: as stored.
         tolerance_s: the largest distance from a timestamp to its frame.
+
+    Raises:
+        FrameMismatchError: a timestamp without a frame (its ``position`` says which).
     """
     import av
 
     path = Path(path)
+    if not (np.isfinite(tolerance_s) and tolerance_s >= 0):
+        raise ValueError(f"tolerance_s must be finite and >= 0, got {tolerance_s}.")
     wanted = np.asarray(timestamps, dtype=np.float64)
     if wanted.ndim != 1 or not len(wanted) or not np.isfinite(wanted).all():
         raise ValueError(
@@ -129,12 +159,16 @@ def read_video_frames(
         with av.open(str(path)) as container:
             stream = container.streams.video[0]
             for frame in container.decode(stream):
+                if frame.pts is None:
+                    raise ValueError(f"{path}: frame {len(times)} has no timestamp.")
                 time = float(frame.pts * stream.time_base)
                 times.append(time)
                 # the timestamps this frame is nearer to than any earlier one; later frames
                 # are further from timestamps behind this one, so those are settled
                 while position < len(order) and wanted[order[position]] < time - tolerance_s:
                     position += 1
+                if position == len(order):
+                    break  # every timestamp is behind this frame: settled
                 chosen = []
                 for k in order[position:]:
                     if wanted[k] > time + tolerance_s:
@@ -157,9 +191,10 @@ def read_video_frames(
     if len(unmatched):
         k = int(unmatched[0])
         nearest = min(times, key=lambda t: abs(t - wanted[k])) if times else None
-        raise ValueError(
+        raise FrameMismatchError(
             f"{path}: no frame within {tolerance_s} s of timestamp {wanted[k]:.6f} s (position "
             f"{k} of {len(wanted)}; nearest frame at {nearest} s, {len(times)} frames decoded): "
-            "the video and the data's timestamps disagree."
+            "the video and the data's timestamps disagree.",
+            position=k,
         )
     return out

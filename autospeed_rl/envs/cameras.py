@@ -10,12 +10,20 @@ from torchrl.data import Bounded, Composite
 
 from autospeed_rl.keys import PIXELS_KEY
 
-__all__ = ["RENDER_QUALITIES", "CameraObservations", "CameraRenderer"]
+__all__ = ["RENDER_QUALITIES", "CameraObservations", "CameraRenderer", "render_options"]
 
 #: ``"full"``: the model's own rendering (shadows, reflections, skybox, multisampling);
 #: ``"fast"``: without them. On a software OpenGL (a CPU-only machine's EGL) the shadow
 #: maps and multisampling cost most of a frame; the README has the frame rates of each.
 RENDER_QUALITIES = ("full", "fast")
+
+
+def render_options(cameras: Sequence[str], size: Sequence[int], quality: str) -> dict:
+    """The keyword arguments of ``MetaWorldEnv`` and ``AlohaEnv`` that render ``cameras`` at
+    ``size`` and ``quality`` (none without cameras: nothing is rendered)."""
+    if not cameras:
+        return {}
+    return {"pixels": True, "camera": list(cameras), "size": tuple(size), "render_quality": quality}
 
 
 class CameraRenderer:

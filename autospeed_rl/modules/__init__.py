@@ -13,6 +13,7 @@ from autospeed_rl.modules.factory import make_chunk_policy
 from autospeed_rl.modules.generative_heads import DiffusionHead, FlowMatchingHead, beta_schedule
 from autospeed_rl.modules.image_encoders import (
     IMAGE_ENCODERS,
+    IMAGENET_STATS,
     CameraEncoder,
     ConvNet,
     ResNet18,
@@ -29,6 +30,7 @@ from autospeed_rl.modules.ratio_head import (
 
 __all__ = [
     "IMAGE_ENCODERS",
+    "IMAGENET_STATS",
     "RATIO_RULES",
     "ACTChunkPolicy",
     "CameraEncoder",

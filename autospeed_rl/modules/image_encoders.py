@@ -26,6 +26,7 @@ from torch import nn
 from autospeed_rl.keys import PIXELS_KEY
 
 __all__ = [
+    "IMAGENET_STATS",
     "IMAGE_ENCODERS",
     "CameraEncoder",
     "ConvNet",
@@ -37,6 +38,8 @@ __all__ = [
 
 #: The backbones :class:`CameraEncoder` builds by name.
 IMAGE_ENCODERS = ("conv", "resnet18")
+#: ``(loc, scale)`` per channel of the images torchvision's ImageNet weights were trained on.
+IMAGENET_STATS = ((0.485, 0.456, 0.406), (0.229, 0.224, 0.225))
 
 
 def random_shift(
@@ -93,8 +96,10 @@ def image_stats(
     """Per-channel ``(loc, scale)`` ``[3]`` of a camera's frames, in units of ``frame / 255``.
 
     The mean and standard deviation over every pixel of at most ``max_frames`` frames,
-    evenly spaced over the ``N`` (so that memory-mapped frames are read once, in part);
-    a channel of constant value gets scale 1 rather than a division by zero.
+    evenly spaced over the ``N`` (so that memory-mapped frames are read once, in part),
+    accumulated as float64 sums a few frames at a time (the memory of one batch, whatever
+    the image size); a channel of constant value gets scale 1 rather than a division by
+    zero.
 
     Args:
         frames: uint8 ``[N, 3, h, w]``.
@@ -106,9 +111,14 @@ def image_stats(
     if frames.shape[0] == 0:
         raise ValueError("frames is empty: no statistics to take.")
     index = torch.linspace(0, frames.shape[0] - 1, min(max_frames, frames.shape[0])).round()
-    sample = frames[index.long()].to(torch.float64) / 255
-    loc = sample.mean((0, 2, 3))
-    scale = sample.std((0, 2, 3), correction=0)
+    total, squares = torch.zeros(3, dtype=torch.float64), torch.zeros(3, dtype=torch.float64)
+    for part in index.long().split(64):
+        sample = frames[part].to(torch.float64) / 255
+        total += sample.sum((0, 2, 3))
+        squares += sample.square().sum((0, 2, 3))
+    count = len(index) * frames.shape[2] * frames.shape[3]
+    loc = total / count
+    scale = (squares / count - loc.square()).clamp_min(0).sqrt()
     scale = torch.where(scale < min_scale, torch.ones_like(scale), scale)
     return loc.float(), scale.float()
 
@@ -166,10 +176,11 @@ class ResNet18(nn.Module):
     """ResNet-18 (He et al. 2016) without its classifier: ``[N, 3, h, w]`` to ``[N, 512]``.
 
     torchvision's ``resnet18`` layer for layer, with its parameter names (``conv1``,
-    ``bn1``, ``layer1.0.conv1``, ...), so that its ``state_dict`` loads here
-    (:func:`load_backbone_weights`), ``fc`` left out. Its BatchNorm layers train as
-    torchvision's do (ACT freezes them; a batch of 64 or more keeps their statistics
-    steady).
+    ``bn1``, ``layer1.0.conv1``, ...) and initialisation (Kaiming normal, fan out), so
+    that its ``state_dict`` loads here (:func:`load_backbone_weights`), ``fc`` left out.
+    Its BatchNorm layers train as torchvision's do (ACT freezes them; a batch of 64 or more
+    keeps their statistics steady). ImageNet weights were trained on images normalised by
+    :data:`IMAGENET_STATS`, which :class:`CameraEncoder` can use in place of the dataset's.
     """
 
     out_features = 512
@@ -186,6 +197,12 @@ class ResNet18(nn.Module):
             )
             self.add_module(f"layer{index + 1}", blocks)
             channels = width
+        for module in self.modules():  # torchvision's initialisation
+            if isinstance(module, nn.Conv2d):
+                nn.init.kaiming_normal_(module.weight, mode="fan_out", nonlinearity="relu")
+            elif isinstance(module, nn.BatchNorm2d):
+                nn.init.ones_(module.weight)
+                nn.init.zeros_(module.bias)
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:
         x = self.maxpool(F.relu(self.bn1(self.conv1(images))))
@@ -278,8 +295,15 @@ class CameraEncoder(nn.Module):
             raise ValueError(f"stats name cameras {unknown} that are not among {self.cameras}.")
         loc, scale = torch.zeros(len(self.cameras), 3), torch.ones(len(self.cameras), 3)
         for index, name in enumerate(self.cameras):
-            if name in stats:
-                loc[index], scale[index] = (torch.as_tensor(v).float() for v in stats[name])
+            if name not in stats:
+                continue
+            values = [torch.as_tensor(v).float() for v in stats[name]]
+            if len(values) != 2 or any(v.shape != (3,) for v in values):
+                raise ValueError(
+                    f"stats[{name!r}] must be (loc, scale), each [3] (one per channel), got "
+                    f"{[tuple(v.shape) for v in values]}."
+                )
+            loc[index], scale[index] = values
         if not (torch.isfinite(loc).all() and (scale > 0).all() and torch.isfinite(scale).all()):
             raise ValueError("image stats must be finite with scale > 0.")
         self.register_buffer("image_loc", loc)
