@@ -197,6 +197,27 @@ def test_aloha_compare_with_act_and_the_high_gain_evaluation(tmp_path):
     assert meta["source"] == "aloha" and meta["episodes"] == 2 and meta["fps"] == 50
 
 
+@pytest.mark.slow
+def test_aloha_pixel_compare_at_a_tiny_budget(tmp_path):
+    """aloha_transfer_cube_pixels_cpu.yaml: ACT reading the top camera, end to end."""
+    pytest.importorskip("gym_aloha")
+    config = ROOT / "recipes" / "configs" / "aloha_transfer_cube_pixels_cpu.yaml"
+    command = [sys.executable, str(ROOT / "recipes" / "compare.py"), "--config", str(config)]
+    tiny = [
+        f"out_dir={tmp_path}", "data.num_demos=1", "data.image_size=[24,32]", "train.steps=4",
+        "train.batch_size=8", "eval.episodes=1", "eval.max_steps=30", "progress=false",
+    ]  # fmt: skip
+    result = subprocess.run(command + tiny, capture_output=True, text=True, cwd=ROOT, timeout=900)
+    assert result.returncode == 0, result.stderr[-3000:]
+    meta = json.loads((tmp_path / "data" / "meta.json").read_text())
+    assert meta["cameras"] == {"top": [24, 32]} and meta["render_quality"] == "fast"
+    state = torch.load(tmp_path / "autospeed" / "checkpoint.pt", weights_only=True)
+    assert state["config"]["model"]["head"] == "act"
+    assert "camera_encoder.backbone.project.0.weight" in state["policy"]
+    results = json.loads((tmp_path / "results.json").read_text())
+    assert results["paired"]["autospeed"]["episodes"] == 1
+
+
 def test_evaluation_needs_a_simulator(tmp_path):
     from omegaconf import OmegaConf
 

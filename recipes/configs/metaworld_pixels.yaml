@@ -1,8 +1,9 @@
 # make demo's comparison on pixels as BAKU sees Meta-World: the corner2 camera at 84 x 84,
 # rendered at full quality, through a ResNet-18, with the hand, gripper and goal of the state
-# (the objects' poses are left to the image). Sized for a GPU: on 2 CPU cores the ResNet-18
-# alone makes it a matter of hours (the README's "Cameras" has the training rate of each
-# encoder and the runtime of metaworld_pixels_cpu.yaml, its CPU-sized variant).
+# (the objects' poses are left to the image). Sized for a GPU: on 2 CPU cores its training
+# alone would take about a day per method (estimated from benchmarks/vision.py's 0.78
+# ResNet-18 steps/s at batch 64; this config's 20 000 steps are at batch 256), and it has not
+# been run. metaworld_pixels_cpu.yaml is its CPU-sized variant.
 seed: 0
 out_dir: out/metaworld_pixels
 progress: true
