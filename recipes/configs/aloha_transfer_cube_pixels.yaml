@@ -1,8 +1,10 @@
 # ALOHA Transfer Cube on pixels, as ACT sees it: the top camera and the joint positions
 # (where the cube is comes from the image, not the state), ACT trained on 50 human-paced
 # scripted demonstrations, vanilla against AutoSpeed. ACT's ResNet-18 at 240 x 320, rendered
-# at full quality: sized for a GPU (the README's "Cameras" has each encoder's training rate
-# on 2 CPU cores and the runtime of aloha_transfer_cube_pixels_cpu.yaml, its CPU variant).
+# at full quality: sized for a GPU. On 2 CPU cores its training would take many hours per
+# method (estimated from benchmarks/vision.py: 0.78 ResNet-18 steps/s at 84 x 84 and batch
+# 64, and 240 x 320 is 11 times the pixels); it has not been run.
+# aloha_transfer_cube_pixels_cpu.yaml is its CPU variant.
 # The paper's ACT size is
 #   model.horizon=100 model.act.hidden_dim=256 model.act.nheads=8
 #   model.act.num_encoder_layers=4 model.act.num_decoder_layers=7
