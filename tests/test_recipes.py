@@ -38,6 +38,17 @@ def run(script, out_dir, *overrides, returncode=0):
     return result.stdout if returncode == 0 else result.stderr
 
 
+def compare_py(config_name, *overrides):
+    """recipes/compare.py on a committed config; its stdout."""
+    config = ROOT / "recipes" / "configs" / config_name
+    command = [sys.executable, str(ROOT / "recipes" / "compare.py"), "--config", str(config)]
+    result = subprocess.run(
+        [*command, *overrides], capture_output=True, text=True, cwd=ROOT, timeout=900
+    )
+    assert result.returncode == 0, result.stderr[-3000:]
+    return result.stdout
+
+
 @pytest.mark.slow
 def test_collect_train_evaluate_compare(tmp_path):
     out = tmp_path / "run"
@@ -145,17 +156,13 @@ def test_collect_train_evaluate_compare(tmp_path):
 def test_pixel_compare_collects_trains_and_evaluates_on_frames(tmp_path):
     """metaworld_pixels_cpu.yaml at a tiny budget: frames recorded, a camera policy trained
     on them and evaluated in the simulator rendering the same camera."""
-    out, config = tmp_path / "run", ROOT / "recipes/configs/metaworld_pixels_cpu.yaml"
+    out = tmp_path / "run"
     overrides = [
         f"out_dir={out}", "env.tasks=[button-press-topdown-v3]", "data.num_demos=2",
         "data.image_size=[32,32]", "train.steps=10", "train.batch_size=16",
         "train.checkpoint_every=10", "eval.episodes=1", "eval.max_steps=40", "progress=false",
     ]  # fmt: skip
-    result = subprocess.run(
-        [sys.executable, str(ROOT / "recipes/compare.py"), "--config", str(config), *overrides],
-        capture_output=True, text=True, cwd=ROOT, timeout=900,
-    )  # fmt: skip
-    assert result.returncode == 0, result.stderr[-3000:]
+    compare_py("metaworld_pixels_cpu.yaml", *overrides)
     meta = json.loads((out / "data" / "meta.json").read_text())
     assert meta["cameras"] == {"corner2": [32, 32]} and meta["render_quality"] == "fast"
     for method in ("vanilla", "autospeed"):
@@ -169,8 +176,6 @@ def test_pixel_compare_collects_trains_and_evaluates_on_frames(tmp_path):
 @pytest.mark.slow
 def test_aloha_compare_with_act_and_the_high_gain_evaluation(tmp_path):
     pytest.importorskip("gym_aloha")
-    config = ROOT / "recipes" / "configs" / "aloha_transfer_cube.yaml"
-    command = [sys.executable, str(ROOT / "recipes" / "compare.py"), "--config", str(config)]
     tiny = [
         f"out_dir={tmp_path}",
         "data.num_demos=2",
@@ -180,9 +185,7 @@ def test_aloha_compare_with_act_and_the_high_gain_evaluation(tmp_path):
         "eval.max_steps=30",
         "progress=false",
     ]
-    result = subprocess.run(command + tiny, capture_output=True, text=True, cwd=ROOT, timeout=900)
-    assert result.returncode == 0, result.stderr[-3000:]
-    assert "## Under the high-gain controller" in result.stdout
+    assert "## Under the high-gain controller" in compare_py("aloha_transfer_cube.yaml", *tiny)
     results = json.loads((tmp_path / "results.json").read_text())
     assert set(results["methods"]) == {
         "vanilla",
@@ -201,14 +204,11 @@ def test_aloha_compare_with_act_and_the_high_gain_evaluation(tmp_path):
 def test_aloha_pixel_compare_at_a_tiny_budget(tmp_path):
     """aloha_transfer_cube_pixels_cpu.yaml: ACT reading the top camera, end to end."""
     pytest.importorskip("gym_aloha")
-    config = ROOT / "recipes" / "configs" / "aloha_transfer_cube_pixels_cpu.yaml"
-    command = [sys.executable, str(ROOT / "recipes" / "compare.py"), "--config", str(config)]
     tiny = [
         f"out_dir={tmp_path}", "data.num_demos=1", "data.image_size=[24,32]", "train.steps=4",
         "train.batch_size=8", "eval.episodes=1", "eval.max_steps=30", "progress=false",
     ]  # fmt: skip
-    result = subprocess.run(command + tiny, capture_output=True, text=True, cwd=ROOT, timeout=900)
-    assert result.returncode == 0, result.stderr[-3000:]
+    compare_py("aloha_transfer_cube_pixels_cpu.yaml", *tiny)
     meta = json.loads((tmp_path / "data" / "meta.json").read_text())
     assert meta["cameras"] == {"top": [24, 32]} and meta["render_quality"] == "fast"
     state = torch.load(tmp_path / "autospeed" / "checkpoint.pt", weights_only=True)
