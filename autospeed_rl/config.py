@@ -22,7 +22,7 @@ from omegaconf.errors import OmegaConfBaseException
 from autospeed_rl.envs.cameras import RENDER_QUALITIES
 from autospeed_rl.errors import ERROR_SPACES
 from autospeed_rl.modules.factory import HEADS
-from autospeed_rl.modules.image_encoders import IMAGE_ENCODERS
+from autospeed_rl.modules.image_encoders import BATCH_NORMS, IMAGE_ENCODERS, ResNet18
 from autospeed_rl.modules.ratio_head import RATIO_RULES
 from autospeed_rl.spec import DEFAULT_HORIZON, DEFAULT_RATIOS
 
@@ -72,9 +72,8 @@ class DataConfig:
     oversample: int = 1
     # the simulator's cameras whose frames are recorded, at image_size (height, width)
     cameras: list[str] = field(default_factory=list)
-    image_size: list[int] | None = (
-        None  # null: the simulator's (Meta-World 84 x 84, ALOHA 480 x 640)
-    )
+    # null: the simulator's (Meta-World 84 x 84, ALOHA 480 x 640)
+    image_size: list[int] | None = None
     render_quality: str = "full"  # full | fast (no shadows, reflections, multisampling)
     contact_pace_max: float = 0.6  # ALOHA only
     free_pace_min: float = 0.7  # ALOHA only
@@ -98,10 +97,13 @@ class ImageConfig:
     """The camera encoder (:class:`~autospeed_rl.modules.CameraEncoder`) of a policy that
     sees the dataset's cameras."""
 
-    # the recorded cameras the policy sees (null: every one the dataset has; []: none)
-    cameras: list[str] | None = None
+    # the recorded cameras the policy sees ([]: none, a state-only policy)
+    cameras: list[str] = field(default_factory=list)
     encoder: str = "conv"  # conv (a small convnet) | resnet18
-    features: int = 64  # the conv encoder's features per camera (resnet18: 512)
+    # features per camera (null: the encoder's own, conv 64; resnet18 gives 512 only)
+    features: int | None = None
+    # resnet18's batch norms: train (torchvision's) | frozen (the loaded statistics, as ACT)
+    batch_norm: str = "train"
     # a state_dict file of the encoder to start from (torch.load(weights_only=True), e.g.
     # torchvision's resnet18 weights saved where torchvision runs); null: random init
     weights: str | None = None
@@ -228,6 +230,7 @@ _CHOICES = {
     "model.head": POLICY_HEADS,
     "model.image.encoder": IMAGE_ENCODERS,
     "model.image.normalize": ("dataset", "imagenet"),
+    "model.image.batch_norm": BATCH_NORMS,
     "data.render_quality": RENDER_QUALITIES,
     "autospeed.error_space": ERROR_SPACES,
     "execution.ratio_rule": RATIO_RULES,
@@ -239,7 +242,6 @@ _AT_LEAST_ONE = (
     "data.max_steps",
     "data.oversample",
     "model.horizon",
-    "model.image.features",
     "train.steps",
     "train.batch_size",
     "eval.workers",
@@ -261,8 +263,29 @@ def check_config(cfg: DictConfig) -> None:
     for key in _AT_LEAST_ONE:
         if OmegaConf.select(cfg, key) < 1:
             raise ValueError(f"{key} must be >= 1, got {OmegaConf.select(cfg, key)}.")
-    if cfg.model.image.shift < 0:
-        raise ValueError(f"model.image.shift must be >= 0 pixels, got {cfg.model.image.shift}.")
+    image = cfg.model.image
+    if image.shift < 0:
+        raise ValueError(f"model.image.shift must be >= 0 pixels, got {image.shift}.")
+    if image.features is not None and image.features < 1:
+        raise ValueError(f"model.image.features must be >= 1 or null, got {image.features}.")
+    if image.encoder == "resnet18" and image.features not in (None, ResNet18.out_features):
+        raise ValueError(
+            f"model.image.features={image.features}: resnet18 gives {ResNet18.out_features} "
+            "features per camera (null or 512)."
+        )
+    if image.encoder == "conv" and image.batch_norm != "train":
+        raise ValueError(
+            f"model.image.batch_norm={image.batch_norm!r} is resnet18's; the conv encoder has no "
+            "batch norm."
+        )
+    if not cfg.data.cameras and (
+        cfg.data.image_size is not None or cfg.data.render_quality != "full"
+    ):
+        raise ValueError(
+            f"data.image_size={cfg.data.image_size} and data.render_quality="
+            f"{cfg.data.render_quality!r} set how data.cameras are rendered, and data.cameras "
+            "is empty."
+        )
     if cfg.data.source == "imported" and cfg.data.cameras:
         raise ValueError(
             f"data.cameras={list(cfg.data.cameras)} records a scripted collection's cameras; "

@@ -50,7 +50,8 @@ def data_parallel(loss: torch.nn.Module) -> DistributedDataParallel:
     finds the graph's outputs in a dict (not in a TensorDict) to tell which.
     """
     # no buffer broadcast: the loss's buffers are constants or each rank's own (a score
-    # cache of the rows that rank sampled), never rank 0's to copy
+    # cache of the rows that rank sampled; a trainable batch norm's running statistics, of
+    # that rank's shards, rank 0's being saved), never rank 0's to copy
     return DistributedDataParallel(
         _LossTerms(loss), find_unused_parameters=True, broadcast_buffers=False
     )

@@ -39,6 +39,7 @@ from autospeed_rl.spec import SpeedSpec
 from autospeed_rl.transforms import NonlinearTemporalAggregation, SpeedCandidates, TemporalEnsemble
 
 __all__ = [
+    "camera_options",
     "env_class",
     "image_statistics",
     "episode_probes",
@@ -117,11 +118,9 @@ def observation_dims(cfg: DictConfig, obs_dim: int) -> list[int] | None:
 
 def policy_cameras(cfg: DictConfig, meta: dict) -> dict[str, list[int]]:
     """``{camera: [h, w]}``: the recorded cameras (meta.json's ``cameras``) the policy sees,
-    ``model.image.cameras`` of them (null: all; ``[]``: none), in that order."""
+    ``model.image.cameras`` of them (``[]``: none, a state-only policy), in that order."""
     recorded = meta.get("cameras", {})
     chosen = cfg.model.image.cameras
-    if chosen is None:
-        return dict(recorded)
     unknown = [name for name in chosen if name not in recorded]
     if unknown or len(set(chosen)) != len(chosen):
         raise ValueError(
@@ -164,6 +163,7 @@ def make_policy(
             cameras,
             backbone=image.encoder,
             features=image.features,
+            batch_norm=image.batch_norm,
             shift=image.shift,
             stats=camera_stats,
         )
@@ -329,15 +329,19 @@ def camera_options(cfg: DictConfig, meta: dict) -> dict:
     """The simulator's keyword arguments that render the policy's cameras as the dataset's
     frames were rendered: their size and meta.json's ``render_quality`` (none without
     cameras)."""
-    cameras = policy_cameras(cfg, meta) if meta.get("cameras") else {}
+    cameras = policy_cameras(cfg, meta)
     if not cameras:
         return {}
     sizes = {tuple(size) for size in cameras.values()}
-    if len(sizes) != 1 or "render_quality" not in meta:
+    if len(sizes) != 1:
         raise ValueError(
-            f"the policy sees the cameras {cameras}, which the simulator cannot render as "
-            "recorded: it renders its cameras at one size, and needs meta.json's "
-            f"render_quality (recorded: {meta.get('render_quality')!r})."
+            f"the policy sees the cameras {cameras} at different sizes; the simulator renders "
+            "its cameras at one size."
+        )
+    if "render_quality" not in meta:
+        raise ValueError(
+            f"the policy sees the cameras {list(cameras)}, and meta.json has no render_quality "
+            "to render them as they were recorded (a scripted collection records it)."
         )
     return render_options(list(cameras), sizes.pop(), meta["render_quality"])
 

@@ -70,11 +70,17 @@ def test_every_committed_config_loads_and_keeps_its_values(path):
         ("train.batch_size=0", "train.batch_size must be >= 1, got 0"),
         ("train.steps=abc", r"'abc' .* could not be converted to Integer \(train.steps\)"),
         ("autospeed.ratio_cells=[128,0]", r"autospeed.ratio_cells must be sizes >= 1.*\[128, 0\]"),
+        ("model.image.encoder=resnet18 model.image.features=64", "resnet18 gives 512 features"),
+        ("model.image.batch_norm=frozen", "batch_norm='frozen' is resnet18's"),
+        ("model.image.batch_norm=none", "model.image.batch_norm must be one of"),
+        ("model.image.features=0", "model.image.features must be >= 1 or null, got 0"),
+        ("data.image_size=[64,64]", r"data.image_size=\[64, 64\] .* data.cameras is empty"),
+        ("data.render_quality=fast", "render_quality='fast' set how data.cameras"),
     ],
 )
 def test_a_bad_override_names_the_key(override, message):
     with pytest.raises(ValueError, match=message):
-        make_config(QUICK, [override])
+        make_config(QUICK, override.split(" "))
 
 
 def test_the_ratio_head_has_the_hidden_sizes_of_the_config():

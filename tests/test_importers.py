@@ -418,7 +418,8 @@ def test_video_and_data_out_of_step_is_an_error_naming_the_frame(tmp_path):
     src = write_lerobot_v3(tmp_path / "lerobot", make_episodes([40, 37]), videos=True)
     path = src / "meta/episodes/chunk-000/file-000.parquet"
     table = pq.read_table(path).to_pylist()
-    table[1]["videos/observation.images.top/from_timestamp"] += 0.5 / 30  # half a frame late
+    for end in ("from", "to"):  # the episode's frames half a frame late
+        table[1][f"videos/observation.images.top/{end}_timestamp"] += 0.5 / 30
     pq.write_table(pa.Table.from_pylist(table), path)
     with pytest.raises(ValueError, match=r"episode 1, step 0: .*file-001.mp4: no frame within"):
         import_lerobot(src, tmp_path / "data", DECLARED, cameras=["observation.images.top"])
@@ -427,6 +428,28 @@ def test_video_and_data_out_of_step_is_an_error_naming_the_frame(tmp_path):
         ValueError, match="cameras must name video features, but 'observation.state'"
     ):
         import_lerobot(src, tmp_path / "data", DECLARED, cameras=["observation.state"])
+
+
+def test_video_span_of_an_episode_must_match_its_steps(tmp_path):
+    """In a file of several episodes a whole number of frames off passes the frame-by-frame
+    match (a neighbour's frame lies there), so each episode's [from_timestamp,
+    to_timestamp) must last its steps."""
+    pytest.importorskip("av")
+    src = write_lerobot_v3(tmp_path / "lerobot", make_episodes([40, 37]), files=1, videos=True)
+    path = src / "meta/episodes/chunk-000/file-000.parquet"
+    original = pq.read_table(path).to_pylist()
+    key = "videos/observation.images.top/{}_timestamp"
+    for end, frames in (("from", 2), ("to", -2)):  # a span of 35 frames for 37 steps
+        table = [dict(row) for row in original]
+        table[1][key.format(end)] += frames / 30
+        pq.write_table(pa.Table.from_pylist(table), path)
+        with pytest.raises(ValueError, match=r"episode 1: .* but its 37 steps at 30 fps last"):
+            import_lerobot(src, tmp_path / "data", DECLARED, cameras=["observation.images.top"])
+        assert_nothing_written(tmp_path / "data")
+    table = [{k: v for k, v in row.items() if k != key.format("to")} for row in original]
+    pq.write_table(pa.Table.from_pylist(table), path)
+    with pytest.raises(ValueError, match=r"episode 0 lacks .*to_timestamp"):
+        import_lerobot(src, tmp_path / "data", DECLARED, cameras=["observation.images.top"])
 
 
 def test_frames_round_trip_through_lerobot_video_and_train(tmp_path):
@@ -475,6 +498,7 @@ def test_frames_round_trip_through_lerobot_video_and_train(tmp_path):
 
     overrides = ["train.steps=4", "train.batch_size=16", "train.checkpoint_every=2"]
     overrides += ["model.horizon=8", "model.image.features=8", "model.image.shift=2"]
+    overrides += ["model.image.cameras=[top]"]
     result = train_py(imported, tmp_path / "run", "method=autospeed", *overrides)
     assert result.returncode == 0, result.stderr[-3000:]
     state = torch.load(tmp_path / "run/autospeed/checkpoint.pt", weights_only=True)

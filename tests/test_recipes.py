@@ -250,7 +250,7 @@ def test_observation_ranges_select_the_policy_inputs():
                 "horizon": 4,
                 "observation_ranges": [[0, 3], [5, 7]],
                 "act": {"hidden_dim": 16, "nheads": 2, "num_encoder_layers": 1},
-                "image": {"cameras": None},  # the dataset's (here: none)
+                "image": {"cameras": []},  # state only
             }
         }
     )

@@ -1,5 +1,6 @@
 """collect_successes: attempts until enough successes, each seeded, a clear stop when short."""
 
+import contextlib
 from types import SimpleNamespace
 
 import pytest
@@ -22,16 +23,19 @@ def episode(length, seed):
 
 
 def test_failures_are_retried_with_the_next_seed():
-    seeds = {0: [], 1: []}
+    seeds, closed = {0: [], 1: []}, []
 
+    @contextlib.contextmanager
     def make_recorder(task_id, task):
         def record(seed):
             seeds[task_id].append(seed)
             return episode(3, seed) if seed % 3 == 0 else None  # every third attempt
 
-        return record
+        yield record
+        closed.append(task)
 
     rows, counts = collect_successes(settings(2), make_recorder, progress=False)
+    assert closed == ["a", "b"]  # each task's recorder left once its episodes are in
     base = [2 * 1_000_003 + t * 10_007 for t in (0, 1)]
     assert seeds == {t: list(range(base[t], base[t] + len(seeds[t]))) for t in (0, 1)}
     successes = [[s for s in seeds[t] if s % 3 == 0] for t in (0, 1)]
@@ -45,15 +49,20 @@ def test_failures_are_retried_with_the_next_seed():
 
 
 def test_a_task_short_of_successes_stops_after_the_allowed_attempts():
-    calls = []
+    calls, closed = [], []
 
+    @contextlib.contextmanager
     def make_recorder(task_id, task):
         def record(seed):
             calls.append(seed)
             return episode(2, seed) if len(calls) == 1 else None  # one success, then none
 
-        return record
+        try:
+            yield record
+        finally:
+            closed.append(task)
 
     with pytest.raises(RuntimeError, match=f"a: only 1 of {MAX_ATTEMPTS_PER_DEMO * 4} scripted"):
         collect_successes(settings(4), make_recorder, progress=False)
     assert len(calls) == MAX_ATTEMPTS_PER_DEMO * 4
+    assert closed == ["a"]  # left on the error too

@@ -12,6 +12,7 @@ from autospeed_rl.data import load_demonstrations, oversample, write_demonstrati
 from autospeed_rl.modules import (
     CameraEncoder,
     ConvNet,
+    FrozenBatchNorm2d,
     ResNet18,
     image_stats,
     load_backbone_weights,
@@ -191,6 +192,48 @@ def test_backbone_weights_load_from_a_state_dict_file(tmp_path):
     torch.save(ConvNet(8).state_dict(), tmp_path / "conv.pt")
     with pytest.raises(ValueError, match="is not a ResNet18 state_dict"):
         load_backbone_weights(target, tmp_path / "conv.pt")
+    # the right names at the wrong size (a wider network's file): named, nothing loaded
+    state["layer3.0.conv1.weight"] = torch.zeros(256, 128, 3, 1)
+    torch.save(state, tmp_path / "wide.pt")
+    before = {k: v.clone() for k, v in target.state_dict().items()}
+    with pytest.raises(
+        ValueError,
+        match=r"layer3.0.conv1.weight must be shaped \(256, 128, 3, 3\).*\(256, 128, 3, 1\)",
+    ):
+        load_backbone_weights(target, tmp_path / "wide.pt")
+    assert all(torch.equal(before[k], v) for k, v in target.state_dict().items())
+
+
+def test_frozen_batch_norm_is_batch_norm_at_its_stored_statistics(tmp_path):
+    trained = torch.nn.BatchNorm2d(4)
+    with torch.no_grad():
+        trained.weight.uniform_(0.5, 2.0)
+        trained.bias.normal_()
+    trained.running_mean.normal_()
+    trained.running_var.uniform_(0.5, 3.0)
+    frozen = FrozenBatchNorm2d(4)
+    frozen.load_state_dict(
+        {k: v for k, v in trained.state_dict().items() if k != "num_batches_tracked"}
+    )
+    x = torch.randn(6, 4, 5, 7)
+    m, v = trained.running_mean, trained.running_var
+    expected = (x - m.view(1, 4, 1, 1)) / (v.view(1, 4, 1, 1) + 1e-5).sqrt()
+    expected = expected * trained.weight.view(1, 4, 1, 1) + trained.bias.view(1, 4, 1, 1)
+    frozen.train()  # training mode changes nothing: the statistics are not the batch's
+    torch.testing.assert_close(frozen(x), expected.detach())
+    assert list(frozen.parameters()) == []
+    # a ResNet-18 with frozen norms loads a training one's file and has nothing to train there
+    source = ResNet18()
+    torch.save(source.state_dict(), tmp_path / "resnet18.pt")
+    frozen_net = ResNet18(batch_norm="frozen")
+    load_backbone_weights(frozen_net, tmp_path / "resnet18.pt")
+    images = torch.randn(2, 3, 32, 32)
+    torch.testing.assert_close(frozen_net.train()(images), source.eval()(images))
+    assert sum(p.numel() for p in frozen_net.parameters()) == sum(
+        p.numel() for n, p in source.named_parameters() if "bn" not in n and "downsample.1" not in n
+    )
+    with pytest.raises(ValueError, match="batch_norm must be one of"):
+        ResNet18(batch_norm="group")
 
 
 class Recorder(torch.nn.Module):
@@ -259,8 +302,12 @@ def test_camera_encoder_shifts_only_while_training():
 def test_camera_encoder_refuses_bad_images():
     encoder = CameraEncoder({"a": (8, 8)}, features=4)
     good = torch.zeros(2, 3, 8, 8, dtype=torch.uint8)
-    with pytest.raises(KeyError, match=r"\('pixels', 'a'\) are missing"):
+    with pytest.raises(
+        KeyError, match=r"\('pixels', 'a'\) are missing \(cameras under 'pixels': none"
+    ):
         encoder(TensorDict({}, [2]))
+    with pytest.raises(KeyError, match=r"cameras under 'pixels': \['b'\]"):
+        encoder(TensorDict({("pixels", "b"): good}, [2]))
     with pytest.raises(ValueError, match=r"must be uint8 \[\*B, 3, 8, 8\], got torch.float32"):
         encoder(TensorDict({("pixels", "a"): good.float()}, [2]))
     with pytest.raises(ValueError, match=r"got torch.uint8 \(2, 3, 8, 9\)"):
@@ -271,6 +318,12 @@ def test_camera_encoder_refuses_bad_images():
         CameraEncoder({"a": (8, 8)}, stats={"b": (torch.zeros(3), torch.ones(3))})
     with pytest.raises(ValueError, match=r"stats\['a'\] must be \(loc, scale\), each \[3\]"):
         CameraEncoder({"a": (8, 8)}, stats={"a": (torch.zeros(1), torch.ones(3))})
+    with pytest.raises(ValueError, match=r"stats\['a'\] must be finite .*scale \[1.0, 0.0, 1.0\]"):
+        CameraEncoder({"a": (8, 8)}, stats={"a": (torch.zeros(3), torch.tensor([1.0, 0, 1]))})
+    with pytest.raises(ValueError, match="ResNet-18 gives 512 per camera"):
+        CameraEncoder({"a": (8, 8)}, backbone="resnet18", features=64)
+    with pytest.raises(ValueError, match="the conv backbone has no batch norm"):
+        CameraEncoder({"a": (8, 8)}, batch_norm="frozen")
 
 
 @pytest.mark.parametrize("head", ["mlp", "flow", "act"])
@@ -373,3 +426,29 @@ def test_fast_rendering_leaves_the_effects_out():
     assert not images["full"].equal(images["fast"])
     with pytest.raises(ValueError, match="quality must be one of"):
         MetaWorldEnv("reach-v3", pixels=True, render_quality="best")
+
+
+def test_camera_options_render_the_policys_cameras_as_recorded():
+    from omegaconf import OmegaConf
+
+    from autospeed_rl.makers import camera_options
+
+    def config(cameras):
+        return OmegaConf.create({"model": {"image": {"cameras": cameras}}})
+
+    meta = {"cameras": {"top": [12, 16], "angle": [12, 16]}, "render_quality": "fast"}
+    assert camera_options(config(["angle"]), meta) == {
+        "pixels": True,
+        "camera": ["angle"],
+        "size": (12, 16),
+        "render_quality": "fast",
+    }
+    assert camera_options(config([]), meta) == {}  # a state-only policy renders nothing
+    with pytest.raises(ValueError, match=r"cameras the dataset recorded \(\['angle', 'top'\]\)"):
+        camera_options(config(["wrist"]), meta)
+    mixed = {**meta, "cameras": {"top": [12, 16], "angle": [24, 32]}}
+    with pytest.raises(ValueError, match="at different sizes"):
+        camera_options(config(["top", "angle"]), mixed)
+    imported = {"cameras": {"top": [12, 16]}}
+    with pytest.raises(ValueError, match="meta.json has no render_quality"):
+        camera_options(config(["top"]), imported)

@@ -32,6 +32,7 @@ that rate, so :func:`~autospeed_rl.makers.make_eval_env` refuses it.
 
 from __future__ import annotations
 
+import contextlib
 import math
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -43,13 +44,12 @@ from tensordict import TensorDict
 from autospeed_rl.data.scripted import (
     camera_meta,
     camera_settings,
-    check_cameras,
     collect_successes,
     image_size_of,
 )
 from autospeed_rl.data.storage import reuse_collection, write_demonstrations
 from autospeed_rl.envs.aloha import ALOHA_TASKS, AlohaEnv, sample_object_poses
-from autospeed_rl.envs.cameras import render_options
+from autospeed_rl.envs.cameras import check_cameras, render_options
 from autospeed_rl.keys import PIXELS_KEY
 from autospeed_rl.locks import folder_lock
 
@@ -374,22 +374,24 @@ def record_episode(
         high_gain=high_gain,
         **render_options(settings.cameras, settings.image_size, settings.render_quality),
     )
-    env.set_seed(seed)
-    td = env.reset()
-    observations, frames, successes, first = [], [], [], None
-    for step in range(min(horizon, len(actions))):
-        observations.append(td["observation"])
-        if settings.cameras:
-            frames.append(td[PIXELS_KEY])
-        td["action"] = torch.as_tensor(actions[step], dtype=torch.float32)
-        td = env.step(td)
-        successes.append(bool(td["next", "success"]))
-        if first is None and successes[-1]:
-            first = step
-        if first is not None and step >= first + SUCCESS_HOLD:
-            break
-        td = td["next"]
-    env.close()
+    try:
+        env.set_seed(seed)
+        td = env.reset()
+        observations, frames, successes, first = [], [], [], None
+        for step in range(min(horizon, len(actions))):
+            observations.append(td["observation"])
+            if settings.cameras:
+                frames.append(td[PIXELS_KEY])
+            td["action"] = torch.as_tensor(actions[step], dtype=torch.float32)
+            td = env.step(td)
+            successes.append(bool(td["next", "success"]))
+            if first is None and successes[-1]:
+                first = step
+            if first is not None and step >= first + SUCCESS_HOLD:
+                break
+            td = td["next"]
+    finally:
+        env.close()  # its cameras' OpenGL context
     if first is None:
         return None
     length = len(observations)
@@ -440,9 +442,10 @@ def collect_aloha(
         if reuse_collection(out_dir, "aloha", settings.to_dict()):
             return out_dir
 
+        @contextlib.contextmanager
         def make_recorder(task_id: int, task: str):
-            ee_model = _end_effector_physics(task)
-            return lambda seed: record_episode(
+            ee_model = _end_effector_physics(task)  # renders nothing: nothing to close
+            yield lambda seed: record_episode(
                 task, seed, settings, task_id=task_id, ee_model=ee_model
             )
 

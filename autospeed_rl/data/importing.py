@@ -169,24 +169,17 @@ def _check_episodes(episodes: Sequence[RecordedEpisode], min_length: int) -> int
                 f"{observation.shape[1]} differ from the first episode's {action_dim} and "
                 f"{obs_dim}."
             )
-        sizes = {name: images.shape for name, images in episode.frames.items()}
+        sizes = {name: tuple(images.shape[2:]) for name, images in episode.frames.items()}
         for name, images in episode.frames.items():
-            if (
-                images.dtype != np.uint8
-                or images.ndim != 4
-                or images.shape[:2]
-                != (
-                    action.shape[0],
-                    3,
-                )
-            ):
+            expected = (action.shape[0], 3)
+            if images.dtype != np.uint8 or images.ndim != 4 or images.shape[:2] != expected:
                 raise ValueError(
                     f"{episode.source}: the frames of {name!r} must be uint8 "
                     f"[{action.shape[0]}, 3, h, w], got {images.dtype} {images.shape}."
                 )
         if cameras is None:
-            cameras = {name: shape[2:] for name, shape in sizes.items()}
-        elif {name: shape[2:] for name, shape in sizes.items()} != cameras:
+            cameras = sizes
+        elif sizes != cameras:
             raise ValueError(
                 f"{episode.source}: its cameras {sorted(sizes)} (or their sizes) differ from "
                 f"the first episode's {cameras}."

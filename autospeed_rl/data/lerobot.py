@@ -112,27 +112,27 @@ def import_lerobot(
     if not files:
         raise FileNotFoundError(f"{src / 'data'}: no parquet data file.")
     indices = (*_INDEX_COLUMNS, "timestamp") if cameras else _INDEX_COLUMNS
-    frames = {name: [] for name in (*columns, *indices, "file")}
+    columns_by_name = {name: [] for name in (*columns, *indices, "file")}
     for file_number, path in enumerate(files):
         table = pq.read_table(path)
         for name in (*columns, *indices):
             if name not in table.column_names:
                 raise ValueError(f"{path}: no {name!r} column (it has {table.column_names}).")
             width = _width(features[name]) if name in columns else None
-            frames[name].append(_column(table, name, width, path))
-        frames["file"].append(np.full(table.num_rows, file_number))
-    frames = {name: np.concatenate(parts) for name, parts in frames.items()}
+            columns_by_name[name].append(_column(table, name, width, path))
+        columns_by_name["file"].append(np.full(table.num_rows, file_number))
+    columns_by_name = {name: np.concatenate(parts) for name, parts in columns_by_name.items()}
     task_names = _read_tasks(src, v3)
     records = _read_episode_records(src, v3)
     lengths = {index: int(record["length"]) for index, record in records.items()}
     task_ids = {index: position for position, index in enumerate(sorted(task_names))}
 
     episodes = []
-    order = np.lexsort((frames["frame_index"], frames["episode_index"]))
-    episode_ids, starts = np.unique(frames["episode_index"][order], return_index=True)
+    order = np.lexsort((columns_by_name["frame_index"], columns_by_name["episode_index"]))
+    episode_ids, starts = np.unique(columns_by_name["episode_index"][order], return_index=True)
     for episode_id, rows in zip(episode_ids, np.split(order, starts[1:]), strict=True):
-        where = f"{files[frames['file'][rows[0]]]}: episode {int(episode_id)}"
-        frame_index = frames["frame_index"][rows]
+        where = f"{files[columns_by_name['file'][rows[0]]]}: episode {int(episode_id)}"
+        frame_index = columns_by_name["frame_index"][rows]
         if not np.array_equal(frame_index, np.arange(len(rows))):
             raise ValueError(f"{where}: frame_index is not 0 .. {len(rows) - 1} in order.")
         if int(episode_id) in lengths and lengths[int(episode_id)] != len(rows):
@@ -140,25 +140,31 @@ def import_lerobot(
                 f"{where}: the episode metadata says length {lengths[int(episode_id)]} but "
                 f"the data files hold {len(rows)} frames."
             )
-        tasks = np.unique(frames["task_index"][rows])
+        tasks = np.unique(columns_by_name["task_index"][rows])
         if len(tasks) != 1 or int(tasks[0]) not in task_ids:
             raise ValueError(f"{where}: task_index {tasks.tolist()} is not one known task.")
         episodes.append(
             RecordedEpisode(
                 source=where,
                 observation=np.concatenate(
-                    [frames[name][rows] for name in observation_columns], axis=1
+                    [columns_by_name[name][rows] for name in observation_columns], axis=1
                 ),
-                action=frames["action"][rows],
+                action=columns_by_name["action"][rows],
                 task=task_ids[int(tasks[0])],
             )
         )
     missing = sorted(set(lengths) - {int(e) for e in episode_ids})
     if missing:
         raise ValueError(f"{src}: episodes {missing} are in the metadata but not in the data.")
+    steps = (
+        [columns_by_name["timestamp"][rows] for rows in np.split(order, starts[1:])]
+        if cameras
+        else []
+    )
     for name in cameras:
-        steps = [frames["timestamp"][rows] for rows in np.split(order, starts[1:])]
-        videos = _video_requests(src, info, v3, name, episode_ids, steps, records)
+        videos = _video_requests(
+            src, info, v3, name, episode_ids, steps, records, tolerance_s=tolerance_s
+        )
         for path, requests in videos.items():
             times = np.concatenate([t for _, t in requests])
             try:
@@ -246,8 +252,8 @@ def export_lerobot(
                 )
                 video.parent.mkdir(parents=True, exist_ok=True)
                 frames = rows[PIXELS_KEY, camera]  # memory-mapped: read an episode at a time
-                episodes = (frames[int(starts[e]) : int(ends[e])].numpy() for e in chosen)
-                write_video(video, episodes, fps, codec=video_codec, options=options)
+                episode_frames = (frames[int(starts[e]) : int(ends[e])].numpy() for e in chosen)
+                write_video(video, episode_frames, fps, codec=video_codec, options=options)
             frame = np.concatenate([np.arange(ends[e] - starts[e]) for e in chosen])
             episode = np.concatenate([np.full(ends[e] - starts[e], e) for e in chosen])
             table = pa.table(
@@ -360,27 +366,57 @@ def _codec_name(encoder: str) -> str:
     return av.codec.Codec(encoder, "w").canonical_name
 
 
-def _video_requests(src, info, v3, feature, episode_ids, steps, records) -> dict:
+def _video_requests(
+    src: Path,
+    info: dict,
+    v3: bool,
+    feature: str,
+    episode_ids: np.ndarray,
+    steps: list[np.ndarray],
+    records: dict,
+    *,
+    tolerance_s: float,
+) -> dict[Path, list[tuple[int, np.ndarray]]]:
     """``{video file: [(episode position, [L] seconds in the file)]}``: where each episode's
     frames of ``feature`` lie, its steps' ``timestamp`` shifted by its ``from_timestamp`` in
-    a v3.0 file (several episodes a file) or as they are in a v2.1 one (one a file)."""
+    a v3.0 file (several episodes a file) or as they are in a v2.1 one (one a file).
+
+    In a v3.0 file an episode's ``[from_timestamp, to_timestamp)`` must last its ``L``
+    steps at the dataset's fps and hold every step's time (within ``tolerance_s``): with
+    several episodes a file, a ``from_timestamp`` a whole number of frames off would match
+    a neighbour's frames and pass the frame-by-frame check. Both ends off by the same
+    whole number of frames cannot be told from the truth.
+    """
     template = info.get("video_path") or (_V3_VIDEO_PATH if v3 else _V21_VIDEO_PATH)
     requests: dict[Path, list] = {}
     for position, (episode_id, times) in enumerate(zip(episode_ids, steps, strict=True)):
         record = records.get(int(episode_id), {})
+        times = np.asarray(times, np.float64)
         if v3:
+            where = f"{src / 'meta/episodes'}: episode {int(episode_id)}"
             prefix = f"videos/{feature}"
-            keys = [f"{prefix}/{k}" for k in ("chunk_index", "file_index", "from_timestamp")]
+            keys = [
+                f"{prefix}/{k}"
+                for k in ("chunk_index", "file_index", "from_timestamp", "to_timestamp")
+            ]
             if any(key not in record for key in keys):
                 raise ValueError(
-                    f"{src / 'meta/episodes'}: episode {int(episode_id)} lacks {keys}: where "
-                    f"its {feature} frames are is unknown."
+                    f"{where} lacks {keys}: where its {feature} frames are is unknown."
                 )
-            chunk, file, start = (record[key] for key in keys)
-            if not (isinstance(start, (int, float)) and math.isfinite(start) and start >= 0):
+            chunk, file, start, end = (record[key] for key in keys)
+            for key, value in ((keys[2], start), (keys[3], end)):
+                if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
+                    raise ValueError(f"{where}'s {key} must be finite seconds >= 0, got {value!r}.")
+            duration = len(times) / float(info["fps"])
+            if abs((end - start) - duration) > tolerance_s:
                 raise ValueError(
-                    f"{src / 'meta/episodes'}: episode {int(episode_id)}'s {keys[2]} must be "
-                    f"finite seconds >= 0, got {start!r}."
+                    f"{where}: {keys[2]} {start} to {keys[3]} {end} is {end - start:.6f} s, but "
+                    f"its {len(times)} steps at {info['fps']} fps last {duration:.6f} s."
+                )
+            if times.min() < -tolerance_s or start + times.max() >= end + tolerance_s:
+                raise ValueError(
+                    f"{where}: its timestamps {times.min():.6f} to {times.max():.6f} s fall "
+                    f"outside its {feature} frames' [{keys[2]}, {keys[3]}) = [{start}, {end})."
                 )
             path = src / template.format(
                 video_key=feature, chunk_index=int(chunk), file_index=int(file)
@@ -390,7 +426,7 @@ def _video_requests(src, info, v3, feature, episode_ids, steps, records) -> dict
             path = src / template.format(
                 video_key=feature, episode_chunk=chunk, episode_index=int(episode_id)
             )
-        requests.setdefault(path, []).append((position, np.asarray(times, np.float64) + start))
+        requests.setdefault(path, []).append((position, times + start))
     return requests
 
 

@@ -54,6 +54,7 @@ evaluation refuses such data.
 
 from __future__ import annotations
 
+import contextlib
 import math
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -65,12 +66,11 @@ from tensordict import TensorDict, TensorDictBase
 from autospeed_rl.data.scripted import (
     camera_meta,
     camera_settings,
-    check_cameras,
     collect_successes,
     image_size_of,
 )
 from autospeed_rl.data.storage import delta_dims_of, reuse_collection, write_demonstrations
-from autospeed_rl.envs.cameras import render_options
+from autospeed_rl.envs.cameras import check_cameras, render_options
 from autospeed_rl.envs.metaworld import (
     FREE_RADIUS,
     LIFT_HEIGHT,
@@ -322,6 +322,7 @@ def collect_metaworld(
             return out_dir
         experts = [ScriptedExpert(task) for task in settings.tasks]  # unknown tasks fail first
 
+        @contextlib.contextmanager
         def make_recorder(task_id: int, task: str):
             env = MetaWorldEnv(
                 task,
@@ -329,7 +330,10 @@ def collect_metaworld(
                 max_steps=settings.max_steps,
                 **render_options(settings.cameras, settings.image_size, settings.render_quality),
             )
-            return lambda seed: _run_episode(env, experts[task_id], settings, seed)
+            try:
+                yield lambda seed: _run_episode(env, experts[task_id], settings, seed)
+            finally:
+                env.close()  # its cameras' OpenGL context
 
         data, counts = collect_successes(
             settings, make_recorder, delta_dims=METAWORLD_DELTA_DIMS, progress=progress

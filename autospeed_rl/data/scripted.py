@@ -4,19 +4,18 @@ cameras they record."""
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
+from contextlib import AbstractContextManager
 
 import torch
 from tensordict import TensorDict
 from tqdm import tqdm
 
 from autospeed_rl.data.oversample import oversample
-from autospeed_rl.envs.cameras import RENDER_QUALITIES
 
 __all__ = [
     "MAX_ATTEMPTS_PER_DEMO",
     "camera_meta",
     "camera_settings",
-    "check_cameras",
     "collect_successes",
     "image_size_of",
 ]
@@ -31,62 +30,51 @@ CAMERA_SETTINGS = ("cameras", "image_size", "render_quality")
 
 def collect_successes(
     settings,
-    make_recorder: Callable[[int, str], Callable[[int], TensorDict | None]],
+    make_recorder: Callable[[int, str], AbstractContextManager[Callable[[int], TensorDict | None]]],
     *,
     delta_dims: Sequence[int] | None = None,
     progress: bool = True,
 ) -> tuple[TensorDict, dict]:
     """``settings.num_demos`` successful episodes per task of ``settings.tasks``.
 
-    ``make_recorder(task_id, task)`` returns ``record(seed)``: one episode ``[steps]`` from
-    the seeded initial state, or None when it failed. Attempt ``a`` of task ``t`` uses seed
-    ``settings.seed * 1_000_003 + t * 10_007 + a``, so a rerun records the same episodes; a
-    task that needs more than ``MAX_ATTEMPTS_PER_DEMO num_demos`` attempts is an error. Each
-    episode gets its ``"episode"`` id and is oversampled by ``settings.oversample``
-    (``delta_dims`` of its actions integrated as a path).
+    ``make_recorder(task_id, task)`` is a context manager giving ``record(seed)``: one
+    episode ``[steps]`` from the seeded initial state, or None when it failed; it is left
+    (its simulator closed) once the task has its episodes, or on an error. Attempt ``a`` of
+    task ``t`` uses seed ``settings.seed * 1_000_003 + t * 10_007 + a``, so a rerun records
+    the same episodes; a task that needs more than ``MAX_ATTEMPTS_PER_DEMO num_demos``
+    attempts is an error. Each episode gets its ``"episode"`` id and is oversampled by
+    ``settings.oversample`` (``delta_dims`` of its actions integrated as a path).
 
     Returns the rows and the meta.json fields ``counts`` (per task ``attempts`` and
     ``successes``), ``attempts`` and ``successes``.
     """
     rows, counts = [], {}
     for task_id, task in enumerate(settings.tasks):
-        record = make_recorder(task_id, task)
-        attempts = successes = 0
-        bar = tqdm(total=settings.num_demos, desc=f"collect {task}", disable=not progress)
-        while successes < settings.num_demos:
-            if attempts >= MAX_ATTEMPTS_PER_DEMO * settings.num_demos:
-                raise RuntimeError(
-                    f"{task}: only {successes} of {attempts} scripted attempts succeeded "
-                    f"({settings})."
-                )
-            demo = record(settings.seed * 1_000_003 + task_id * 10_007 + attempts)
-            attempts += 1
-            if demo is None:
-                continue
-            demo["episode"] = torch.full((demo.shape[0],), len(rows))
-            rows.append(oversample(demo, settings.oversample, delta_dims=delta_dims))
-            successes += 1
-            bar.update()
-        bar.close()
-        counts[task] = {"attempts": attempts, "successes": successes}
+        with make_recorder(task_id, task) as record:
+            counts[task] = _record_task(settings, task_id, task, record, rows, delta_dims, progress)
     totals = {key: sum(c[key] for c in counts.values()) for key in ("attempts", "successes")}
     return torch.cat(rows), {"counts": counts, **totals}
 
 
-def check_cameras(cameras: Sequence[str], image_size: Sequence[int], quality: str) -> None:
-    """Refuses camera names that are not distinct strings, a size that is not two positive
-    ints ``(height, width)`` and an unknown render quality; which cameras exist is the
-    simulator's to say."""
-    if quality not in RENDER_QUALITIES:
-        raise ValueError(f"render_quality must be one of {RENDER_QUALITIES}, got {quality!r}.")
-    names = list(cameras)
-    if not all(isinstance(name, str) and name for name in names) or len(set(names)) != len(names):
-        raise ValueError(f"cameras must be distinct camera names, got {names}.")
-    size = list(image_size)
-    if len(size) != 2 or not all(isinstance(s, int) and not isinstance(s, bool) for s in size):
-        raise ValueError(f"image_size must be (height, width) ints, got {size}.")
-    if min(size) < 1:
-        raise ValueError(f"image_size must be positive, got {size}.")
+def _record_task(settings, task_id, task, record, rows, delta_dims, progress) -> dict:
+    """Records ``task``'s episodes into ``rows``; its ``attempts`` and ``successes``."""
+    attempts = successes = 0
+    bar = tqdm(total=settings.num_demos, desc=f"collect {task}", disable=not progress)
+    while successes < settings.num_demos:
+        if attempts >= MAX_ATTEMPTS_PER_DEMO * settings.num_demos:
+            raise RuntimeError(
+                f"{task}: only {successes} of {attempts} scripted attempts succeeded ({settings})."
+            )
+        demo = record(settings.seed * 1_000_003 + task_id * 10_007 + attempts)
+        attempts += 1
+        if demo is None:
+            continue
+        demo["episode"] = torch.full((demo.shape[0],), len(rows))
+        rows.append(oversample(demo, settings.oversample, delta_dims=delta_dims))
+        successes += 1
+        bar.update()
+    bar.close()
+    return {"attempts": attempts, "successes": successes}
 
 
 def image_size_of(cfg) -> dict:

@@ -18,9 +18,9 @@ Writes go to a staging folder beside ``DIR`` that is renamed into place at the e
 interrupted or failed write leaves nothing half-written; they replace only a folder of this
 layout (never another folder, the working folder or the source being imported). Loading
 reads plain arrays, each file checked against its declared shape: the state and actions
-into memory, the frames (tens of kB a step) memory-mapped copy-on-write, so that only the
-frames a batch samples are read and a change to them never reaches the disk. Nothing is
-unpickled, nothing written back.
+into memory, the frames (``3 h w`` bytes a step and camera) memory-mapped copy-on-write,
+so that only the frames a batch samples are read and a change to them never reaches the
+disk. Nothing is unpickled, nothing written back.
 """
 
 from __future__ import annotations
@@ -254,7 +254,8 @@ def reuse_collection(out_dir: str | Path, source: str, settings: dict) -> bool:
 
 
 def load_demonstrations(out_dir: str | Path) -> tuple[TensorDict, dict]:
-    """The demonstration rows and meta.json, read into memory from plain arrays.
+    """The demonstration rows and meta.json, from plain arrays: the state and actions read
+    into memory, the frames memory-mapped copy-on-write.
 
     Nothing is unpickled, and the files are only read (a change to the rows never reaches
     the disk). Each array's file must hold exactly the bytes its declared shape and dtype

@@ -173,7 +173,7 @@ class AlohaEnv(CameraObservations, EnvBase):
         camera: the camera, or cameras, whose images are returned. Defaults to ``"top"``.
         size: the images' ``(height, width)``. Defaults to ``(480, 640)``.
         render_quality: ``"full"`` or ``"fast"`` (without shadows, reflections and
-            multisampling: several times the frame rate on a CPU; see
+            multisampling, the most costly parts of a frame on a software OpenGL; see
             :class:`~autospeed_rl.envs.cameras.CameraRenderer`). Defaults to ``"full"``.
         task_id: the integer written as ``"task"``. Defaults to 0.
 

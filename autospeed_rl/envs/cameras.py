@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numbers
 import os
 from collections.abc import Sequence
 
@@ -10,7 +11,13 @@ from torchrl.data import Bounded, Composite
 
 from autospeed_rl.keys import PIXELS_KEY
 
-__all__ = ["RENDER_QUALITIES", "CameraObservations", "CameraRenderer", "render_options"]
+__all__ = [
+    "RENDER_QUALITIES",
+    "CameraObservations",
+    "CameraRenderer",
+    "check_cameras",
+    "render_options",
+]
 
 #: ``"full"``: the model's own rendering (shadows, reflections, skybox, multisampling);
 #: ``"fast"``: without them. On a software OpenGL (a CPU-only machine's EGL) the shadow
@@ -26,6 +33,24 @@ def render_options(cameras: Sequence[str], size: Sequence[int], quality: str) ->
     return {"pixels": True, "camera": list(cameras), "size": tuple(size), "render_quality": quality}
 
 
+def check_cameras(cameras: Sequence[str], image_size: Sequence[int], quality: str) -> None:
+    """Refuses camera names that are not distinct strings, a size that is not two positive
+    ints ``(height, width)`` and an unknown render quality; which cameras exist is the
+    simulator's to say."""
+    if quality not in RENDER_QUALITIES:
+        raise ValueError(f"render_quality must be one of {RENDER_QUALITIES}, got {quality!r}.")
+    names = list(cameras)
+    if not all(isinstance(name, str) and name for name in names) or len(set(names)) != len(names):
+        raise ValueError(f"cameras must be distinct camera names, got {names}.")
+    size = list(image_size)
+    if len(size) != 2 or not all(
+        isinstance(s, numbers.Integral) and not isinstance(s, bool) for s in size
+    ):
+        raise ValueError(f"image_size must be (height, width) ints, got {size}.")
+    if min(size) < 1:
+        raise ValueError(f"image_size must be positive, got {size}.")
+
+
 class CameraRenderer:
     r"""Renders named cameras of a MuJoCo model straight at ``size``, uint8 ``[3, h, w]``.
 
@@ -34,9 +59,10 @@ class CameraRenderer:
     ``MUJOCO_GL=egl`` (or ``osmesa``) before MuJoCo is imported; a context that cannot be
     made is an error that says so.
 
-    ``quality="fast"`` leaves out the shadows, reflections, skybox and multisampling (set
-    to 0 in ``model.vis.quality.offsamples``, which only rendering reads). A policy sees
-    the images it was trained on only when it is evaluated at the same quality.
+    ``quality="fast"`` leaves out the shadows, reflections, skybox and multisampling. The
+    multisampling is the model's: ``model.vis.quality.offsamples`` is set to 0, which only
+    rendering reads, so a renderer made later on the same model renders without it too. A
+    policy sees the images it was trained on only when it is evaluated at the same quality.
 
     Args:
         model: the ``mujoco.MjModel``.
@@ -69,11 +95,10 @@ class CameraRenderer:
     ) -> None:
         import mujoco
 
-        if quality not in RENDER_QUALITIES:
-            raise ValueError(f"quality must be one of {RENDER_QUALITIES}, got {quality!r}.")
         names = (cameras,) if isinstance(cameras, str) else tuple(cameras)
-        if not names or len(set(names)) != len(names):
-            raise ValueError(f"camera must name one or more distinct cameras, got {cameras!r}.")
+        if not names:
+            raise ValueError("cameras must name at least one camera, got none.")
+        check_cameras(names, size, quality)
         height, width = (int(s) for s in size)
         limit = (model.vis.global_.offheight, model.vis.global_.offwidth)
         if not (0 < height <= limit[0] and 0 < width <= limit[1]):
@@ -97,15 +122,13 @@ class CameraRenderer:
                 "MuJoCo."
             ) from error
         self.data, self.cameras, self.size, self.quality = data, names, (height, width), quality
-        self._effects_off = (
-            (
+        if quality == "fast":  # the scene keeps its flags: update_scene leaves them be
+            for flag in (
                 mujoco.mjtRndFlag.mjRND_SHADOW,
                 mujoco.mjtRndFlag.mjRND_REFLECTION,
                 mujoco.mjtRndFlag.mjRND_SKYBOX,
-            )
-            if quality == "fast"
-            else ()
-        )
+            ):
+                self._renderer.scene.flags[flag] = False
 
     def spec(self) -> Composite:
         """``Composite`` of one uint8 ``[3, h, w]`` image per camera."""
@@ -119,8 +142,6 @@ class CameraRenderer:
         images = {}
         for name in self.cameras:
             self._renderer.update_scene(self.data, camera=name)
-            for flag in self._effects_off:  # update_scene does not reset them, but is cheap
-                self._renderer.scene.flags[flag] = False
             image = self._renderer.render()  # [h, w, 3], a buffer reused by the next render
             images[name] = torch.from_numpy(image.copy()).permute(2, 0, 1).contiguous()
         return images

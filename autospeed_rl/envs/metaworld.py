@@ -80,7 +80,7 @@ class MetaWorldEnv(CameraObservations, EnvBase):
             ``"corner2"``.
         size: the images' ``(height, width)``. Defaults to ``(84, 84)``.
         render_quality: ``"full"`` or ``"fast"`` (without shadows, reflections and
-            multisampling: several times the frame rate on a CPU; see
+            multisampling, the most costly parts of a frame on a software OpenGL; see
             :class:`~autospeed_rl.envs.cameras.CameraRenderer`). Defaults to ``"full"``.
 
     The class knows its rate and how its states are read: ``fps`` (Meta-World's 80 Hz

@@ -12,10 +12,12 @@ from autospeed_rl.modules.denoisers import DiTDenoiser, MLPDenoiser, TimeEmbeddi
 from autospeed_rl.modules.factory import make_chunk_policy
 from autospeed_rl.modules.generative_heads import DiffusionHead, FlowMatchingHead, beta_schedule
 from autospeed_rl.modules.image_encoders import (
+    BATCH_NORMS,
     IMAGE_ENCODERS,
     IMAGENET_STATS,
     CameraEncoder,
     ConvNet,
+    FrozenBatchNorm2d,
     ResNet18,
     image_stats,
     load_backbone_weights,
@@ -29,6 +31,7 @@ from autospeed_rl.modules.ratio_head import (
 )
 
 __all__ = [
+    "BATCH_NORMS",
     "IMAGE_ENCODERS",
     "IMAGENET_STATS",
     "RATIO_RULES",
@@ -39,6 +42,7 @@ __all__ = [
     "DiTDenoiser",
     "DiffusionHead",
     "FlowMatchingHead",
+    "FrozenBatchNorm2d",
     "MLPDenoiser",
     "RatioClassifier",
     "RatioHead",

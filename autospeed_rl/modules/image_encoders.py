@@ -26,10 +26,12 @@ from torch import nn
 from autospeed_rl.keys import PIXELS_KEY
 
 __all__ = [
+    "BATCH_NORMS",
     "IMAGENET_STATS",
     "IMAGE_ENCODERS",
     "CameraEncoder",
     "ConvNet",
+    "FrozenBatchNorm2d",
     "ResNet18",
     "image_stats",
     "load_backbone_weights",
@@ -38,6 +40,8 @@ __all__ = [
 
 #: The backbones :class:`CameraEncoder` builds by name.
 IMAGE_ENCODERS = ("conv", "resnet18")
+#: How :class:`ResNet18`'s batch norms behave: ``train`` (torchvision's) or ``frozen``.
+BATCH_NORMS = ("train", "frozen")
 #: ``(loc, scale)`` per channel of the images torchvision's ImageNet weights were trained on.
 IMAGENET_STATS = ((0.485, 0.456, 0.406), (0.229, 0.224, 0.225))
 
@@ -149,20 +153,47 @@ class ConvNet(nn.Module):
         return self.project(self.convs(images))
 
 
+class FrozenBatchNorm2d(nn.Module):
+    r"""A batch norm that always normalises by its stored statistics, trained by nothing.
+
+    :math:`y = (x - \mu) / \sqrt{\sigma^2 + \epsilon}\, \gamma + \beta` per channel, with
+    ``weight`` :math:`\gamma`, ``bias`` :math:`\beta`, ``running_mean`` :math:`\mu` and
+    ``running_var`` :math:`\sigma^2` buffers named as :class:`~torch.nn.BatchNorm2d`'s (so its
+    state_dict entries load here), as DETR and ACT freeze a pretrained ResNet's: the
+    statistics a pretrained backbone was trained with stay those it sees, whatever the batch
+    (one image at evaluation, a shard of a batch per process under DDP).
+
+    Args:
+        channels: the number of channels ``C`` of the ``[N, C, h, w]`` input.
+    """
+
+    def __init__(self, channels: int, eps: float = 1e-5) -> None:
+        super().__init__()
+        self.eps = float(eps)
+        self.register_buffer("weight", torch.ones(channels))
+        self.register_buffer("bias", torch.zeros(channels))
+        self.register_buffer("running_mean", torch.zeros(channels))
+        self.register_buffer("running_var", torch.ones(channels))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        scale = self.weight * (self.running_var + self.eps).rsqrt()
+        shift = self.bias - self.running_mean * scale
+        return x * scale.view(1, -1, 1, 1) + shift.view(1, -1, 1, 1)
+
+
 class _BasicBlock(nn.Module):
     """torchvision's ``BasicBlock``: two 3x3 convolutions and a residual connection."""
 
-    def __init__(self, channels_in: int, channels: int, stride: int) -> None:
+    def __init__(self, channels_in: int, channels: int, stride: int, norm: type) -> None:
         super().__init__()
         self.conv1 = nn.Conv2d(channels_in, channels, 3, stride=stride, padding=1, bias=False)
-        self.bn1 = nn.BatchNorm2d(channels)
+        self.bn1 = norm(channels)
         self.conv2 = nn.Conv2d(channels, channels, 3, padding=1, bias=False)
-        self.bn2 = nn.BatchNorm2d(channels)
+        self.bn2 = norm(channels)
         self.downsample = None
         if stride != 1 or channels_in != channels:
             self.downsample = nn.Sequential(
-                nn.Conv2d(channels_in, channels, 1, stride=stride, bias=False),
-                nn.BatchNorm2d(channels),
+                nn.Conv2d(channels_in, channels, 1, stride=stride, bias=False), norm(channels)
             )
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
@@ -178,22 +209,32 @@ class ResNet18(nn.Module):
     torchvision's ``resnet18`` layer for layer, with its parameter names (``conv1``,
     ``bn1``, ``layer1.0.conv1``, ...) and initialisation (Kaiming normal, fan out), so
     that its ``state_dict`` loads here (:func:`load_backbone_weights`), ``fc`` left out.
-    Its BatchNorm layers train as torchvision's do (ACT freezes them; a batch of 64 or more
-    keeps their statistics steady). ImageNet weights were trained on images normalised by
-    :data:`IMAGENET_STATS`, which :class:`CameraEncoder` can use in place of the dataset's.
+    ImageNet weights were trained on images normalised by :data:`IMAGENET_STATS`, which
+    :class:`CameraEncoder` can use in place of the dataset's.
+
+    Keyword Args:
+        batch_norm: ``"train"`` (torchvision's :class:`~torch.nn.BatchNorm2d`: batch
+            statistics while training, running ones at evaluation; under DDP each process
+            keeps its own running statistics unless the model is converted with
+            :meth:`~torch.nn.SyncBatchNorm.convert_sync_batchnorm`, which needs GPUs) or
+            ``"frozen"`` (:class:`FrozenBatchNorm2d`, ACT's choice for pretrained weights:
+            their statistics and affine maps are kept as loaded). Defaults to ``"train"``.
     """
 
     out_features = 512
 
-    def __init__(self) -> None:
+    def __init__(self, *, batch_norm: str = "train") -> None:
         super().__init__()
+        if batch_norm not in BATCH_NORMS:
+            raise ValueError(f"batch_norm must be one of {BATCH_NORMS}, got {batch_norm!r}.")
+        norm = nn.BatchNorm2d if batch_norm == "train" else FrozenBatchNorm2d
         self.conv1 = nn.Conv2d(3, 64, 7, stride=2, padding=3, bias=False)
-        self.bn1 = nn.BatchNorm2d(64)
+        self.bn1 = norm(64)
         self.maxpool = nn.MaxPool2d(3, stride=2, padding=1)
         channels = 64
         for index, (width, stride) in enumerate(((64, 1), (128, 2), (256, 2), (512, 2))):
             blocks = nn.Sequential(
-                _BasicBlock(channels, width, stride), _BasicBlock(width, width, 1)
+                _BasicBlock(channels, width, stride, norm), _BasicBlock(width, width, 1, norm)
             )
             self.add_module(f"layer{index + 1}", blocks)
             channels = width
@@ -225,17 +266,34 @@ def load_backbone_weights(backbone: nn.Module, path: str | Path) -> None:
         isinstance(v, torch.Tensor) for v in state.values()
     ):
         raise ValueError(f"{path} does not hold a state_dict (a mapping of names to tensors).")
-    state = {k: v for k, v in state.items() if not k.startswith("fc.")}
-    missing, unexpected = backbone.load_state_dict(state, strict=False)
     # BatchNorm's step counter is absent from files saved before PyTorch 0.4.1 (torchvision's
-    # own ResNet-18 file among them); it only matters to a momentum of None
-    missing = [k for k in missing if not k.endswith("num_batches_tracked")]
+    # own ResNet-18 file among them), and a frozen batch norm has none: it only matters to a
+    # momentum of None
+    state = {
+        k: v
+        for k, v in state.items()
+        if not k.startswith("fc.") and not k.endswith("num_batches_tracked")
+    }
+    own = {k: v for k, v in backbone.state_dict().items() if not k.endswith("num_batches_tracked")}
+    missing, unexpected = sorted(set(own) - set(state)), sorted(set(state) - set(own))
     if missing or unexpected:
         raise ValueError(
             f"{path} is not a {type(backbone).__name__} state_dict: missing {missing[:5]}"
             f"{' ...' if len(missing) > 5 else ''}, unexpected {unexpected[:5]}"
             f"{' ...' if len(unexpected) > 5 else ''}."
         )
+    wrong = [
+        (k, tuple(own[k].shape), tuple(v.shape))
+        for k, v in state.items()
+        if v.shape != own[k].shape
+    ]
+    if wrong:
+        key, expected, actual = wrong[0]
+        raise ValueError(
+            f"{path}: {key} must be shaped {expected} for a {type(backbone).__name__}, got "
+            f"{actual} ({len(wrong)} entries of the wrong shape)."
+        )
+    backbone.load_state_dict(state, strict=False)
 
 
 class CameraEncoder(nn.Module):
@@ -253,8 +311,10 @@ class CameraEncoder(nn.Module):
     Keyword Args:
         backbone: ``"conv"`` (:class:`ConvNet`) or ``"resnet18"`` (:class:`ResNet18`).
             Defaults to ``"conv"``.
-        features: the :class:`ConvNet`'s output size per camera (ResNet-18 gives 512).
-            Defaults to 64.
+        features: the backbone's output size per camera; None: its own (:class:`ConvNet`'s
+            default, :class:`ResNet18`'s 512, the only size it gives). Defaults to None.
+        batch_norm: :class:`ResNet18`'s ``batch_norm`` (``"train"`` or ``"frozen"``; the
+            convnet has none, so only ``"train"`` goes with it). Defaults to ``"train"``.
         shift: the random shift while training, in pixels (0: none). Defaults to 0.
         stats: ``{camera: (loc, scale)}``, each ``[3]`` (:func:`image_stats`); a camera
             left out gets 0 and 1. Buffers, saved with the policy.
@@ -273,7 +333,8 @@ class CameraEncoder(nn.Module):
         cameras: Mapping[str, Sequence[int]],
         *,
         backbone: str = "conv",
-        features: int = 64,
+        features: int | None = None,
+        batch_norm: str = "train",
         shift: int = 0,
         stats: Mapping[str, tuple[torch.Tensor, torch.Tensor]] | None = None,
         pixels_key: str = PIXELS_KEY,
@@ -285,9 +346,20 @@ class CameraEncoder(nn.Module):
             raise ValueError(f"backbone must be one of {IMAGE_ENCODERS}, got {backbone!r}.")
         if int(shift) != shift or shift < 0:
             raise ValueError(f"shift must be an integer >= 0, got {shift}.")
+        if backbone == "conv" and batch_norm != "train":
+            raise ValueError(
+                f"batch_norm={batch_norm!r} is ResNet-18's; the conv backbone has no batch norm."
+            )
         self.sizes = {name: tuple(int(s) for s in size) for name, size in cameras.items()}
         self.cameras, self.shift = list(self.sizes), int(shift)
-        self.backbone = ConvNet(features) if backbone == "conv" else ResNet18()
+        if backbone == "conv":
+            self.backbone = ConvNet() if features is None else ConvNet(features)
+        else:
+            self.backbone = ResNet18(batch_norm=batch_norm)
+            if features not in (None, ResNet18.out_features):
+                raise ValueError(
+                    f"features={features}: ResNet-18 gives {ResNet18.out_features} per camera."
+                )
         self.out_features = len(self.cameras) * self.backbone.out_features
         stats = dict(stats or {})
         unknown = sorted(set(stats) - set(self.cameras))
@@ -303,9 +375,15 @@ class CameraEncoder(nn.Module):
                     f"stats[{name!r}] must be (loc, scale), each [3] (one per channel), got "
                     f"{[tuple(v.shape) for v in values]}."
                 )
+            if (
+                not (torch.isfinite(values[0]).all() and torch.isfinite(values[1]).all())
+                or not (values[1] > 0).all()
+            ):
+                raise ValueError(
+                    f"stats[{name!r}] must be finite with scale > 0, got loc "
+                    f"{values[0].tolist()}, scale {values[1].tolist()}."
+                )
             loc[index], scale[index] = values
-        if not (torch.isfinite(loc).all() and (scale > 0).all() and torch.isfinite(scale).all()):
-            raise ValueError("image stats must be finite with scale > 0.")
         self.register_buffer("image_loc", loc)
         self.register_buffer("image_scale", scale)
         self.in_keys = [(pixels_key, name) for name in self.cameras]
@@ -315,7 +393,12 @@ class CameraEncoder(nn.Module):
         for index, key in enumerate(self.in_keys):
             images = tensordict.get(key, default=None)
             if images is None:
-                raise KeyError(f"{type(self).__name__}: the camera images {key!r} are missing.")
+                present = tensordict.get(key[0], default=None)
+                found = sorted(present.keys()) if isinstance(present, TensorDictBase) else []
+                raise KeyError(
+                    f"{type(self).__name__}: the camera images {key!r} are missing (cameras "
+                    f"under {key[0]!r}: {found or 'none'})."
+                )
             expected = (3, *self.sizes[key[-1]])
             if images.dtype != torch.uint8 or tuple(images.shape[-3:]) != expected:
                 shape = ", ".join(map(str, expected))

@@ -39,9 +39,10 @@ model:
   # joint velocities 14:28 read back the tracking error, out of distribution when faster)
   observation_ranges: [[0, 14]]
   image:
-    cameras: null        # every recorded camera
+    cameras: [top]       # of the recorded cameras, those the policy sees
     encoder: resnet18    # conv | resnet18
-    features: 64         # the conv encoder's (resnet18: 512)
+    features: null       # resnet18 gives 512 per camera
+    batch_norm: train    # train | frozen (the loaded weights' statistics, as ACT)
     weights: null        # a resnet18 state_dict file (ImageNet weights, as ACT) to start from
     shift: 0
   act:

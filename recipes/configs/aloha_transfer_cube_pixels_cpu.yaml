@@ -33,9 +33,9 @@ model:
   # joint velocities 14:28 read back the tracking error, out of distribution when faster)
   observation_ranges: [[0, 14]]
   image:
-    cameras: null        # every recorded camera
+    cameras: [top]       # of the recorded cameras, those the policy sees
     encoder: conv        # conv | resnet18
-    features: 64         # the conv encoder's (resnet18: 512)
+    features: 64         # per camera
     weights: null
     shift: 4             # random shift in pixels while training (DrQ, BAKU)
   act:

@@ -32,9 +32,10 @@ model:
   # the hand and gripper (0:4) and the goal (36:39); the objects' poses are left to the image
   observation_ranges: [[0, 4], [36, 39]]
   image:
-    cameras: null        # every recorded camera
+    cameras: [corner2]   # of the recorded cameras, those the policy sees
     encoder: resnet18    # conv | resnet18
-    features: 64
+    features: null       # resnet18 gives 512 per camera
+    batch_norm: train    # train | frozen (the loaded weights' statistics, as ACT)
     weights: null        # a resnet18 state_dict file (ImageNet weights) to start from
     shift: 4             # random shift in pixels while training (DrQ, BAKU)
 

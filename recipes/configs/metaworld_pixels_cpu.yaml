@@ -33,9 +33,9 @@ model:
   # the hand and gripper (0:4) and the goal (36:39); the objects' poses are left to the image
   observation_ranges: [[0, 4], [36, 39]]
   image:
-    cameras: null        # every recorded camera
+    cameras: [corner2]   # of the recorded cameras, those the policy sees
     encoder: conv        # conv | resnet18
-    features: 64
+    features: 64         # per camera
     weights: null
     shift: 4             # random shift in pixels while training (DrQ, BAKU)
 
