@@ -15,6 +15,7 @@ ROOT = Path(__file__).resolve().parents[1]
 from autospeed_rl.config import make_config  # noqa: E402
 from autospeed_rl.data import load_demonstrations  # noqa: E402
 from autospeed_rl.data.aloha_demos import (  # noqa: E402
+    ALIGN_FROM_SEGMENT,
     SCHEDULES,
     SUCCESS_HOLD,
     AlohaDemoSettings,
@@ -217,6 +218,49 @@ def test_human_pace_stretches_contact_segments():
     assert all(1 - 0.1 <= s <= 1 / 0.7 + 0.1 for s in free_stretch)
 
 
+def test_peg_offset_is_the_distance_from_the_socket_axis():
+    from scipy.spatial.transform import Rotation
+
+    from autospeed_rl.data.aloha_demos import _peg_offset
+
+    rng = np.random.default_rng(0)
+    for _ in range(5):
+        rotation = Rotation.random(random_state=rng)
+        x, y, z, w = rotation.as_quat()  # scipy's order; MuJoCo's is wxyz
+        qpos = np.zeros(30)
+        qpos[16:19], qpos[23:26] = rng.normal(size=3), rng.normal(size=3)
+        qpos[26:30] = [w, x, y, z]
+        axis = rotation.apply([1.0, 0.0, 0.0])
+        offset = _peg_offset(qpos)
+        # perpendicular to the axis, and what is left of the centres' difference off it
+        assert abs(offset @ axis) < 1e-12
+        np.testing.assert_allclose(
+            np.cross(qpos[16:19] - qpos[23:26] - offset, axis), 0, atol=1e-12
+        )
+
+
+def test_insertion_expert_aligns_the_peg_from_the_meeting_on():
+    open_loop = AlohaDemoSettings(("insertion",), align_gain=0.0)
+    closed = record_episode("insertion", 0, AlohaDemoSettings(("insertion",)))
+    ref = record_episode("insertion", 0, open_loop)
+    assert closed is not None and ref is not None
+    start = int((ref["segment"] == ALIGN_FROM_SEGMENT).nonzero()[0, 0])
+    # the same actions before the alignment starts, the right arm's moved from then on
+    torch.testing.assert_close(closed["action"][:start], ref["action"][:start], rtol=0, atol=0)
+    later = min(len(closed), len(ref))
+    moved = (closed["action"][start:later] - ref["action"][start:later]).abs()
+    # the peg's arm (the socket's moves only as far as the peg's contacts push it)
+    assert moved[:, 7:13].max() > 1e-3 and moved[:, 7:13].max() > 10 * moved[:, :6].max()
+    # the transfer cube's expert has no peg: the gain changes nothing
+    cube = [
+        record_episode("transfer_cube", 0, AlohaDemoSettings(("transfer_cube",), align_gain=g))
+        for g in (0.0, 0.05)
+    ]
+    torch.testing.assert_close(cube[0]["action"], cube[1]["action"], rtol=0, atol=0)
+    with pytest.raises(ValueError, match=r"align_gain must lie in \[0, 1\], got -0.1"):
+        AlohaDemoSettings(("insertion",), align_gain=-0.1)
+
+
 def test_expert_clock():
     start = np.array([0.0, 0.5, 0.3, 1.0, 0.0, 0.0, 0.0])
     paces = np.full(len(SCHEDULES["insertion"][1]), 0.5)
@@ -278,3 +322,17 @@ def test_bad_inputs():
         AlohaDemoSettings(("insertion",), pace_model="contact")
     with pytest.raises(ValueError, match="slower"):
         AlohaDemoSettings(("insertion",), pace_min=0.8)
+
+
+def test_expert_success_script_counts_the_seeds_that_succeed():
+    import subprocess
+    import sys
+
+    script = ROOT / "recipes" / "aloha_expert_success.py"
+    command = [sys.executable, str(script), "--task", "transfer_cube", "--pace", "none"]
+    result = subprocess.run(
+        [*command, "--seeds", "0", "2"], capture_output=True, text=True, cwd=ROOT, timeout=600
+    )
+    assert result.returncode == 0, result.stderr[-3000:]
+    # seeds 0 and 1 succeed (test_scripted_expert_succeeds)
+    assert "2 of 2 seeds 0-1 succeeded" in result.stdout and "failed: []" in result.stdout

@@ -5,9 +5,18 @@ wxyz quaternion, normalised gripper), linearly interpolated between waypoints an
 in gym_aloha's end-effector model, where each gripper is welded to a mocap body. The joint
 trajectory that results is recorded as the action, step ``t`` commanding the 12 arm joint
 positions the end-effector simulation reached after step ``t`` and the normalised gripper
-command of step ``t``; it is then replayed in the joint-position :class:`AlohaEnv` from
-the same placement, which records the observations. Only episodes whose replay succeeds
-(reward 4) are kept.
+command of step ``t``; the joint-position :class:`AlohaEnv`, from the same placement,
+executes each step's action as it is made (the two simulations run in lockstep) and records
+the observations. Only episodes whose replay succeeds (reward 4) are kept.
+
+Insertion is closed loop where ACT's expert is open loop: the position servos of the
+joint-space arm sag and lag the end-effector model's joints by millimetres, which is the
+peg's clearance in the socket (8 mm a side), so ACT's expert, aiming where the socket
+should be, can push the peg against the socket's rim (the README has how often). From the
+"insert" segment on, each step moves the right (peg) arm's target by ``-align_gain`` times
+the peg's offset from the socket's axis in the joint-space simulation, by at most
+``ALIGN_LIMIT`` per axis in all: an integral controller on the error that matters
+(``align_gain=0``: ACT's expert).
 
 Pace models:
 
@@ -76,6 +85,14 @@ FOREARM_ROLL_RANGE = (-1.2, 1.2)
 _FOREARM_ROLLS = [3, 11]
 #: Steps kept after the first success.
 SUCCESS_HOLD = 10
+#: The insertion schedule's segment from which the peg is aligned with the socket: "insert",
+#: which starts with the peg and socket facing each other 20 cm apart (before it, in transit,
+#: their offset is the motion still planned, not an error).
+ALIGN_FROM_SEGMENT = 4
+#: The largest move of the peg arm's target, per axis (m): the sag it corrects is a few mm,
+#: and once the peg bears on the socket's rim or walls the offset stops answering to the
+#: target, so an unbounded integral would wind up.
+ALIGN_LIMIT = 0.01
 
 #: Per task: the waypoint times (steps at full speed, ACT's) that bound the segments, and
 #: whether each segment is a contact segment (either arm grasping, handing over or inserting).
@@ -99,7 +116,9 @@ class AlohaDemoSettings:
     """Everything that determines an ALOHA demonstration set (equal settings reuse it).
 
     ``cameras`` (none by default) are recorded at ``image_size`` and ``render_quality``
-    (:class:`~autospeed_rl.envs.cameras.CameraRenderer`).
+    (:class:`~autospeed_rl.envs.cameras.CameraRenderer`). ``align_gain``: the insertion
+    expert's feedback on the peg's offset from the socket's axis, per step (0: ACT's open
+    loop; see the module's docstring).
     """
 
     tasks: tuple[str, ...]
@@ -114,6 +133,7 @@ class AlohaDemoSettings:
     cameras: tuple[str, ...] = ()
     image_size: tuple[int, int] = (480, 640)
     render_quality: str = "full"
+    align_gain: float = 0.05
 
     def __post_init__(self) -> None:
         check_cameras(self.cameras, self.image_size, self.render_quality)
@@ -134,6 +154,8 @@ class AlohaDemoSettings:
             raise ValueError(f"max_steps must be at least 1, got {self.max_steps}.")
         if int(self.oversample) != self.oversample or self.oversample < 1:
             raise ValueError(f"oversample must be an integer >= 1, got {self.oversample}.")
+        if not (math.isfinite(self.align_gain) and 0 <= self.align_gain <= 1):
+            raise ValueError(f"align_gain must lie in [0, 1], got {self.align_gain}.")
 
     def to_dict(self) -> dict:
         """The settings as recorded in meta.json."""
@@ -325,30 +347,46 @@ def _consistent_mocap(physics) -> list[np.ndarray]:
     return poses
 
 
-def expert_joint_trajectory(task: str, seed: int, paces: np.ndarray, physics=None, ee_task=None):
-    """``(actions [T, 14], expert)``: the expert run in the end-effector model from the
-    placement of seed ``seed``; row ``t`` is the arm joint positions after step ``t`` and the
-    normalised gripper commands of step ``t``."""
-    from gym_aloha.constants import DT, normalize_puppet_gripper_position
+class _JointTargets:
+    """The expert of ``task`` run in the end-effector model from the placement of seed
+    ``seed``, one step at a time: :meth:`step` gives the ``[14]`` action of a step (the arm
+    joint positions after it and the normalised gripper commands of it)."""
 
-    if physics is None:
-        physics, ee_task = _end_effector_physics(task)
-    objects = sample_object_poses(task, np.random.default_rng(seed))
-    with physics.reset_context():
-        ee_task.initialize_robots(physics)
-        physics.data.qpos[16 : 16 + objects.shape[0]] = objects
-    start = _consistent_mocap(physics)
-    expert = ScriptedExpert(task, objects, start[0], start[1], paces)
-    substeps = round(DT / physics.model.opt.timestep)
-    actions = np.empty((expert.length, 14))
-    for step in range(expert.length):
-        ee_task.before_step(expert(step), physics)
-        physics.step(substeps)
-        qpos = physics.data.qpos
+    def __init__(self, task: str, seed: int, paces: np.ndarray, physics, ee_task) -> None:
+        from gym_aloha.constants import DT
+
+        if physics is None:
+            physics, ee_task = _end_effector_physics(task)
+        objects = sample_object_poses(task, np.random.default_rng(seed))
+        with physics.reset_context():
+            ee_task.initialize_robots(physics)
+            physics.data.qpos[16 : 16 + objects.shape[0]] = objects
+        start = _consistent_mocap(physics)
+        self.expert = ScriptedExpert(task, objects, start[0], start[1], paces)
+        self.physics, self.ee_task = physics, ee_task
+        self.substeps = round(DT / physics.model.opt.timestep)
+
+    def step(self, step: int, right_offset: np.ndarray) -> np.ndarray:
+        """The action of ``step``, the right gripper's target moved by ``right_offset`` [3]."""
+        from gym_aloha.constants import normalize_puppet_gripper_position
+
+        target = self.expert(step)
+        target[8:11] += right_offset
+        self.ee_task.before_step(target, self.physics)
+        self.physics.step(self.substeps)
+        qpos = self.physics.data.qpos
         # the finger servos' targets, as ACT: the finger positions lag them
-        grippers = normalize_puppet_gripper_position(physics.data.ctrl[[0, 2]])
-        actions[step] = np.concatenate([qpos[0:6], grippers[:1], qpos[8:14], grippers[1:]])
-    return actions, expert
+        grippers = normalize_puppet_gripper_position(self.physics.data.ctrl[[0, 2]])
+        return np.concatenate([qpos[0:6], grippers[:1], qpos[8:14], grippers[1:]])
+
+
+def _peg_offset(qpos: np.ndarray) -> np.ndarray:
+    """``[3]``: the peg's centre's offset from the socket's axis (their x axes), in m, of an
+    insertion simulation's ``qpos`` (peg at ``16:23``, socket at ``23:30``, xyz + wxyz)."""
+    w, x, y, z = qpos[26:30]
+    axis = np.array([1 - 2 * (y * y + z * z), 2 * (x * y + w * z), 2 * (x * z - w * y)])
+    offset = qpos[16:19] - qpos[23:26]
+    return offset - (offset @ axis) * axis
 
 
 def record_episode(
@@ -364,7 +402,8 @@ def record_episode(
     joint-space replay does not succeed. ``seed`` fixes the placement and the paces."""
     paces = segment_paces(settings, task, np.random.default_rng([seed, 1]))
     ee_physics, ee_task = ee_model if ee_model is not None else (None, None)
-    actions, expert = expert_joint_trajectory(task, seed, paces, ee_physics, ee_task)
+    targets = _JointTargets(task, seed, paces, ee_physics, ee_task)
+    expert = targets.expert
     horizon = math.ceil(settings.max_steps * expert.length / SCHEDULES[task][0][-1])
     env = AlohaEnv(
         task,
@@ -374,15 +413,24 @@ def record_episode(
         high_gain=high_gain,
         **render_options(settings.cameras, settings.image_size, settings.render_quality),
     )
+    aligned = task == "insertion" and settings.align_gain > 0
+    align_from = int(expert.starts[ALIGN_FROM_SEGMENT]) if aligned else None
+    right_offset = np.zeros(3)
     try:
         env.set_seed(seed)
         td = env.reset()
-        observations, frames, successes, first = [], [], [], None
-        for step in range(min(horizon, len(actions))):
+        observations, frames, actions, successes, first = [], [], [], [], None
+        for step in range(min(horizon, expert.length)):
             observations.append(td["observation"])
             if settings.cameras:
                 frames.append(td[PIXELS_KEY])
-            td["action"] = torch.as_tensor(actions[step], dtype=torch.float32)
+            if aligned and step >= align_from:
+                offset = _peg_offset(env.physics.data.qpos)
+                right_offset = np.clip(
+                    right_offset - settings.align_gain * offset, -ALIGN_LIMIT, ALIGN_LIMIT
+                )
+            actions.append(targets.step(step, right_offset))
+            td["action"] = torch.as_tensor(actions[-1], dtype=torch.float32)
             td = env.step(td)
             successes.append(bool(td["next", "success"]))
             if first is None and successes[-1]:
@@ -403,7 +451,7 @@ def record_episode(
         {
             **images,
             "observation": torch.stack(observations),
-            "action": torch.as_tensor(actions[:length], dtype=torch.float32),
+            "action": torch.as_tensor(np.stack(actions), dtype=torch.float32),
             "task": torch.full((length, 1), task_id),
             "step": torch.arange(length),
             "seed": torch.full((length,), seed),
