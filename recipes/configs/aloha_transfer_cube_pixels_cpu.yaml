@@ -1,7 +1,7 @@
 # aloha_transfer_cube_pixels.yaml sized for 2 CPU cores: the top camera at 96 x 128, rendered
 # at the fast quality, through the small convnet, with the joint positions. Runtime on 2 CPU
-# cores: about 1.6 hours (measured with train.steps=1000: 6 minutes to collect, 12 to train
-# each method, 6 to evaluate each); the README's "Cameras" has that run's results.
+# cores: about 65 minutes (4 to collect, 28 to train each method, 3 to evaluate each); the
+# README's "Cameras" has its results.
 seed: 0
 out_dir: out/aloha_transfer_cube_pixels_cpu
 progress: true
