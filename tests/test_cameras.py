@@ -57,7 +57,9 @@ def test_bad_cameras_and_sizes_are_named():
         AlohaEnv("transfer_cube", pixels=True, camera="nope")
     with pytest.raises(ValueError, match=r"offscreen buffer \(480, 640\), got \(1000, 640\)"):
         AlohaEnv("transfer_cube", pixels=True, size=(1000, 640))
-    with pytest.raises(ValueError, match="distinct cameras"):
+    with pytest.raises(
+        ValueError, match=r"cameras must be distinct camera names, got \[.top., .top.\]"
+    ):
         AlohaEnv("transfer_cube", pixels=True, camera=["top", "top"])
 
 

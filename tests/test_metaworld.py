@@ -281,7 +281,13 @@ def test_oversampled_collection_records_the_finer_rate(tmp_path):
     # the hand's displacement over each recorded step is kept, split over two steps
     pairs = rows2["action"][:, :3].reshape(-1, 2, 3).sum(1)
     torch.testing.assert_close(pairs, rows["action"][:, :3], atol=1e-5, rtol=0)
-    cfg = OmegaConf.create({"env": {"name": "metaworld"}, "eval": {"max_steps": 10}})
+    cfg = OmegaConf.create(
+        {
+            "env": {"name": "metaworld"},
+            "eval": {"max_steps": 10},
+            "model": {"image": {"cameras": []}},
+        }
+    )
     with pytest.raises(ValueError, match=r"at 80 Hz but the demonstrations recorded .* 160"):
         make_eval_env(cfg, meta2, 0)
 
