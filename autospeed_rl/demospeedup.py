@@ -18,7 +18,6 @@ import math
 import torch
 from tensordict import TensorDict
 from tensordict.nn import TensorDictModuleBase
-from torchrl.data.vla import ACTION_CHUNK_KEY
 
 __all__ = [
     "CASUAL_FACTOR",
@@ -165,10 +164,13 @@ def step_samples(
     The policy samples ``samples`` chunks ``[H, D]`` at each step ``j``'s observation (its
     ``in_keys`` read from ``rows``); step ``t`` collects the action at offset ``t - j`` of
     the chunks of steps ``j = t - H + 1 .. t`` of its episode, as DemoSpeedup pools
-    ACT's ``all_time_actions``: up to ``H samples`` actions.
+    ACT's ``all_time_actions``: up to ``H samples`` actions. The observations (camera
+    frames included) are encoded once a step, and the head samples from those features
+    ``samples`` times.
 
     Args:
-        policy: a sampling chunk policy writing ``("vla_action", "chunk")`` ``[*B, H, D]``.
+        policy: a :class:`~autospeed_rl.modules.ChunkPolicy` with a sampling head:
+            ``features(tensordict)`` ``[*B, F]`` and ``head(features)`` ``[*B, H, D]``.
         rows: the flat demonstrations ``[T]`` (``("next", "done")`` ends each episode).
 
     Returns:
@@ -180,12 +182,13 @@ def step_samples(
     inputs = rows.select(*[k for k in policy.in_keys if k in rows.keys(True)])
     chunks = []
     for start in range(0, len(rows), batch_size):
-        batch = inputs[start : start + batch_size]
-        repeated = batch.unsqueeze(1).expand(len(batch), samples).reshape(-1).clone()
-        chunk = policy(repeated).get(ACTION_CHUNK_KEY)
+        features = policy.features(inputs[start : start + batch_size])  # [B, F]
+        count = features.shape[0]
+        repeated = features.unsqueeze(1).expand(count, samples, -1).reshape(count * samples, -1)
+        chunk = policy.head(repeated)
         if chunk.shape[-2] != horizon:
             raise ValueError(f"the proxy writes chunks of {chunk.shape[-2]} steps, not {horizon}.")
-        chunks.append(chunk.reshape(len(batch), samples, horizon, -1))
+        chunks.append(chunk.reshape(count, samples, horizon, -1))
     chunks = torch.cat(chunks)  # [T, N, H, D]
     done = rows["next", "done"].reshape(-1)
     episode = torch.cat([torch.zeros(1, dtype=torch.long), done[:-1].long().cumsum(0)])

@@ -65,19 +65,29 @@ def test_precise_stretches_are_found_in_a_signal_with_known_stretches():
 
 
 class SourceChunks(torch.nn.Module):
-    """A sampling 'policy' whose chunk step o at observation s holds 100 s + o plus noise."""
+    """A sampling 'policy' whose chunk step o at observation s holds 100 s + o plus noise,
+    counting the observations it encodes."""
 
-    def forward(self, observation):
+    in_keys = ["observation"]
+
+    def __init__(self):
+        super().__init__()
+        self.encoded = 0
+
+    def features(self, tensordict):
+        self.encoded += tensordict.shape[0]
+        return tensordict["observation"][..., :1]
+
+    def head(self, features):
         offsets = torch.arange(4.0)
-        chunk = 100 * observation[..., :1, None] + offsets[None, :, None]
-        return chunk.expand(*observation.shape[:-1], 4, 2) + 0.01 * torch.randn(
-            *observation.shape[:-1], 4, 2
+        chunk = 100 * features[..., None] + offsets[None, :, None]
+        return chunk.expand(*features.shape[:-1], 4, 2) + 0.01 * torch.randn(
+            *features.shape[:-1], 4, 2
         )
 
 
 def test_step_samples_pool_every_chunk_covering_a_step_within_its_episode():
     from tensordict import TensorDict
-    from tensordict.nn import TensorDictModule
 
     from autospeed_rl.data.storage import episode_ends
 
@@ -88,9 +98,10 @@ def test_step_samples_pool_every_chunk_covering_a_step_within_its_episode():
          ("next", "done"): episode_ends(lengths)},
         [steps],
     )  # fmt: skip
-    policy = TensorDictModule(SourceChunks(), ["observation"], [("vla_action", "chunk")])
+    policy = SourceChunks()
     actions, valid = step_samples(policy, rows, samples=5, horizon=4, batch_size=4)
     assert actions.shape == (steps, 4, 5, 2) and valid.shape == (steps, 4)
+    assert policy.encoded == steps  # each step's observation encoded once, sampled 5 times
     starts = [0, 0, 0, 0, 0, 0, 6, 6, 6]
     for t in range(steps):
         for o in range(4):
