@@ -1,7 +1,7 @@
 # ALOHA Insertion (state observations): ACT trained on 50 human-paced scripted
 # demonstrations, vanilla (ACT's temporal ensembling) against AutoSpeed (NTA), both evaluated
-# again under the high-gain controller. The small ACT below trains on 2 CPU cores in about
-# half an hour for both methods; the paper's size is
+# again under the high-gain controller, 50 episodes each (the paper's protocol). The small ACT
+# below trains on 2 CPU cores in 30 to 45 minutes for both methods; the paper's size is
 #   model.horizon=100 model.act.hidden_dim=256 model.act.nheads=8
 #   model.act.num_encoder_layers=4 model.act.num_decoder_layers=7
 seed: 0
@@ -61,7 +61,7 @@ execution:
   decay: 0.01
 
 eval:
-  episodes: 20
+  episodes: 50
   seed: 1000
-  max_steps: 900         # human-paced demonstrations run up to ~670 steps
+  max_steps: 900         # human-paced demonstrations run up to ~760 steps
   high_gain: true        # also evaluate both methods with env.high_gain=true
