@@ -50,31 +50,27 @@ def collect_successes(
     """
     rows, counts = [], {}
     for task_id, task in enumerate(settings.tasks):
+        attempts = successes = 0
+        bar = tqdm(total=settings.num_demos, desc=f"collect {task}", disable=not progress)
         with make_recorder(task_id, task) as record:
-            counts[task] = _record_task(settings, task_id, task, record, rows, delta_dims, progress)
+            while successes < settings.num_demos:
+                if attempts >= MAX_ATTEMPTS_PER_DEMO * settings.num_demos:
+                    raise RuntimeError(
+                        f"{task}: only {successes} of {attempts} scripted attempts succeeded "
+                        f"({settings})."
+                    )
+                demo = record(settings.seed * 1_000_003 + task_id * 10_007 + attempts)
+                attempts += 1
+                if demo is None:
+                    continue
+                demo["episode"] = torch.full((demo.shape[0],), len(rows))
+                rows.append(oversample(demo, settings.oversample, delta_dims=delta_dims))
+                successes += 1
+                bar.update()
+        bar.close()
+        counts[task] = {"attempts": attempts, "successes": successes}
     totals = {key: sum(c[key] for c in counts.values()) for key in ("attempts", "successes")}
     return torch.cat(rows), {"counts": counts, **totals}
-
-
-def _record_task(settings, task_id, task, record, rows, delta_dims, progress) -> dict:
-    """Records ``task``'s episodes into ``rows``; its ``attempts`` and ``successes``."""
-    attempts = successes = 0
-    bar = tqdm(total=settings.num_demos, desc=f"collect {task}", disable=not progress)
-    while successes < settings.num_demos:
-        if attempts >= MAX_ATTEMPTS_PER_DEMO * settings.num_demos:
-            raise RuntimeError(
-                f"{task}: only {successes} of {attempts} scripted attempts succeeded ({settings})."
-            )
-        demo = record(settings.seed * 1_000_003 + task_id * 10_007 + attempts)
-        attempts += 1
-        if demo is None:
-            continue
-        demo["episode"] = torch.full((demo.shape[0],), len(rows))
-        rows.append(oversample(demo, settings.oversample, delta_dims=delta_dims))
-        successes += 1
-        bar.update()
-    bar.close()
-    return {"attempts": attempts, "successes": successes}
 
 
 def image_size_of(cfg) -> dict:
