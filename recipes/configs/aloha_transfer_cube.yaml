@@ -61,7 +61,7 @@ execution:
   decay: 0.01
 
 eval:
-  episodes: 20
+  episodes: 50
   seed: 1000
   max_steps: 600         # human-paced demonstrations run up to ~420 steps
   high_gain: true        # also evaluate both methods with env.high_gain=true
