@@ -28,11 +28,11 @@ from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictSequential
 from tensordict.utils import NestedKey
-from torchrl.envs import EnvBase, TransformedEnv
+from torchrl.envs import EnvBase, InitTracker, TransformedEnv
 from tqdm import tqdm
 
 from autospeed_rl.checkpoint import load_checkpoint, read_checkpoint
-from autospeed_rl.keys import PROGRESS_KEY
+from autospeed_rl.keys import PROGRESS_KEY, RATIO_KEY
 from autospeed_rl.makers import make_eval_env, make_execution
 
 __all__ = [
@@ -63,6 +63,9 @@ class EpisodeResult:
         stage_trace: the task stage of each step, when a ``stage_fn`` was given.
         speed_trace: the hand's speed at each step (distance moved, in the env's length
             unit per control step), when a ``hand_fn`` was given.
+        head_ratio_trace: the ratio the policy asked for at each step (its ratio head's
+            output, ``ratio_key``), which NTA blends into ``ratio_trace``; empty when the
+            policy writes none.
     """
 
     seed: int
@@ -72,6 +75,7 @@ class EpisodeResult:
     ratio_trace: list[float] = field(default_factory=list)
     stage_trace: list[int] = field(default_factory=list)
     speed_trace: list[float] = field(default_factory=list)
+    head_ratio_trace: list[float] = field(default_factory=list)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -85,6 +89,7 @@ def run_episode(
     max_steps: int,
     success_key: NestedKey = "success",
     progress_key: NestedKey | None = PROGRESS_KEY,
+    ratio_key: NestedKey | None = RATIO_KEY,
     stage_fn: Callable[[TensorDictBase], list[int]] | None = None,
     hand_fn: Callable[[TensorDictBase], torch.Tensor] | None = None,
 ) -> EpisodeResult:
@@ -96,7 +101,9 @@ def run_episode(
     the rollout ``[T]`` to the stage of each step; ``hand_fn`` maps a tensordict ``[T]`` of
     observations to the hand positions ``[T, 3]`` (or ``[T, k, 3]`` for ``k`` hands), and
     the speed of step ``t`` is the distance from its hand positions to those of
-    ``("next", ...)`` (the mean over the hands).
+    ``("next", ...)`` (the mean over the hands). ``progress_key`` and ``ratio_key`` name
+    the executed and the requested ratio (NTA's clock, the ratio head's output), traced
+    where the rollout holds them.
     """
     if env.batch_size:
         raise ValueError(
@@ -118,12 +125,17 @@ def run_episode(
         now = rollout.get(progress_key).reshape(len(rollout))
         after = rollout.get(("next", progress_key)).reshape(len(rollout))
         trace = (after - now).tolist()
+    asked = []
+    if ratio_key is not None and ratio_key in rollout.keys(True):
+        asked = rollout.get(ratio_key).reshape(len(rollout)).tolist()
     stages = [] if stage_fn is None else [int(s) for s in stage_fn(rollout)]
     speeds = []
     if hand_fn is not None:
         moved = hand_fn(rollout.get("next")) - hand_fn(rollout)
         speeds = moved.norm(dim=-1).reshape(len(rollout), -1).mean(-1).tolist()
-    return EpisodeResult(int(seed), first is not None, first, len(rollout), trace, stages, speeds)
+    return EpisodeResult(
+        int(seed), first is not None, first, len(rollout), trace, stages, speeds, asked
+    )
 
 
 def evaluate(
@@ -134,6 +146,7 @@ def evaluate(
     max_steps: int,
     success_key: NestedKey = "success",
     progress_key: NestedKey | None = PROGRESS_KEY,
+    ratio_key: NestedKey | None = RATIO_KEY,
     stage_fn: Callable[[TensorDictBase], list[int]] | None = None,
     hand_fn: Callable[[TensorDictBase], torch.Tensor] | None = None,
     progress_bar: bool = True,
@@ -151,6 +164,7 @@ def evaluate(
                 max_steps=max_steps,
                 success_key=success_key,
                 progress_key=progress_key,
+                ratio_key=ratio_key,
                 stage_fn=stage_fn,
                 hand_fn=hand_fn,
             )
@@ -335,10 +349,11 @@ def evaluate_expert(
 ) -> dict[str, list[EpisodeResult]] | None:
     """The scripted expert at full speed on the evaluation seeds: the limit of the speed-up.
 
-    Meta-World only (:class:`~autospeed_rl.data.metaworld_demos.ScriptedExpert`); None for
-    the other simulators, whose experts are not closed-loop policies.
+    Meta-World's :class:`~autospeed_rl.data.metaworld_demos.ScriptedExpert` and ALOHA's
+    :class:`~autospeed_rl.data.aloha_demos.AlohaExpertPolicy` (ACT's schedule, under the
+    controller of ``env.high_gain``); None without a simulator.
     """
-    if cfg.env.name != "metaworld":
+    if cfg.env.name not in ("metaworld", "aloha"):
         return None
     return _evaluate_tasks(cfg, meta, ("expert",), "expert", progress=progress)
 
@@ -451,6 +466,10 @@ def _make_player(
     cfg: DictConfig, player: Player
 ) -> tuple[Callable[[str], Callable], Callable[[], object] | None]:
     """``policy_for(task)`` and the ``execution()`` transform factory (None: none) of a player."""
+    if player[0] == "expert" and cfg.env.name == "aloha":
+        from autospeed_rl.data.aloha_demos import AlohaExpertPolicy
+
+        return AlohaExpertPolicy, InitTracker  # it plans each episode at its first step
     if player[0] == "expert":
         from autospeed_rl.data.metaworld_demos import ScriptedExpert
 

@@ -49,10 +49,11 @@ def method_summary(results: dict[str, list[EpisodeResult]]) -> dict:
     ``ratio_by_stage`` is the mean executed ratio (the progress clock's rate, relative to
     the demonstrations) over the steps of each stage (0 free motion, 1 near contact), over
     every episode: the paper's question "do the inferred ratios indicate task stages?"
-    answered with numbers. ``stage_speed`` (overall and per task) is the mean hand speed
-    (length per control step) by stage over the *successful* episodes: what the robot did,
-    not relative to anything, and not diluted by failures that stall. Each is absent when
-    the episodes carry no such trace.
+    answered with numbers; ``head_ratio_by_stage`` the same of the ratio the policy asked
+    for (its ratio head's), which NTA blends over the chunks it keeps. ``stage_speed``
+    (overall and per task) is the mean hand speed (length per control step) by stage over
+    the *successful* episodes: what the robot did, not relative to anything, and not
+    diluted by failures that stall. Each is absent when the episodes carry no such trace.
     """
     episodes = [r for task_results in results.values() for r in task_results]
     summary = summarize(episodes)
@@ -60,6 +61,9 @@ def method_summary(results: dict[str, list[EpisodeResult]]) -> dict:
     ratios, stages = _traced(episodes, "ratio_trace")
     if ratios:
         summary["ratio_by_stage"] = stage_speed(ratios, stages)
+    asked, stages = _traced(episodes, "head_ratio_trace")
+    if asked:
+        summary["head_ratio_by_stage"] = stage_speed(asked, stages)
     speeds, stages = _traced([r for r in episodes if r.success], "speed_trace")
     if speeds:
         summary["stage_speed"] = stage_speed(speeds, stages)
@@ -98,6 +102,8 @@ def demonstration_stage_speed(
 
 #: The method every other is paired against.
 BASELINE = "vanilla"
+#: The scripted expert's reference row (not a trained method; never paired).
+EXPERT = "expert"
 #: A label per method for the report (an unknown method is shown by its name).
 LABELS = {
     "vanilla": "vanilla",
@@ -121,7 +127,8 @@ def write_report(
     [EpisodeResult]}`` evaluated on the same seeds, optionally ``"expert"`` (the scripted
     expert at full speed on those seeds: a reference row) and ``"<method>_high_gain"`` (the
     same policies under a stiffer controller), reported in a second table and under
-    ``"high_gain"``. ``demonstrations`` is :func:`demonstration_stage_speed` of the
+    ``"high_gain"`` (with ``"expert_high_gain"``, the expert under that controller).
+    ``demonstrations`` is :func:`demonstration_stage_speed` of the
     training data.
 
     results.json holds ``methods`` (each one's summary), and, for each method other than
@@ -170,7 +177,9 @@ def _evaluated(names, suffix: str = "") -> list[str]:
     trained = [
         n
         for n in names
-        if n != "expert" and n.endswith(suffix) and (suffix or not n.endswith("_high_gain"))
+        if n.removesuffix("_high_gain") != EXPERT
+        and n.endswith(suffix)
+        and (suffix or not n.endswith("_high_gain"))
     ]
     return sorted(trained, key=lambda n: n != f"{BASELINE}{suffix}")
 
@@ -235,13 +244,13 @@ def _markdown(summary: dict) -> str:
 def _table(methods: dict, pairs: dict, suffix: str) -> list[str]:
     """One row per method (and the expert's), then SR / Len per task and method."""
     names = _evaluated(methods, suffix)
-    expert = methods.get("expert") if not suffix else None
+    expert = f"{EXPERT}{suffix}" if f"{EXPERT}{suffix}" in methods else None
     lines = [
         "| method | SR | Len | Len ratio | paired: only vanilla / only method / both | "
         "paired Len ratio |",
         "|---|---|---|---|---|---|",
     ]
-    for name in names + (["expert"] if expert is not None else []):
+    for name in names + ([expert] if expert is not None else []):
         m, key = methods[name], name.removesuffix(suffix)
         cells = [_label(key), _ci(m["sr"], m["sr_ci"], 2), _ci(m["len"], m["len_ci"], 1)]
         paired = pairs["paired"].get(key)
@@ -267,7 +276,7 @@ def _table(methods: dict, pairs: dict, suffix: str) -> list[str]:
         "",
     ]
     tasks = list(methods[names[0]]["per_task"])
-    shown = names + (["expert"] if expert is not None else [])
+    shown = names + ([expert] if expert is not None else [])
     lines += [
         "| task | "
         + " | ".join(f"{_label(n.removesuffix(suffix))} SR / Len" for n in shown)
@@ -283,11 +292,17 @@ def _table(methods: dict, pairs: dict, suffix: str) -> list[str]:
     for name in names:
         if "ratio_by_stage" in methods[name] and name.removesuffix(suffix) != BASELINE:
             stage = methods[name]["ratio_by_stage"]
+            asked = methods[name].get("head_ratio_by_stage")
             lines += [
                 "",
                 f"{_label(name.removesuffix(suffix))}'s executed ratio (relative to the "
                 f"demonstrations): {stage['free']:.2f} in free motion, {stage['contact']:.2f} "
-                "near contact.",
+                "near contact"
+                + (
+                    f" (its ratio head asked for {asked['free']:.2f} and {asked['contact']:.2f})."
+                    if asked
+                    else "."
+                ),
             ]
     return lines
 
@@ -298,7 +313,7 @@ def _speed_table(names: list[str], speeds: dict) -> list[str]:
         "contact |",
         "|---|---|---|---|---|",
     ]
-    for name in ("demonstrations", "expert", *names):
+    for name in ("demonstrations", EXPERT, *names):
         s = speeds.get(name)
         if s is not None:
             ratio = s["free"] / s["contact"] if s["contact"] > 0 else math.nan
@@ -339,7 +354,7 @@ def _shade_contact(ax, episode: EpisodeResult, steps: np.ndarray) -> None:
 
 def _plot_ratio_traces(path: Path, results: dict[str, dict[str, list[EpisodeResult]]]) -> None:
     """Per task, the executed ratio over one episode of each method (a successful one where
-    it has one)."""
+    it has one), dotted: the ratio its head asked for."""
     import matplotlib.pyplot as plt
 
     names = list(results)
@@ -351,7 +366,12 @@ def _plot_ratio_traces(path: Path, results: dict[str, dict[str, list[EpisodeResu
             steps = np.arange(len(episode.ratio_trace))
             if name == names[0]:
                 _shade_contact(ax, episode, steps)
-            ax.plot(steps, episode.ratio_trace, label=f"{_label(name)} (seed {episode.seed})")
+            line = ax.plot(
+                steps, episode.ratio_trace, label=f"{_label(name)} (seed {episode.seed})"
+            )[0]
+            if episode.head_ratio_trace:
+                ax.plot(steps, episode.head_ratio_trace, ":", color=line.get_color(),
+                        label=f"{_label(name)}: its ratio head")  # fmt: skip
         ax.set(title=task, ylabel="executed ratio")
         ax.legend(loc="upper right", fontsize=7)
     axes[-1, 0].set_xlabel("control step")
@@ -392,7 +412,7 @@ def _plot_bars(path: Path, methods: dict) -> None:
     import matplotlib.pyplot as plt
 
     tasks = list(methods[BASELINE]["per_task"])
-    names = [n for n in ("expert", *_evaluated(methods)) if n in methods]
+    names = [n for n in (EXPERT, *_evaluated(methods)) if n in methods]
     width = 0.8 / len(names)
     x = np.arange(len(tasks))
     fig, axes = plt.subplots(1, 2, figsize=(12, 3.8))

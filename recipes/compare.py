@@ -10,7 +10,7 @@ ratios [1.0], executed with ACT's temporal ensembling, and AutoSpeed, executed w
 demonstrations, then vanilla training on them) with ``recipes/train.py`` (the same script,
 config and overrides, ``method=`` set for each),
 evaluates each on the same episode seeds, and the scripted expert at full speed on them too
-where the simulator has one (Meta-World): the reference of how fast the task can be done.
+(Meta-World's, ALOHA's on ACT's schedule): the reference of how fast the task can be done.
 Every method is paired against vanilla. Writes into ``out_dir``: results.json,
 episodes.json, report.md, ratio_traces.png, hand_speed.png and sr_len.png. Prints the report.
 ``eval.high_gain=true`` (ALOHA) evaluates each once more with the stiffer position
@@ -56,6 +56,8 @@ for method in cfg.methods:
 expert = evaluate_expert(cfg, meta, progress=cfg.progress)
 if expert is not None:
     results["expert"] = expert
+    if cfg.eval.high_gain:
+        results["expert_high_gain"] = evaluate_expert(high_gain, meta, progress=cfg.progress)
 
 # ---- report ------------------------------------------------------------------------------
 config = OmegaConf.to_container(cfg, resolve=True)

@@ -19,6 +19,7 @@ from autospeed_rl.data.aloha_demos import (  # noqa: E402
     SCHEDULES,
     SUCCESS_HOLD,
     AlohaDemoSettings,
+    AlohaExpertPolicy,
     ScriptedExpert,
     collect_aloha,
     record_episode,
@@ -227,15 +228,15 @@ def test_peg_offset_is_the_distance_from_the_socket_axis():
     for _ in range(5):
         rotation = Rotation.random(random_state=rng)
         x, y, z, w = rotation.as_quat()  # scipy's order; MuJoCo's is wxyz
-        qpos = np.zeros(30)
-        qpos[16:19], qpos[23:26] = rng.normal(size=3), rng.normal(size=3)
-        qpos[26:30] = [w, x, y, z]
+        objects = np.zeros(14)  # the peg, then the socket: xyz + wxyz each
+        objects[0:3], objects[7:10] = rng.normal(size=3), rng.normal(size=3)
+        objects[10:14] = [w, x, y, z]
         axis = rotation.apply([1.0, 0.0, 0.0])
-        offset = _peg_offset(qpos)
+        offset = _peg_offset(objects)
         # perpendicular to the axis, and what is left of the centres' difference off it
         assert abs(offset @ axis) < 1e-12
         np.testing.assert_allclose(
-            np.cross(qpos[16:19] - qpos[23:26] - offset, axis), 0, atol=1e-12
+            np.cross(objects[0:3] - objects[7:10] - offset, axis), 0, atol=1e-12
         )
 
 
@@ -259,6 +260,37 @@ def test_insertion_expert_aligns_the_peg_from_the_meeting_on():
     torch.testing.assert_close(cube[0]["action"], cube[1]["action"], rtol=0, atol=0)
     with pytest.raises(ValueError, match=r"align_gain must lie in \[0, 1\], got -0.1"):
         AlohaDemoSettings(("insertion",), align_gain=-0.1)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("task", ALOHA_TASKS)
+def test_the_expert_policy_is_the_collectors_expert_at_full_speed(task):
+    from torchrl.envs import InitTracker, TransformedEnv
+
+    seed = 3
+    rows = record_episode(task, seed, AlohaDemoSettings((task,)))  # pace "none"
+    success = int(rows["next", "success"].reshape(-1).nonzero()[0, 0])
+    env = TransformedEnv(AlohaEnv(task, max_steps=500), InitTracker())
+    policy = AlohaExpertPolicy(task)
+    # planned from the observation's float32 poses where the collector plans from float64
+    # ones: through the contacts the rounding grows, to a few 1e-4 rad (transfer cube) or,
+    # once insertion's alignment closes the loop on it, to 1e-2 rad and a step sooner or later
+    aligned = int((rows["segment"] == ALIGN_FROM_SEGMENT).nonzero()[0, 0])
+    compared = len(rows) if task == "transfer_cube" else aligned
+    for _ in range(2 if task == "transfer_cube" else 1):  # each episode planned afresh
+        env.set_seed(seed)
+        rollout = env.rollout(500, policy)  # the env ends at success
+        assert bool(rollout["next", "success"][-1]) and abs(len(rollout) - success - 1) <= 1
+        steps = min(compared, len(rollout))
+        torch.testing.assert_close(
+            rollout["action"][:steps], rows["action"][:steps], rtol=0, atol=1e-3
+        )
+    with pytest.raises(KeyError, match="needs 'is_init'.*InitTracker"):
+        policy(env.base_env.reset())
+    with pytest.raises(ValueError, match=r"unbatched env, got batch_size \(2,\)"):
+        policy(torch.stack([env.reset(), env.reset()]))
+    with pytest.raises(ValueError, match="unknown ALOHA task 'cube'"):
+        AlohaExpertPolicy("cube")
 
 
 def test_expert_clock():

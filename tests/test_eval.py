@@ -92,6 +92,7 @@ def test_episodes_match_the_closed_form(ratio):
         steps = math.floor((distance - TOLERANCE) / (SPEED * ratio)) + 1
         assert result.success and result.steps_to_success == steps == result.steps
         assert result.ratio_trace == pytest.approx([ratio] * steps, abs=1e-5)
+        assert result.head_ratio_trace == [ratio] * steps  # what the policy wrote
         # the hand covers SPEED r per step; the last step stops within the tolerance
         assert result.speed_trace[:-1] == pytest.approx([SPEED * ratio] * (steps - 1), abs=1e-5)
         assert 0 < result.speed_trace[-1] <= SPEED * ratio + 1e-6

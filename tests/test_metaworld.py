@@ -324,8 +324,8 @@ def test_the_expert_reference_runs_the_evaluation_seeds_at_full_speed():
             assert r.success and r.steps_to_success == steps
             assert len(r.speed_trace) == len(r.stage_trace) == r.steps
             assert 0 < max(r.speed_trace) < 0.02  # the mocap moves <= 1 cm per step
-    aloha = OmegaConf.merge(cfg, {"env": {"name": "aloha"}})
-    assert evaluate_expert(aloha, meta, progress=False) is None
+    no_simulator = OmegaConf.merge(cfg, {"env": {"name": "none"}})
+    assert evaluate_expert(no_simulator, meta, progress=False) is None
 
 
 def test_the_human_gripper_lags_the_expert_at_the_pace(tmp_path):

@@ -190,9 +190,12 @@ def test_aloha_compare_with_act_and_the_high_gain_evaluation(tmp_path):
     assert set(results["methods"]) == {
         "vanilla",
         "autospeed",
+        "expert",  # ALOHA's scripted expert on ACT's schedule, under each controller
         "vanilla_high_gain",
         "autospeed_high_gain",
+        "expert_high_gain",
     }
+    assert results["methods"]["expert"]["episodes"] == 1
     assert results["high_gain"]["paired"]["autospeed"]["episodes"] == 1
     state = torch.load(tmp_path / "autospeed" / "checkpoint.pt", weights_only=True)
     assert state["config"]["model"]["head"] == "act" and state["step"] == 4

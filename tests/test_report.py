@@ -82,6 +82,46 @@ def test_report_speeds_the_claim_and_the_expert_row(tmp_path):
         assert (tmp_path / name).stat().st_size > 0
 
 
+def test_the_ratio_heads_requests_are_summarised_by_stage_beside_the_executed(tmp_path):
+    stages = [0, 0, 1, 1]
+    autospeed = EpisodeResult(0, True, 4, 4, [2.0, 2.5, 1.5, 1.0], stages, [], [3.0, 3.0, 1.0, 1.5])
+    results = {"vanilla": {"t": [EpisodeResult(0, True, 6, 6)]}, "autospeed": {"t": [autospeed]}}
+    methods = write_report(tmp_path, {}, results)["methods"]
+    assert methods["autospeed"]["ratio_by_stage"] == pytest.approx({"free": 2.25, "contact": 1.25})
+    assert methods["autospeed"]["head_ratio_by_stage"] == pytest.approx(
+        {"free": 3.0, "contact": 1.25}
+    )
+    assert "head_ratio_by_stage" not in methods["vanilla"]
+    assert (
+        "2.25 in free motion, 1.25 near contact (its ratio head asked for 3.00 and 1.25)."
+        in (tmp_path / "report.md").read_text()
+    )
+
+
+def test_each_controller_has_its_expert_row_and_pairs_only_the_methods(tmp_path):
+    def runs(steps):  # two seeds, both solved in ``steps``
+        return {"t": [episode(seed, True, steps, 0.01, 0.005) for seed in (0, 1)]}
+
+    results = {
+        "vanilla": runs(10),
+        "autospeed": runs(6),
+        "expert": runs(4),
+        "vanilla_high_gain": runs(8),
+        "autospeed_high_gain": runs(5),
+        "expert_high_gain": runs(3),
+    }
+    summary = write_report(tmp_path, {}, results)
+    assert summary["len_ratio"] == {"autospeed": 0.6}
+    assert summary["high_gain"]["len_ratio"] == {"autospeed": 5 / 8}
+    assert set(summary["high_gain"]["paired"]) == {"autospeed"}
+    main, high_gain = (tmp_path / "report.md").read_text().split("## Under the high-gain")
+    # Wilson's interval of 2 / 2; the expert's Len, unpaired; then SR / Len per task
+    assert "| expert | 1.00 [0.34, 1.00] | 4.0 [4.0, 4.0] |  |  |  |" in main
+    assert "| t | 1.00 / 10.0 | 1.00 / 6.0 | 1.00 / 4.0 |" in main
+    assert "| expert | 1.00 [0.34, 1.00] | 3.0 [3.0, 3.0] |  |  |  |" in high_gain
+    assert "| t | 1.00 / 8.0 | 1.00 / 5.0 | 1.00 / 3.0 |" in high_gain
+
+
 def test_every_method_is_paired_against_vanilla(tmp_path):
     rng = np.random.default_rng(0)
 

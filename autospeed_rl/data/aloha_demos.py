@@ -48,7 +48,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from tensordict import TensorDict
+from tensordict import TensorDict, TensorDictBase
 
 from autospeed_rl.data.scripted import (
     camera_meta,
@@ -57,7 +57,13 @@ from autospeed_rl.data.scripted import (
     image_size_of,
 )
 from autospeed_rl.data.storage import reuse_collection, write_demonstrations
-from autospeed_rl.envs.aloha import ALOHA_TASKS, AlohaEnv, sample_object_poses
+from autospeed_rl.envs.aloha import (
+    ALOHA_TASKS,
+    OBJECT_A,
+    OBJECT_B,
+    AlohaEnv,
+    sample_object_poses,
+)
 from autospeed_rl.envs.cameras import check_cameras, render_options
 from autospeed_rl.keys import PIXELS_KEY
 from autospeed_rl.locks import folder_lock
@@ -66,6 +72,7 @@ __all__ = [
     "SCHEDULES",
     "SUCCESS_HOLD",
     "AlohaDemoSettings",
+    "AlohaExpertPolicy",
     "ScriptedExpert",
     "collect_aloha",
     "record_episode",
@@ -348,16 +355,19 @@ def _consistent_mocap(physics) -> list[np.ndarray]:
 
 
 class _JointTargets:
-    """The expert of ``task`` run in the end-effector model from the placement of seed
-    ``seed``, one step at a time: :meth:`step` gives the ``[14]`` action of a step (the arm
-    joint positions after it and the normalised gripper commands of it)."""
+    """The expert of ``task`` run in the end-effector model from the placement ``objects``
+    (``[7]`` or ``[14]``, as :func:`sample_object_poses`), one step at a time: :meth:`step`
+    gives the ``[14]`` action of the next step (the arm joint positions after it and the
+    normalised gripper commands of it). For insertion with ``align_gain > 0`` the peg arm's
+    target follows the peg's offset from the socket's axis in the joint-space simulation
+    from the "insert" segment on (the module's docstring)."""
 
-    def __init__(self, task: str, seed: int, paces: np.ndarray, physics, ee_task) -> None:
+    def __init__(
+        self, task: str, objects: np.ndarray, paces: np.ndarray, align_gain: float, ee_model=None
+    ) -> None:
         from gym_aloha.constants import DT
 
-        if physics is None:
-            physics, ee_task = _end_effector_physics(task)
-        objects = sample_object_poses(task, np.random.default_rng(seed))
+        physics, ee_task = ee_model if ee_model is not None else _end_effector_physics(task)
         with physics.reset_context():
             ee_task.initialize_robots(physics)
             physics.data.qpos[16 : 16 + objects.shape[0]] = objects
@@ -365,13 +375,26 @@ class _JointTargets:
         self.expert = ScriptedExpert(task, objects, start[0], start[1], paces)
         self.physics, self.ee_task = physics, ee_task
         self.substeps = round(DT / physics.model.opt.timestep)
+        aligned = task == "insertion" and align_gain > 0
+        self.align_from = int(self.expert.starts[ALIGN_FROM_SEGMENT]) if aligned else None
+        self.align_gain = align_gain
+        self.right_offset = np.zeros(3)
+        self.steps = 0
 
-    def step(self, step: int, right_offset: np.ndarray) -> np.ndarray:
-        """The action of ``step``, the right gripper's target moved by ``right_offset`` [3]."""
+    def step(self, objects: np.ndarray) -> np.ndarray:
+        """The next step's action, given the joint-space simulation's objects now (``[14]``:
+        ``qpos[16:30]``, or the observation's ``34:48``; read for insertion's alignment)."""
         from gym_aloha.constants import normalize_puppet_gripper_position
 
+        step, self.steps = self.steps, self.steps + 1
+        if self.align_from is not None and step >= self.align_from:
+            self.right_offset = np.clip(
+                self.right_offset - self.align_gain * _peg_offset(objects),
+                -ALIGN_LIMIT,
+                ALIGN_LIMIT,
+            )
         target = self.expert(step)
-        target[8:11] += right_offset
+        target[8:11] += self.right_offset
         self.ee_task.before_step(target, self.physics)
         self.physics.step(self.substeps)
         qpos = self.physics.data.qpos
@@ -380,13 +403,75 @@ class _JointTargets:
         return np.concatenate([qpos[0:6], grippers[:1], qpos[8:14], grippers[1:]])
 
 
-def _peg_offset(qpos: np.ndarray) -> np.ndarray:
+def _peg_offset(objects: np.ndarray) -> np.ndarray:
     """``[3]``: the peg's centre's offset from the socket's axis (their x axes), in m, of an
-    insertion simulation's ``qpos`` (peg at ``16:23``, socket at ``23:30``, xyz + wxyz)."""
-    w, x, y, z = qpos[26:30]
+    insertion simulation's objects ``[14]`` (the peg, then the socket: xyz + wxyz each)."""
+    w, x, y, z = objects[10:14]
     axis = np.array([1 - 2 * (y * y + z * z), 2 * (x * y + w * z), 2 * (x * z - w * y)])
-    offset = qpos[16:19] - qpos[23:26]
+    offset = objects[0:3] - objects[7:10]
     return offset - (offset @ axis) * axis
+
+
+class AlohaExpertPolicy:
+    """The collector's scripted expert as a policy for :class:`AlohaEnv` rollouts, on ACT's
+    schedule (pace ``"none"``): the fastest motion the demonstrations stretch, a reference
+    row in the compare's report.
+
+    Each episode's first step (``"is_init"`` True, as :class:`~torchrl.envs.InitTracker`
+    writes it) plans from the placement that the observation shows (its object poses,
+    ``34:48``); each call then executes one step of the plan as :func:`record_episode`
+    does, insertion's alignment reading the observed peg and socket. Reads
+    ``"observation"`` ``[48]`` and ``"is_init"`` ``[1]`` of an unbatched env; writes
+    ``"action"`` ``[14]``.
+
+    Args:
+        task: ``"transfer_cube"`` or ``"insertion"``.
+
+    Keyword Args:
+        align_gain: insertion's alignment (:class:`AlohaDemoSettings`). Defaults to the
+            collector's.
+
+    Examples:
+        >>> from torchrl.envs import InitTracker, TransformedEnv
+        >>> env = TransformedEnv(AlohaEnv("transfer_cube"), InitTracker())
+        >>> env.set_seed(0)
+        >>> rollout = env.rollout(400, AlohaExpertPolicy("transfer_cube"))
+        >>> bool(rollout["next", "success"].any())
+        True
+    """
+
+    def __init__(self, task: str, *, align_gain: float = AlohaDemoSettings.align_gain) -> None:
+        if task not in ALOHA_TASKS:
+            raise ValueError(f"unknown ALOHA task {task!r}; choose one of {ALOHA_TASKS}.")
+        self.task, self.align_gain = task, float(align_gain)
+        self._paces = np.ones(len(SCHEDULES[task][1]))
+        self._ee_model = _end_effector_physics(task)  # kept: loading the model costs more
+        self._objects = 7 if task == "transfer_cube" else 14
+        self._targets: _JointTargets | None = None
+
+    def __call__(self, tensordict: TensorDictBase) -> TensorDictBase:
+        if tensordict.batch_size:
+            raise ValueError(
+                f"{type(self).__name__} plays an unbatched env, got batch_size "
+                f"{tuple(tensordict.batch_size)}."
+            )
+        is_init = tensordict.get("is_init", None)
+        if is_init is None:
+            raise KeyError(
+                f"{type(self).__name__} needs 'is_init' to know when an episode starts: wrap "
+                "the env in TransformedEnv(env, InitTracker())."
+            )
+        objects = tensordict["observation"][OBJECT_A.start : OBJECT_B.stop].double().numpy()
+        if bool(is_init):
+            self._targets = _JointTargets(
+                self.task, objects[: self._objects], self._paces, self.align_gain, self._ee_model
+            )
+        elif self._targets is None:
+            raise RuntimeError(
+                f"{type(self).__name__}: the first step of a rollout must have is_init True."
+            )
+        action = self._targets.step(objects)
+        return tensordict.set("action", torch.as_tensor(action, dtype=torch.float32))
 
 
 def record_episode(
@@ -401,8 +486,8 @@ def record_episode(
     """One demonstration ``[steps]`` (the columns of :func:`collect_aloha`), or None if the
     joint-space replay does not succeed. ``seed`` fixes the placement and the paces."""
     paces = segment_paces(settings, task, np.random.default_rng([seed, 1]))
-    ee_physics, ee_task = ee_model if ee_model is not None else (None, None)
-    targets = _JointTargets(task, seed, paces, ee_physics, ee_task)
+    objects = sample_object_poses(task, np.random.default_rng(seed))
+    targets = _JointTargets(task, objects, paces, settings.align_gain, ee_model)
     expert = targets.expert
     horizon = math.ceil(settings.max_steps * expert.length / SCHEDULES[task][0][-1])
     env = AlohaEnv(
@@ -413,9 +498,6 @@ def record_episode(
         high_gain=high_gain,
         **render_options(settings.cameras, settings.image_size, settings.render_quality),
     )
-    aligned = task == "insertion" and settings.align_gain > 0
-    align_from = int(expert.starts[ALIGN_FROM_SEGMENT]) if aligned else None
-    right_offset = np.zeros(3)
     try:
         env.set_seed(seed)
         td = env.reset()
@@ -424,12 +506,7 @@ def record_episode(
             observations.append(td["observation"])
             if settings.cameras:
                 frames.append(td[PIXELS_KEY])
-            if aligned and step >= align_from:
-                offset = _peg_offset(env.physics.data.qpos)
-                right_offset = np.clip(
-                    right_offset - settings.align_gain * offset, -ALIGN_LIMIT, ALIGN_LIMIT
-                )
-            actions.append(targets.step(step, right_offset))
+            actions.append(targets.step(env.physics.data.qpos[16:30]))
             td["action"] = torch.as_tensor(actions[-1], dtype=torch.float32)
             td = env.step(td)
             successes.append(bool(td["next", "success"]))
