@@ -430,20 +430,26 @@ def test_bad_chunk_numbers_are_named():
         bad_step(env, **good, **{"autospeed/chunk_id": torch.tensor([1, 2])})
 
 
-def test_the_history_is_buffers_and_a_clone_starts_fresh():
+def test_the_history_follows_the_device_and_a_clone_starts_fresh():
     transform = NonlinearTemporalAggregation(H, delta_dims=[0])
     env = make_env(transform, batch_size=[2])
     env.rollout(5, RandomChunks(batch=[2], ratio=1.5, seed=1), break_when_any_done=False)
-    buffers = dict(transform.named_buffers())
-    assert buffers and all(name.startswith("_history.") for name in buffers)
+    history = transform._history.tensors()
+    assert history["starts"].shape == (2, 4 * H)
     assert transform.state_dict() == {}  # run-time state, never saved
-    before = {name: value.clone() for name, value in buffers.items()}
+    before = {name: value.clone() for name, value in history.items()}
 
     # the clone runs on another batch size, and the original's history stays as it was
     clone = transform.clone()
-    assert not dict(clone.named_buffers())
+    assert clone._history is None
     other = make_env(clone, batch_size=[3])
     rollout = other.rollout(4, RandomChunks(batch=[3], ratio=1.0, seed=2))
     assert rollout["next", "executed_action"].shape == (3, 4, D)
-    for name, value in transform.named_buffers():
+    for name, value in transform._history.tensors().items():
         torch.testing.assert_close(value, before[name], rtol=0, atol=0)
+
+    # .to() converts the history as a module's buffers: every tensor, dtypes kept
+    transform.to("meta")
+    moved = transform._history.tensors()
+    assert {value.device.type for value in moved.values()} == {"meta"}
+    assert {n: v.dtype for n, v in moved.items()} == {n: v.dtype for n, v in before.items()}

@@ -67,8 +67,8 @@ class NonlinearTemporalAggregation(Transform):
     skipped step still holds the last chunk with its number, and a chunk whose number is
     the one stored last is not stored again. A step whose input has no chunk stores nothing
     either. Steps that store nothing keep aggregating the stored chunks. The history (the
-    chunks, their clocks, the numbers) lives in non-persistent buffers of a child module,
-    so it follows ``.to(device)``; ``clone()`` returns a transform with nothing stored.
+    chunks, their clocks, the numbers) is run-time state, outside the ``state_dict``, that
+    follows ``.to(device)``; ``clone()`` returns a transform with nothing stored.
 
     A step that no stored chunk covers holds: absolute dims repeat the last
     executed action, delta dims command no motion, and the clock stops. A chunk of the wrong
@@ -296,13 +296,13 @@ class NonlinearTemporalAggregation(Transform):
             raise KeyError(
                 f"{type(self).__name__}: a chunk came without its ratio {self.ratio_key!r}."
             )
-        low, high = torch.stack(ratio.aminmax()).tolist()
+        values = ratio.tolist()  # one copy: the envs are few, and each tensor op costs more
         # float32 rounding of the range's ends is in range (2.2 is 2.2000000477 in float32)
         lowest, highest = self.ratio_range[0] * (1 - 1e-6), self.ratio_range[1] * (1 + 1e-6)
-        if not (low >= lowest and high <= highest):  # NaN fails both
+        if not all(lowest <= value <= highest for value in values):  # NaN fails
             raise ValueError(
                 f"{type(self).__name__}: {self.ratio_key!r} must lie in ratio_range "
-                f"{list(self.ratio_range)}, got {ratio.tolist()}."
+                f"{list(self.ratio_range)}, got {values}."
             )
         return ratio
 
@@ -320,6 +320,11 @@ class NonlinearTemporalAggregation(Transform):
                 f"new chunk, unnumbered), got {chunk_id.tolist()} ({chunk_id.dtype})."
             )
         return chunk_id.to(torch.int64)
+
+    def _apply(self, fn, recurse: bool = True):
+        if self._history is not None:  # .to(device) and the like reach the history too
+            self._history.apply(fn)
+        return super()._apply(fn, recurse)
 
     def clone(self) -> NonlinearTemporalAggregation:
         """A copy with nothing stored: its history starts with its first chunk."""
@@ -383,7 +388,7 @@ class NonlinearTemporalAggregation(Transform):
         )
 
 
-class _History(torch.nn.Module):
+class _History:
     """The stored chunks of ``N`` envs over the last ``K`` control steps, and their clocks.
 
     A ring with one cursor for all envs: every control step writes slot ``cursor`` of every
@@ -391,9 +396,16 @@ class _History(torch.nn.Module):
     slots are then in the same chronological order for all envs, which is what lets
     :func:`~autospeed_rl.aggregation.aggregate_step` rank chunks by a cumulative sum. Kept
     in float64 (it is small): with every ratio 1 the interpolant then returns the chunks'
-    own float32 actions to the last bit, as ACT's loop does. The tensors are non-persistent
-    buffers: run-time state that follows the transform's device, never a checkpoint's.
+    own float32 actions to the last bit, as ACT's loop does. Run-time state, never a
+    checkpoint's: plain attributes that the transform's ``_apply`` converts with the module
+    (``.to(device)``), not module buffers, because a module resolves each buffer read
+    through ``__getattr__`` and a control step reads them dozens of times.
     """
+
+    _TENSORS = (
+        "is_delta", "chunks", "ratios", "starts", "progress", "last", "speed", "has_last",
+        "newest_id",
+    )  # fmt: skip
 
     def __init__(
         self,
@@ -404,29 +416,33 @@ class _History(torch.nn.Module):
         is_delta: torch.Tensor,
         action_dtype: torch.dtype,
     ) -> None:
-        super().__init__()
         num, device, f64 = batch_shape.numel(), is_delta.device, torch.float64
         self.batch_shape, self.window, self.horizon = batch_shape, window, horizon
         self.action_dtype = action_dtype
         self.has_delta = bool(is_delta.any())
         self.cursor = 0
         self.all_have_last = False  # has_last.all(), kept in Python: no tensor op a step
-        buffers = {
-            "is_delta": is_delta,
-            "chunks": torch.zeros(num, window, horizon, dims, dtype=f64, device=device),
-            "ratios": torch.ones(num, window, dtype=f64, device=device),
-            "starts": torch.full((num, window), math.inf, dtype=f64, device=device),
-            "progress": torch.zeros(num, dtype=f64, device=device),
-            "last": torch.zeros(num, dims, dtype=f64, device=device),
-            "speed": torch.zeros(num, dtype=f64, device=device),  # the last executed speed
-            "has_last": torch.zeros(num, dtype=torch.bool, device=device),
-            # The number of each env's newest chunk (0: unnumbered or none yet), to recognise
-            # it when a rollout carries it over. Kept across resets, so that a chunk from
-            # before a reset never opens the next episode.
-            "newest_id": torch.zeros(num, dtype=torch.int64, device=device),
-        }
-        for name, value in buffers.items():
-            self.register_buffer(name, value, persistent=False)
+        self.is_delta = is_delta
+        self.chunks = torch.zeros(num, window, horizon, dims, dtype=f64, device=device)
+        self.ratios = torch.ones(num, window, dtype=f64, device=device)
+        self.starts = torch.full((num, window), math.inf, dtype=f64, device=device)
+        self.progress = torch.zeros(num, dtype=f64, device=device)
+        self.last = torch.zeros(num, dims, dtype=f64, device=device)
+        self.speed = torch.zeros(num, dtype=f64, device=device)  # the last executed speed
+        self.has_last = torch.zeros(num, dtype=torch.bool, device=device)
+        # The number of each env's newest chunk (0: unnumbered or none yet), to recognise it
+        # when a rollout carries it over. Kept across resets, so that a chunk from before a
+        # reset never opens the next episode.
+        self.newest_id = torch.zeros(num, dtype=torch.int64, device=device)
+
+    def tensors(self) -> dict[str, torch.Tensor]:
+        """The history's tensors by name."""
+        return {name: getattr(self, name) for name in self._TENSORS}
+
+    def apply(self, fn) -> None:
+        """Replaces every tensor ``t`` by ``fn(t)`` (what ``Module._apply`` does to buffers)."""
+        for name, value in self.tensors().items():
+            setattr(self, name, fn(value))
 
     def any_stored(self) -> torch.Tensor:
         return (self.starts < math.inf).any(-1)
