@@ -64,8 +64,9 @@ class EpisodeResult:
         speed_trace: the hand's speed at each step (distance moved, in the env's length
             unit per control step), when a ``hand_fn`` was given.
         head_ratio_trace: the ratio the policy asked for at each step (its ratio head's
-            output, ``ratio_key``), which NTA blends into ``ratio_trace``; empty when the
-            policy writes none.
+            output, ``ratio_key``), which NTA blends into ``ratio_trace``; on a step where a
+            policy that numbers its chunks issued none, the ratio carried over from its last
+            query. Empty when the policy writes none.
     """
 
     seed: int

@@ -372,7 +372,7 @@ def _plot_ratio_traces(path: Path, results: dict[str, dict[str, list[EpisodeResu
             if episode.head_ratio_trace:
                 ax.plot(steps, episode.head_ratio_trace, ":", color=line.get_color(),
                         label=f"{_label(name)}: its ratio head")  # fmt: skip
-        ax.set(title=task, ylabel="executed ratio")
+        ax.set(title=task, ylabel="ratio")
         ax.legend(loc="upper right", fontsize=7)
     axes[-1, 0].set_xlabel("control step")
     fig.tight_layout()

@@ -1,11 +1,13 @@
 """TemporalEnsemble and NTA against ACT's loop and against smooth paths, in real torchrl envs."""
 
+import copy
 import functools
 
 import numpy as np
 import pytest
 import torch
 from reference import act_temporal_ensemble, paper_retime
+from tensordict import TensorDict
 from torchrl.envs import ParallelEnv, SerialEnv, TransformedEnv
 from torchrl.envs.utils import check_env_specs
 
@@ -448,8 +450,24 @@ def test_the_history_follows_the_device_and_a_clone_starts_fresh():
     for name, value in transform._history.tensors().items():
         torch.testing.assert_close(value, before[name], rtol=0, atol=0)
 
-    # .to() converts the history as a module's buffers: every tensor, dtypes kept
+    # a copy (as ParallelEnv's workers get) goes on from the same history, on its own
+    copied = copy.deepcopy(env)
+    for name, value in copied.transform._history.tensors().items():
+        torch.testing.assert_close(value, before[name], rtol=0, atol=0)
+    copied.step(RandomChunks(batch=[2], ratio=1.5, seed=3)(TensorDict({}, [2])))
+    assert not torch.equal(copied.transform._history.progress, before["progress"])
+    torch.testing.assert_close(transform._history.progress, before["progress"], rtol=0, atol=0)
+
+    # the module's conversions reach the history as they reach buffers: a dtype cast the
+    # floating tensors only, a move or shared memory every tensor
+    transform.share_memory()
+    assert all(value.is_shared() for value in transform._history.tensors().values())
+    transform.half()
+    halved = {name: value.dtype for name, value in transform._history.tensors().items()}
+    assert halved == {
+        name: torch.float16 if value.is_floating_point() else value.dtype
+        for name, value in before.items()
+    }
     transform.to("meta")
     moved = transform._history.tensors()
-    assert {value.device.type for value in moved.values()} == {"meta"}
-    assert {n: v.dtype for n, v in moved.items()} == {n: v.dtype for n, v in before.items()}
+    assert set(moved) == set(before) and {v.device.type for v in moved.values()} == {"meta"}

@@ -287,6 +287,8 @@ def test_the_expert_policy_is_the_collectors_expert_at_full_speed(task):
         )
     with pytest.raises(KeyError, match="needs 'is_init'.*InitTracker"):
         policy(env.base_env.reset())
+    with pytest.raises(RuntimeError, match="first step of a rollout must have is_init True"):
+        AlohaExpertPolicy(task)(env.reset().set("is_init", torch.zeros(1, dtype=torch.bool)))
     with pytest.raises(ValueError, match=r"unbatched env, got batch_size \(2,\)"):
         policy(torch.stack([env.reset(), env.reset()]))
     with pytest.raises(ValueError, match="unknown ALOHA task 'cube'"):

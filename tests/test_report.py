@@ -114,12 +114,21 @@ def test_each_controller_has_its_expert_row_and_pairs_only_the_methods(tmp_path)
     assert summary["len_ratio"] == {"autospeed": 0.6}
     assert summary["high_gain"]["len_ratio"] == {"autospeed": 5 / 8}
     assert set(summary["high_gain"]["paired"]) == {"autospeed"}
-    main, high_gain = (tmp_path / "report.md").read_text().split("## Under the high-gain")
+    main, high_gain = (
+        part.splitlines()
+        for part in (tmp_path / "report.md").read_text().split("## Under the high-gain")
+    )
     # Wilson's interval of 2 / 2; the expert's Len, unpaired; then SR / Len per task
-    assert "| expert | 1.00 [0.34, 1.00] | 4.0 [4.0, 4.0] |  |  |  |" in main
-    assert "| t | 1.00 / 10.0 | 1.00 / 6.0 | 1.00 / 4.0 |" in main
-    assert "| expert | 1.00 [0.34, 1.00] | 3.0 [3.0, 3.0] |  |  |  |" in high_gain
-    assert "| t | 1.00 / 8.0 | 1.00 / 5.0 | 1.00 / 3.0 |" in high_gain
+    for lines, expert_len, per_task in ((main, 4, (10, 6)), (high_gain, 3, (8, 5))):
+        assert (
+            f"| expert | 1.00 [0.34, 1.00] | {expert_len:.1f} [{expert_len:.1f}, "
+            f"{expert_len:.1f}] |  |  |  |" in lines
+        )
+        assert "| task | vanilla SR / Len | AutoSpeed SR / Len | expert SR / Len |" in lines
+        assert (
+            f"| t | 1.00 / {per_task[0]}.0 | 1.00 / {per_task[1]}.0 | 1.00 / {expert_len}.0 |"
+            in lines
+        )
 
 
 def test_every_method_is_paired_against_vanilla(tmp_path):

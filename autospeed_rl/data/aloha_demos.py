@@ -382,8 +382,9 @@ class _JointTargets:
         self.steps = 0
 
     def step(self, objects: np.ndarray) -> np.ndarray:
-        """The next step's action, given the joint-space simulation's objects now (``[14]``:
-        ``qpos[16:30]``, or the observation's ``34:48``; read for insertion's alignment)."""
+        """The next step's action, given the joint-space simulation's objects now (``[7]``
+        or ``[14]``: ``qpos[16:]``, or the observation's ``34:48``; insertion's alignment
+        reads them)."""
         from gym_aloha.constants import normalize_puppet_gripper_position
 
         step, self.steps = self.steps, self.steps + 1
@@ -434,7 +435,7 @@ class AlohaExpertPolicy:
     Examples:
         >>> from torchrl.envs import InitTracker, TransformedEnv
         >>> env = TransformedEnv(AlohaEnv("transfer_cube"), InitTracker())
-        >>> env.set_seed(0)
+        >>> _ = env.set_seed(0)
         >>> rollout = env.rollout(400, AlohaExpertPolicy("transfer_cube"))
         >>> bool(rollout["next", "success"].any())
         True
@@ -444,7 +445,7 @@ class AlohaExpertPolicy:
         if task not in ALOHA_TASKS:
             raise ValueError(f"unknown ALOHA task {task!r}; choose one of {ALOHA_TASKS}.")
         self.task, self.align_gain = task, float(align_gain)
-        self._paces = np.ones(len(SCHEDULES[task][1]))
+        self._paces = np.ones(len(SCHEDULES[task][1]))  # pace "none": ACT's schedule
         self._ee_model = _end_effector_physics(task)  # kept: loading the model costs more
         self._objects = 7 if task == "transfer_cube" else 14
         self._targets: _JointTargets | None = None

@@ -397,15 +397,11 @@ class _History:
     :func:`~autospeed_rl.aggregation.aggregate_step` rank chunks by a cumulative sum. Kept
     in float64 (it is small): with every ratio 1 the interpolant then returns the chunks'
     own float32 actions to the last bit, as ACT's loop does. Run-time state, never a
-    checkpoint's: plain attributes that the transform's ``_apply`` converts with the module
-    (``.to(device)``), not module buffers, because a module resolves each buffer read
-    through ``__getattr__`` and a control step reads them dozens of times.
+    checkpoint's: plain attributes that the transform's ``_apply`` converts as a module
+    converts its buffers (``.to(device)``, and dtype casts too), not module buffers,
+    because a module resolves each buffer read through ``__getattr__`` and a control step
+    reads them dozens of times.
     """
-
-    _TENSORS = (
-        "is_delta", "chunks", "ratios", "starts", "progress", "last", "speed", "has_last",
-        "newest_id",
-    )  # fmt: skip
 
     def __init__(
         self,
@@ -437,7 +433,7 @@ class _History:
 
     def tensors(self) -> dict[str, torch.Tensor]:
         """The history's tensors by name."""
-        return {name: getattr(self, name) for name in self._TENSORS}
+        return {name: value for name, value in vars(self).items() if torch.is_tensor(value)}
 
     def apply(self, fn) -> None:
         """Replaces every tensor ``t`` by ``fn(t)`` (what ``Module._apply`` does to buffers)."""
