@@ -447,7 +447,8 @@ class AlohaExpertPolicy:
         self.task, self.align_gain = task, float(align_gain)
         self._paces = np.ones(len(SCHEDULES[task][1]))  # pace "none": ACT's schedule
         self._ee_model = _end_effector_physics(task)  # kept: loading the model costs more
-        self._objects = 7 if task == "transfer_cube" else 14
+        # the objects' free joints follow the 16 arm joints: 7 (cube) or 14 (peg, socket)
+        self._object_width = self._ee_model[0].data.qpos.shape[0] - 16
         self._targets: _JointTargets | None = None
 
     def __call__(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -465,7 +466,11 @@ class AlohaExpertPolicy:
         objects = tensordict["observation"][OBJECT_A.start : OBJECT_B.stop].double().numpy()
         if bool(is_init):
             self._targets = _JointTargets(
-                self.task, objects[: self._objects], self._paces, self.align_gain, self._ee_model
+                self.task,
+                objects[: self._object_width],
+                self._paces,
+                self.align_gain,
+                self._ee_model,
             )
         elif self._targets is None:
             raise RuntimeError(
