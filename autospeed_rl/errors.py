@@ -17,7 +17,6 @@ from collections.abc import Sequence
 from typing import Protocol
 
 import torch
-import torch.nn.functional as F
 
 from autospeed_rl.retiming import dims_mask
 
@@ -75,40 +74,47 @@ def chunk_errors(
             f"the prediction {tuple(prediction.shape)} must be [*B, H, D] or [*B, M, H, D] "
             f"for candidates [*B, M, H, D] = {tuple(candidates.shape)}."
         )
-    # The error spaces are linear maps applied to both sides, so that one fused mse_loss
-    # pass computes every candidate's squared error: the loss runs it on [*B, M, H, D].
+    if pad is not None and pad.shape != candidates.shape[:-1]:
+        raise ValueError(
+            f"the candidates' pad mask must be shaped {tuple(candidates.shape[:-1])}, got "
+            f"{tuple(pad.shape)}."
+        )
     if prediction.shape == one_for_all:
         prediction = prediction.unsqueeze(-3)
-    if error_space == "action" or not delta_dims:
-        error_space = "action"  # absolute dims are compared as they are in every space
-    else:
-        is_delta = dims_mask(delta_dims, prediction.shape[-1], device=prediction.device)
-    if error_space == "unit":
+    # One broadcast subtraction makes every candidate's error [*B, M, H, D]: each error
+    # space is a linear map of it. Out of autograd (selection) the path's cumsum aside, the
+    # square then runs in that buffer: on CPU a fresh buffer of this size costs more in page
+    # faults than its arithmetic.
+    error = prediction - candidates.to(prediction.dtype)
+    is_delta = None
+    if error_space != "action" and delta_dims:
+        is_delta = dims_mask(delta_dims, error.shape[-1], device=error.device)
+    if error_space == "path" and is_delta is not None:
+        error = torch.where(is_delta, error.cumsum(dim=-2), error)
+    squared = error.square() if error.requires_grad else error.square_()
+    steps, dims = squared.shape[-2:]
+    # Each step's sum over the dims as a matrix-vector product (on CPU a sum over the short
+    # innermost dim runs several times slower, and so does a product with two columns): over
+    # all dims, or the absolute and the delta dims apart, the unit space dividing the delta
+    # ones by r^2 ((e / r)^2).
+    if error_space == "unit" and is_delta is not None:
         if ratios is None:
             raise ValueError('error_space="unit" needs the ratios.')
-        r = torch.as_tensor(ratios, dtype=prediction.dtype, device=prediction.device)
+        r = torch.as_tensor(ratios, dtype=squared.dtype, device=squared.device)
         if r.shape[-1:] != candidates.shape[-3:-2] or not (r > 0).all():
             raise ValueError(
                 f"the ratios must be {candidates.shape[-3]} positive values per sample, got "
                 f"{r.tolist()}."
             )
-        scale = torch.where(is_delta, 1.0 / r[..., None, None], 1.0)
-        prediction, candidates = prediction * scale, candidates * scale
-    elif error_space == "path":
-        prediction = torch.where(is_delta, prediction.cumsum(dim=-2), prediction)
-        candidates = torch.where(is_delta, candidates.cumsum(dim=-2), candidates)
-    squared = F.mse_loss(prediction.expand_as(candidates), candidates, reduction="none").sum(dim=-1)
-    dims = candidates.shape[-1]
+        delta = squared @ is_delta.to(squared.dtype)
+        absolute = squared @ (~is_delta).to(squared.dtype)
+        per_step = absolute + delta / r.square().unsqueeze(-1)
+    else:
+        per_step = squared @ squared.new_ones(dims)
     if pad is None:
-        return squared.mean(dim=-1) / dims
-    if pad.shape != candidates.shape[:-1]:
-        raise ValueError(
-            f"the candidates' pad mask must be shaped {tuple(candidates.shape[:-1])}, got "
-            f"{tuple(pad.shape)}."
-        )
-    valid_steps = pad.shape[-1] - pad.sum(dim=-1, dtype=squared.dtype)
-    masked = torch.where(pad, torch.zeros((), dtype=squared.dtype), squared)
-    return masked.sum(dim=-1) / (valid_steps.clamp_min(1) * dims)
+        return per_step.sum(dim=-1) / (steps * dims)
+    valid_steps = steps - pad.sum(dim=-1, dtype=squared.dtype)
+    return per_step.masked_fill(pad, 0.0).sum(dim=-1) / (valid_steps.clamp_min(1) * dims)
 
 
 class CandidateScorer(Protocol):

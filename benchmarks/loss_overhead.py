@@ -1,16 +1,18 @@
 """Optimisation-step time of a chunk policy under AutoSpeedLoss (M = 8) against vanilla (M = 1).
 
     python benchmarks/loss_overhead.py [--batch 256] [--horizon 16] [--dims 14] [--steps 60]
-        [--ratio-detach]
+        [--ratio-detach] [--error-space action|unit|path]
 
-One step = loss forward, backward and the recipes' optimiser step (``make_optimizer``: AdamW).
+One step = loss forward, backward and the recipes' optimiser step (``make_optimizer``: AdamW),
+on a batch whose rows near their episode's end pad their candidates' tails, as real ones do.
 Five set-ups, timed interleaved (one step each, in turn) so that machine noise hits all
 alike: M = 1 (ratios=[1.0], vanilla) and M = 8, each without and with the default ratio head
 (one hidden layer of 128), and M = 8 with a linear ratio head (``autospeed.ratio_cells=[]``).
 Printed: the median step times, the ratios M = 8 / M = 1 at equal modules (the cost of
 selection) and each full method (M = 8 and its ratio head) against vanilla behaviour cloning
 with none (issue floor: <= 1.15). ``--ratio-detach`` stops the ratio loss at the features, as
-the Meta-World configs do.
+the Meta-World configs do; ``--error-space unit`` compares the first three dims as deltas at
+unit speed, as they do.
 """
 
 import argparse
@@ -20,11 +22,14 @@ from omegaconf import OmegaConf
 from tensordict import TensorDict
 from timing import interleaved_medians
 
+from autospeed_rl.errors import ERROR_SPACES
 from autospeed_rl.makers import make_optimizer
 from autospeed_rl.modules import ChunkPolicy, RatioHead
 from autospeed_rl.objectives import AutoSpeedLoss
 
 RATIOS = [0.8, 1.0, 1.2, 1.4, 1.6, 1.8, 2.0, 2.2]
+# the dims compared as deltas outside the action space: a Meta-World arm's xyz
+DELTA_DIMS = [0, 1, 2]
 # the ratio head's hidden sizes: none for vanilla, the default head, a linear one
 HEADS = {"no": None, "default": (128,), "linear": ()}
 
@@ -35,18 +40,30 @@ def make_step(ratios, head_cells, args, detach):
     head = (
         None if head_cells is None else RatioHead(policy.feature_dim, ratios, num_cells=head_cells)
     )
-    loss_fn = AutoSpeedLoss(policy, head, ratios=ratios, horizon=args.horizon, ratio_detach=detach)
+    loss_fn = AutoSpeedLoss(
+        policy,
+        head,
+        ratios=ratios,
+        horizon=args.horizon,
+        ratio_detach=detach,
+        error_space=args.error_space,
+        delta_dims=None if args.error_space == "action" else DELTA_DIMS,
+    )
     optimizer = make_optimizer(OmegaConf.create({"train": {"lr": 1e-4}}), loss_fn)
+    # As in a real batch, the rows close to their episode's end (a fifth: episodes of about
+    # 200 steps, the fastest candidate reaching 2.2 H ahead) pad their candidates' tails.
+    remaining = torch.randint(1, int(max(RATIOS) * args.horizon) + 1, (args.batch, 1))
+    valid_steps = (remaining / torch.tensor(ratios)).floor().clamp(max=args.horizon)
+    valid_steps = torch.where(torch.rand(args.batch, 1) < 0.2, valid_steps, args.horizon)
     data = TensorDict(
         {
             "observation": torch.randn(args.batch, args.obs_dim),
             ("autospeed", "candidates"): torch.randn(
                 args.batch, len(ratios), args.horizon, args.dims
             ),
-            ("autospeed", "candidates_is_pad"): torch.zeros(
-                args.batch, len(ratios), args.horizon
-            ).bool(),
-            ("autospeed", "feasible"): torch.ones(args.batch, len(ratios)).bool(),
+            ("autospeed", "candidates_is_pad"): torch.arange(args.horizon)
+            >= valid_steps.unsqueeze(-1),
+            ("autospeed", "feasible"): valid_steps > 0,
         },
         [args.batch],
     )
@@ -69,6 +86,7 @@ def main() -> None:
     parser.add_argument("--dims", type=int, default=14)
     parser.add_argument("--steps", type=int, default=60)
     parser.add_argument("--ratio-detach", action="store_true")
+    parser.add_argument("--error-space", choices=ERROR_SPACES, default="action")
     args = parser.parse_args()
 
     setups = [(1, "no"), (8, "no"), (1, "default"), (8, "default"), (8, "linear")]
@@ -82,7 +100,7 @@ def main() -> None:
 
     print(
         f"B={args.batch} H={args.horizon} D={args.dims} obs_dim={args.obs_dim} "
-        f"steps={args.steps} ratio_detach={args.ratio_detach} "
+        f"steps={args.steps} ratio_detach={args.ratio_detach} error_space={args.error_space} "
         f"torch_threads={torch.get_num_threads()}"
     )
     for (m, head), median in medians.items():

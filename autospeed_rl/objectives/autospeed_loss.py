@@ -405,13 +405,9 @@ class AutoSpeedLoss(LossModule):
                 if self.stage == "follow":  # the ratio head's most likely feasible candidate
                     picked = logits.detach().masked_fill(~feasible, -math.inf).argmax(-1)
                     index = torch.where(feasible.any(-1), picked, index)
-                chosen = candidates.take_along_dim(index[..., None, None, None], dim=-3)
-                chosen_pad = (
-                    None if pad is None else pad.take_along_dim(index[..., None, None], dim=-2)
-                )
                 loss_policy = scorer.loss(
-                    chosen.squeeze(-3),
-                    None if chosen_pad is None else chosen_pad.squeeze(-2),
+                    _selected(candidates, index),
+                    None if pad is None else _selected(pad, index),
                     self.ratios[index],
                 )
 
@@ -584,6 +580,16 @@ class AutoSpeedLoss(LossModule):
         if self.reduction == "sum":
             return value.sum()
         return value
+
+
+def _selected(values: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+    """Each sample's selected candidate: ``values[..., index, ...]`` for ``values``
+    ``[*B, M, ...]`` and ``index`` ``[*B]``, as ``[*B, ...]``: one ``index_select`` over the
+    flattened ``B x M`` rows (``take_along_dim``'s broadcast index is several times slower)."""
+    batch, num = index.shape, values.shape[index.dim()]
+    flat = values.reshape(-1, *values.shape[index.dim() + 1 :])
+    rows = torch.arange(index.numel(), device=index.device) * num + index.reshape(-1)
+    return flat.index_select(0, rows).reshape(*batch, *flat.shape[1:])
 
 
 def _listed(ratios: torch.Tensor) -> list[float]:
