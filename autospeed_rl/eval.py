@@ -67,6 +67,9 @@ class EpisodeResult:
             output, ``ratio_key``), which NTA blends into ``ratio_trace``; on a step where a
             policy that numbers its chunks issued none, the ratio carried over from its last
             query. Empty when the policy writes none.
+        tracking_trace: how far the servos lag their targets after each step (a
+            ``tracking_fn`` of the step's result: :meth:`AlohaEnv.tracking
+            <autospeed_rl.envs.aloha.AlohaEnv.tracking>`, radians), when one was given.
     """
 
     seed: int
@@ -77,6 +80,7 @@ class EpisodeResult:
     stage_trace: list[int] = field(default_factory=list)
     speed_trace: list[float] = field(default_factory=list)
     head_ratio_trace: list[float] = field(default_factory=list)
+    tracking_trace: list[float] = field(default_factory=list)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -93,6 +97,7 @@ def run_episode(
     ratio_key: NestedKey | None = RATIO_KEY,
     stage_fn: Callable[[TensorDictBase], list[int]] | None = None,
     hand_fn: Callable[[TensorDictBase], torch.Tensor] | None = None,
+    tracking_fn: Callable[[TensorDictBase], torch.Tensor] | None = None,
 ) -> EpisodeResult:
     """Runs one episode of ``policy`` in ``env`` (unbatched) from the given seed.
 
@@ -102,9 +107,10 @@ def run_episode(
     the rollout ``[T]`` to the stage of each step; ``hand_fn`` maps a tensordict ``[T]`` of
     observations to the hand positions ``[T, 3]`` (or ``[T, k, 3]`` for ``k`` hands), and
     the speed of step ``t`` is the distance from its hand positions to those of
-    ``("next", ...)`` (the mean over the hands). ``progress_key`` and ``ratio_key`` name
-    the executed and the requested ratio (NTA's clock, the ratio head's output), traced
-    where the rollout holds them.
+    ``("next", ...)`` (the mean over the hands); ``tracking_fn`` maps the tensordict ``[T]``
+    of each step's result (``("next", ...)``) to the servos' lag ``[T]``. ``progress_key``
+    and ``ratio_key`` name the executed and the requested ratio (NTA's clock, the ratio
+    head's output), traced where the rollout holds them.
     """
     if env.batch_size:
         raise ValueError(
@@ -134,8 +140,9 @@ def run_episode(
     if hand_fn is not None:
         moved = hand_fn(rollout.get("next")) - hand_fn(rollout)
         speeds = moved.norm(dim=-1).reshape(len(rollout), -1).mean(-1).tolist()
+    lag = [] if tracking_fn is None else tracking_fn(rollout.get("next")).reshape(-1).tolist()
     return EpisodeResult(
-        int(seed), first is not None, first, len(rollout), trace, stages, speeds, asked
+        int(seed), first is not None, first, len(rollout), trace, stages, speeds, asked, lag
     )
 
 
@@ -150,6 +157,7 @@ def evaluate(
     ratio_key: NestedKey | None = RATIO_KEY,
     stage_fn: Callable[[TensorDictBase], list[int]] | None = None,
     hand_fn: Callable[[TensorDictBase], torch.Tensor] | None = None,
+    tracking_fn: Callable[[TensorDictBase], torch.Tensor] | None = None,
     progress_bar: bool = True,
     description: str = "eval",
 ) -> list[EpisodeResult]:
@@ -168,6 +176,7 @@ def evaluate(
                 ratio_key=ratio_key,
                 stage_fn=stage_fn,
                 hand_fn=hand_fn,
+                tracking_fn=tracking_fn,
             )
         )
         bar.set_postfix(sr=f"{np.mean([r.success for r in results]):.2f}")

@@ -350,7 +350,8 @@ def episode_probes(cls: type[EnvBase], task: str) -> dict:
     """The keyword arguments of :func:`~autospeed_rl.eval.evaluate` that trace an episode of
     ``task``: ``stage_fn`` (a rollout to the stage of each step, 0 free motion and 1 near
     contact) and ``hand_fn`` (a tensordict of observations to the hand positions), from the
-    env class's ``stage`` and ``hand``."""
+    env class's ``stage`` and ``hand``; and ``tracking_fn`` (the servos' lag in a step's
+    result) when the class has ``tracking`` (a position-controlled arm: ALOHA)."""
 
     def stage_fn(rollout):
         return cls.stage(task, rollout["observation"]).tolist()
@@ -358,7 +359,10 @@ def episode_probes(cls: type[EnvBase], task: str) -> dict:
     def hand_fn(td):
         return cls.hand(td["observation"])
 
-    return {"stage_fn": stage_fn, "hand_fn": hand_fn}
+    probes = {"stage_fn": stage_fn, "hand_fn": hand_fn}
+    if hasattr(cls, "tracking"):
+        probes["tracking_fn"] = lambda td: cls.tracking(td["tracking_error"])
+    return probes
 
 
 def make_execution(cfg: DictConfig, method: str, spec: SpeedSpec) -> Transform:

@@ -53,7 +53,9 @@ def method_summary(results: dict[str, list[EpisodeResult]]) -> dict:
     for (its ratio head's), which NTA blends over the chunks it keeps. ``stage_speed``
     (overall and per task) is the mean hand speed (length per control step) by stage over
     the *successful* episodes: what the robot did, not relative to anything, and not
-    diluted by failures that stall. Each is absent when the episodes carry no such trace.
+    diluted by failures that stall; ``tracking_by_stage`` the mean lag of the servos behind
+    their targets by stage over the same episodes (a position-controlled arm's, radians).
+    Each is absent when the episodes carry no such trace.
     """
     episodes = [r for task_results in results.values() for r in task_results]
     summary = summarize(episodes)
@@ -71,6 +73,9 @@ def method_summary(results: dict[str, list[EpisodeResult]]) -> dict:
             speeds, stages = _traced([r for r in rs if r.success], "speed_trace")
             if speeds:
                 summary["per_task"][task]["stage_speed"] = stage_speed(speeds, stages)
+    lags, stages = _traced([r for r in episodes if r.success], "tracking_trace")
+    if lags:
+        summary["tracking_by_stage"] = stage_speed(lags, stages)
     return summary
 
 
@@ -238,7 +243,33 @@ def _markdown(summary: dict) -> str:
     if "high_gain" in summary:
         lines += ["", "## Under the high-gain controller", ""]
         lines += _table(methods, summary["high_gain"], "_high_gain")
+    # per controller (the default's first): vanilla, the other methods, the expert
+    tracked = sorted(
+        (n for n in methods if "tracking_by_stage" in methods[n]),
+        key=lambda n: (
+            n.endswith("_high_gain"),
+            n.removesuffix("_high_gain") == EXPERT,
+            n.removesuffix("_high_gain") != BASELINE,
+        ),
+    )
+    if tracked:
+        lines += ["", "## Arm tracking error by stage", ""]
+        lines += _tracking_table(methods, tracked)
     return "\n".join(lines) + "\n"
+
+
+def _tracking_table(methods: dict, names: list[str]) -> list[str]:
+    lines = ["| source | free motion | near contact |", "|---|---|---|"]
+    for name in names:
+        lag = methods[name]["tracking_by_stage"]
+        base = name.removesuffix("_high_gain")
+        label = _label(base) + (", high gain" if base != name else "")
+        lines.append(f"| {label} | {lag['free']:.4f} | {lag['contact']:.4f} |")
+    return lines + [
+        "",
+        "Mean |target - position| of the arm joints after each step (rad), by stage, over the "
+        "successful episodes: how far the servos lag what the execution commands.",
+    ]
 
 
 def _table(methods: dict, pairs: dict, suffix: str) -> list[str]:

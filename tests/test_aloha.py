@@ -142,6 +142,7 @@ def ramp_error(high_gain: bool) -> float:
     env = AlohaEnv("transfer_cube", high_gain=high_gain, end_on_success=False)
     env.set_seed(0)
     td = env.reset()
+    assert td["tracking_error"].abs().max() == 0  # the servos start on their targets
     start, errors = td["observation"][:14].clone(), []
     direction = torch.ones(14)
     direction[[2, 9]] = -1  # the elbows start 0.45 rad below their upper limit
@@ -151,8 +152,11 @@ def ramp_error(high_gain: bool) -> float:
         td = env.step(td)
         q = td["next", "observation"][:14]
         assert torch.isfinite(q).all()
+        # the env's own reading of the lag is the action minus the positions reached
+        torch.testing.assert_close(td["next", "tracking_error"], target - q)
         if step >= 12:
             errors.append((q - target)[ARM].abs().mean())
+            torch.testing.assert_close(env.tracking(td["next", "tracking_error"]), errors[-1])
         td = td["next"]
     return float(torch.stack(errors).mean())
 

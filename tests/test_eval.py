@@ -85,6 +85,10 @@ def test_episodes_match_the_closed_form(ratio):
         max_steps=300,
         stage_fn=far_half,
         hand_fn=lambda td: td["observation"][..., :D],
+        # read off each step's result: the distance left after it
+        tracking_fn=lambda td: (td["observation"][..., D:] - td["observation"][..., :D]).norm(
+            dim=-1
+        ),
     )
     for result in results:
         # step n leaves the point at distance - SPEED r n from the target
@@ -98,6 +102,9 @@ def test_episodes_match_the_closed_form(ratio):
         assert 0 < result.speed_trace[-1] <= SPEED * ratio + 1e-6
         expected = [int(distance - SPEED * ratio * n > 0.1) for n in range(steps)]
         assert result.stage_trace == expected
+        left = [distance - SPEED * ratio * n for n in range(1, steps)]
+        assert result.tracking_trace[:-1] == pytest.approx(left, abs=1e-5)
+        assert 0 <= result.tracking_trace[-1] <= TOLERANCE
     summary = summarize(results)
     assert summary["sr"] == 1.0 and summary["episodes"] == 4
     assert summary["len"] == pytest.approx(np.mean([r.steps_to_success for r in results]))

@@ -98,6 +98,39 @@ def test_the_ratio_heads_requests_are_summarised_by_stage_beside_the_executed(tm
     )
 
 
+def test_the_tracking_error_is_summarised_by_stage_over_the_successful_episodes(tmp_path):
+    def lagging(seed, success, lag):
+        stages = [0, 0, 1] if success else [0] * len(lag)
+        solved = len(lag) if success else None
+        return EpisodeResult(seed, success, solved, len(lag), [], stages, [], [], lag)
+
+    def runs(lag):  # a success, and a failure whose lag stays out
+        return {"t": [lagging(0, True, lag), lagging(1, False, [9.0] * 5)]}
+
+    results = {
+        "vanilla": runs([0.01, 0.03, 0.005]),
+        "autospeed": runs([0.02, 0.04, 0.01]),
+        "autospeed_high_gain": runs([0.004, 0.006, 0.001]),
+        "vanilla_high_gain": runs([0.001, 0.001, 0.001]),
+    }
+    methods = write_report(tmp_path, {}, results)["methods"]
+    # the means over the successful episode's stages
+    assert methods["vanilla"]["tracking_by_stage"] == pytest.approx(
+        {"free": 0.02, "contact": 0.005}
+    )
+    assert methods["autospeed_high_gain"]["tracking_by_stage"] == pytest.approx(
+        {"free": 0.005, "contact": 0.001}
+    )
+    table = (tmp_path / "report.md").read_text().split("## Arm tracking error by stage")[1]
+    rows = [line for line in table.splitlines() if line.startswith("| ") and "source" not in line]
+    assert rows == [
+        "| vanilla | 0.0200 | 0.0050 |",
+        "| AutoSpeed | 0.0300 | 0.0100 |",
+        "| vanilla, high gain | 0.0010 | 0.0010 |",
+        "| AutoSpeed, high gain | 0.0050 | 0.0010 |",
+    ]
+
+
 def test_each_controller_has_its_expert_row_and_pairs_only_the_methods(tmp_path):
     def runs(steps):  # two seeds, both solved in ``steps``
         return {"t": [episode(seed, True, steps, 0.01, 0.005) for seed in (0, 1)]}

@@ -38,6 +38,8 @@ HIGH_GAIN_FACTOR = 3.0
 QPOS, QVEL = slice(0, 14), slice(14, 28)
 LEFT_PINCH, RIGHT_PINCH = slice(28, 31), slice(31, 34)
 OBJECT_A, OBJECT_B = slice(34, 41), slice(41, 48)
+# The arm joints among the action's 14 dims (the other two are the grippers).
+ARM_JOINTS = [0, 1, 2, 3, 4, 5, 7, 8, 9, 10, 11, 12]
 # The arm joints among the 16 position actuators (the other four drive the fingers).
 _ARM_ACTUATORS = [0, 1, 2, 3, 4, 5, 8, 9, 10, 11, 12, 13]
 _FINGERS = {
@@ -127,6 +129,10 @@ class AlohaEnv(CameraObservations, EnvBase):
     - ``"success"`` ``[1]``: reward 4. It is an observation, not a done key; the episode
       terminates on success when ``end_on_success`` and is truncated after ``max_steps``.
     - ``"task"`` ``[1]`` (long): ``task_id``.
+    - ``"tracking_error"`` ``[14]`` float32: after a step, its action minus the joint
+      positions reached (the observation's ``0:14``, in the action's units): how far the
+      servos lag their targets. 0 at reset, where the servos start on their targets.
+      :meth:`tracking` reads the arm joints' mean.
     - ``("pixels", camera)`` ``[3, h, w]`` uint8 for each of ``camera``, only when
       ``pixels=True``: rendered straight at ``size`` (ACT's 480 x 640 by default) by a
       :class:`~autospeed_rl.envs.cameras.CameraRenderer` (headless: ``MUJOCO_GL=egl``).
@@ -204,6 +210,12 @@ class AlohaEnv(CameraObservations, EnvBase):
         """``[..., 2, 3]``: the two pinch points (:func:`pinch_positions`)."""
         return pinch_positions(observation)
 
+    @staticmethod
+    def tracking(tracking_error: torch.Tensor) -> torch.Tensor:
+        """``[...]``: the mean ``|tracking_error|`` ``[..., 14]`` over the twelve arm joints,
+        in radians (the grippers, stopped by what they grasp, left out)."""
+        return tracking_error[..., ARM_JOINTS].abs().mean(-1)
+
     def __init__(
         self,
         task: str,
@@ -246,6 +258,7 @@ class AlohaEnv(CameraObservations, EnvBase):
             observation=Unbounded(shape=(OBS_DIM,)),
             task=Unbounded(shape=(1,), dtype=torch.int64),
             success=Categorical(2, shape=(1,), dtype=torch.bool),
+            tracking_error=Unbounded(shape=(14,)),
         )
         self.observation_spec = observation
         if pixels:
@@ -262,13 +275,15 @@ class AlohaEnv(CameraObservations, EnvBase):
     def _set_seed(self, seed: int | None) -> None:
         self._rng = np.random.default_rng(seed)
 
-    def _observe(self, success: bool) -> dict:
+    def _observe(self, success: bool, action: np.ndarray | None) -> dict:
+        """The observations after ``action`` (None: at reset, the servos on their targets)."""
+        observation = observation_of(self._task_model, self.physics)
+        lag = np.zeros(14) if action is None else action - observation[QPOS]
         values = {
-            "observation": torch.as_tensor(
-                observation_of(self._task_model, self.physics), dtype=torch.float32
-            ),
+            "observation": torch.as_tensor(observation, dtype=torch.float32),
             "task": torch.tensor([self.task_id]),
             "success": torch.tensor([success]),
+            "tracking_error": torch.as_tensor(lag, dtype=torch.float32),
         }
         return {**values, **self._images()}
 
@@ -281,7 +296,7 @@ class AlohaEnv(CameraObservations, EnvBase):
         self._steps = 0
         false = torch.zeros(1, dtype=torch.bool)
         return TensorDict(
-            {**self._observe(False), "done": false, "terminated": false, "truncated": false},
+            {**self._observe(False, None), "done": false, "terminated": false, "truncated": false},
             batch_size=[],
         ).clone()
 
@@ -302,7 +317,7 @@ class AlohaEnv(CameraObservations, EnvBase):
         truncated = self._steps >= self.max_steps
         return TensorDict(
             {
-                **self._observe(success),
+                **self._observe(success, action),
                 "reward": torch.tensor([float(reward)]),
                 "done": torch.tensor([terminated or truncated]),
                 "terminated": torch.tensor([terminated]),
