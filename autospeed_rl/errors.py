@@ -81,10 +81,9 @@ def chunk_errors(
         )
     if prediction.shape == one_for_all:
         prediction = prediction.unsqueeze(-3)
-    # One broadcast subtraction makes every candidate's error [*B, M, H, D]: each error
-    # space is a linear map of it. Out of autograd (selection) the path's cumsum aside, the
-    # square then runs in that buffer: on CPU a fresh buffer of this size costs more in page
-    # faults than its arithmetic.
+    # One broadcast subtraction makes every candidate's error [*B, M, H, D], and each error
+    # space is a linear map of it. Out of autograd (selection) it is squared in place: one
+    # buffer of this size per call, not one per operation.
     error = prediction - candidates.to(prediction.dtype)
     is_delta = None
     if error_space != "action" and delta_dims:
@@ -93,10 +92,10 @@ def chunk_errors(
         error = torch.where(is_delta, error.cumsum(dim=-2), error)
     squared = error.square() if error.requires_grad else error.square_()
     steps, dims = squared.shape[-2:]
-    # Each step's sum over the dims as a matrix-vector product (on CPU a sum over the short
-    # innermost dim runs several times slower, and so does a product with two columns): over
-    # all dims, or the absolute and the delta dims apart, the unit space dividing the delta
-    # ones by r^2 ((e / r)^2).
+    # Each step's sum over the dims as a matrix-vector product, which CPUs vectorise where a
+    # reduction over the short innermost dim (or a product with two columns) they do not:
+    # over all dims, or over the absolute and the delta dims apart, the unit space dividing
+    # the delta ones by r^2 ((e / r)^2).
     if error_space == "unit" and is_delta is not None:
         if ratios is None:
             raise ValueError('error_space="unit" needs the ratios.')
@@ -114,6 +113,8 @@ def chunk_errors(
     if pad is None:
         return per_step.sum(dim=-1) / (steps * dims)
     valid_steps = steps - pad.sum(dim=-1, dtype=squared.dtype)
+    # masked_fill, not a product with the valid steps: a padded step's sum may be inf, or
+    # NaN (an overflowing square times a zero weight), and must still count as 0
     return per_step.masked_fill(pad, 0.0).sum(dim=-1) / (valid_steps.clamp_min(1) * dims)
 
 

@@ -142,7 +142,15 @@ def run_episode(
         speeds = moved.norm(dim=-1).reshape(len(rollout), -1).mean(-1).tolist()
     lag = [] if tracking_fn is None else tracking_fn(rollout.get("next")).reshape(-1).tolist()
     return EpisodeResult(
-        int(seed), first is not None, first, len(rollout), trace, stages, speeds, asked, lag
+        seed=int(seed),
+        success=first is not None,
+        steps_to_success=first,
+        steps=len(rollout),
+        ratio_trace=trace,
+        stage_trace=stages,
+        speed_trace=speeds,
+        head_ratio_trace=asked,
+        tracking_trace=lag,
     )
 
 

@@ -359,9 +359,12 @@ def episode_probes(cls: type[EnvBase], task: str) -> dict:
     def hand_fn(td):
         return cls.hand(td["observation"])
 
+    def tracking_fn(td):
+        return cls.tracking(td["tracking_error"])
+
     probes = {"stage_fn": stage_fn, "hand_fn": hand_fn}
     if hasattr(cls, "tracking"):
-        probes["tracking_fn"] = lambda td: cls.tracking(td["tracking_error"])
+        probes["tracking_fn"] = tracking_fn
     return probes
 
 

@@ -143,7 +143,8 @@ def write_report(
     and, for each method with successful episodes as vanilla has, its speed-up over vanilla
     in each stage (``speedup``) and ``claim_holds``: whether that speed-up is larger in free
     motion than near contact (the paper's claim for AutoSpeed; None where a stage has no
-    step).
+    step). report.md shows them, and each method's ``tracking_by_stage`` (a position-
+    controlled arm's) in its own table.
     """
     if BASELINE not in results:
         raise ValueError(f"results must hold the baseline {BASELINE!r}, got {sorted(results)}.")
@@ -259,6 +260,7 @@ def _markdown(summary: dict) -> str:
 
 
 def _tracking_table(methods: dict, names: list[str]) -> list[str]:
+    """One row per method and controller of names: its arm tracking error by stage."""
     lines = ["| source | free motion | near contact |", "|---|---|---|"]
     for name in names:
         lag = methods[name]["tracking_by_stage"]

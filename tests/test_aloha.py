@@ -167,6 +167,30 @@ def test_high_gain_tracks_a_ramp_better():
     assert default > 0.01  # the default servos do lag (by about 0.02 rad)
 
 
+def test_the_evaluation_probes_trace_the_servos_lag_on_aloha_only():
+    from autospeed_rl.envs.metaworld import MetaWorldEnv
+    from autospeed_rl.eval import run_episode
+    from autospeed_rl.makers import episode_probes
+
+    assert "tracking_fn" not in episode_probes(MetaWorldEnv, "reach-v3")
+    commanded = []
+
+    def ramp(td):  # every joint 0.02 rad a step past where it is
+        commanded.append(td["observation"][:14] + 0.02)
+        return td.set("action", commanded[-1])
+
+    env = AlohaEnv("transfer_cube", end_on_success=False)
+    result = run_episode(env, ramp, 0, max_steps=4, **episode_probes(AlohaEnv, "transfer_cube"))
+    env.set_seed(0)
+    td, reached = env.reset(), []
+    for action in commanded:  # the same episode again: the positions each step reached
+        td = env.step(td.set("action", action))["next"]
+        reached.append(td["observation"][:14])
+    lag = [(a - q)[ARM].abs().mean().item() for a, q in zip(commanded, reached, strict=True)]
+    assert result.tracking_trace == pytest.approx(lag, abs=1e-6)
+    assert min(lag) > 0
+
+
 def test_demonstrations_round_trip(tmp_path):
     settings = AlohaDemoSettings(("transfer_cube",), num_demos=2, seed=3)
     out = collect_aloha(settings, tmp_path / "demos", progress=False)

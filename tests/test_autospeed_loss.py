@@ -9,6 +9,7 @@ from torch import nn
 
 from autospeed_rl.modules import ChunkPolicy, RatioHead
 from autospeed_rl.objectives import AutoSpeedLoss
+from autospeed_rl.objectives.autospeed_loss import _selected
 from autospeed_rl.transforms import SpeedCandidates
 
 RATIOS = [0.8, 1.0, 1.5, 2.0]
@@ -346,3 +347,15 @@ def test_a_policy_that_scores_its_own_candidates_is_selected_on_its_errors():
     # the "average" stage trains on the scorer's errors, with their gradient
     loss_fn.stage = "average"
     torch.testing.assert_close(loss_fn(td)["loss_policy"], errors.mean(-1).mean())
+
+
+@pytest.mark.parametrize("batch", [(), (5,), (3, 4)])
+def test_the_selected_candidate_is_take_along_dims(batch):
+    gen = torch.Generator().manual_seed(0)
+    candidates = torch.randn(*batch, 6, H, D, generator=gen)
+    pad = torch.rand(*batch, 6, H, generator=gen) < 0.3
+    index = torch.randint(0, 6, batch, generator=gen)
+    expected = candidates.take_along_dim(index[..., None, None, None], dim=-3).squeeze(-3)
+    assert torch.equal(_selected(candidates, index), expected)
+    expected_pad = pad.take_along_dim(index[..., None, None], dim=-2).squeeze(-2)
+    assert torch.equal(_selected(pad, index), expected_pad)

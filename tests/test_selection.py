@@ -53,44 +53,72 @@ def test_select_candidates_matches_brute_force():
 
 
 def naive_errors(prediction, candidates, pad, ratios, delta_dims, space):
-    """E_m by loops over samples, candidates, steps and dims."""
+    """E_m by loops over samples, candidates, steps and dims, on scalar tensors (so that
+    autograd differentiates the loops). ``prediction`` is [B, H, D] or [B, M, H, D],
+    ``ratios`` M values or [B, M]."""
     batch, num, horizon, dims = candidates.shape
-    out = torch.zeros(batch, num, dtype=torch.float64)
+    ratios = torch.as_tensor(ratios, dtype=torch.float64).expand(batch, num)
+    rows = []
     for b in range(batch):
+        row = []
         for m in range(num):
-            total, count = 0.0, 0
+            predicted = prediction[b, m] if prediction.dim() == 4 else prediction[b]
+            total, count = torch.zeros((), dtype=torch.float64), 0
             running = [0.0] * dims
             for i in range(horizon):
                 for d in range(dims):
-                    e = (prediction[b, i, d] - candidates[b, m, i, d]).item()
+                    e = predicted[i, d] - candidates[b, m, i, d]
                     if d in delta_dims and space == "unit":
-                        e /= ratios[m]
+                        e = e / ratios[b, m]
                     if d in delta_dims and space == "path":
-                        running[d] += e
+                        running[d] = running[d] + e
                         e = running[d]
                     if not pad[b, m, i]:
-                        total += e * e
+                        total = total + e * e
                 if not pad[b, m, i]:
                     count += 1
-            out[b, m] = total / (max(count, 1) * dims)
-    return out
+            row.append(total / (max(count, 1) * dims))
+        rows.append(torch.stack(row))
+    return torch.stack(rows)
 
 
 @pytest.mark.parametrize("space", ["action", "unit", "path"])
-def test_chunk_errors_match_naive_loop(space):
+@pytest.mark.parametrize("per_candidate", [False, True])
+@pytest.mark.parametrize("per_sample_ratios", [False, True])
+def test_chunk_errors_and_their_gradients_match_naive_loop(space, per_candidate, per_sample_ratios):
     gen = torch.Generator().manual_seed(1)
-    prediction = torch.randn(3, 6, 3, generator=gen, dtype=torch.float64)
+    shape = (3, 4, 6, 3) if per_candidate else (3, 6, 3)
+    prediction = torch.randn(*shape, generator=gen, dtype=torch.float64, requires_grad=True)
     candidates = torch.randn(3, 4, 6, 3, generator=gen, dtype=torch.float64)
+    ratios = (
+        torch.rand(3, 4, generator=gen, dtype=torch.float64) + 0.5 if per_sample_ratios else RATIOS
+    )
     pad = torch.zeros(3, 4, 6, dtype=torch.bool)
     pad[0, 2, 4:] = True
     pad[1, 3, 1:] = True
     pad[2, 1, :] = True  # no valid step: E = 0 by convention
     errors = chunk_errors(
-        prediction, candidates, pad, ratios=RATIOS, delta_dims=[0, 2], error_space=space
+        prediction, candidates, pad, ratios=ratios, delta_dims=[0, 2], error_space=space
     )
-    expected = naive_errors(prediction, candidates, pad, RATIOS, [0, 2], space)
+    expected = naive_errors(prediction, candidates, pad, ratios, [0, 2], space)
     torch.testing.assert_close(errors, expected, rtol=1e-12, atol=1e-12)
     assert errors[2, 1] == 0
+    weights = torch.randn(3, 4, generator=gen, dtype=torch.float64)
+    (grad,) = torch.autograd.grad((errors * weights).sum(), prediction)
+    (reference,) = torch.autograd.grad((expected * weights).sum(), prediction)
+    torch.testing.assert_close(grad, reference, rtol=1e-10, atol=1e-12)
+    # out of autograd (selection) the same values, and the inputs left as they were
+    before = candidates.clone()
+    with torch.no_grad():
+        torch.testing.assert_close(
+            chunk_errors(
+                prediction, candidates, pad, ratios=ratios, delta_dims=[0, 2], error_space=space
+            ),
+            expected.detach(),
+            rtol=1e-12,
+            atol=1e-12,
+        )
+    assert torch.equal(candidates, before)
 
 
 def test_chunk_errors_ignore_what_padded_steps_hold():

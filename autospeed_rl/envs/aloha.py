@@ -131,7 +131,8 @@ class AlohaEnv(CameraObservations, EnvBase):
     - ``"task"`` ``[1]`` (long): ``task_id``.
     - ``"tracking_error"`` ``[14]`` float32: after a step, its action minus the joint
       positions reached (the observation's ``0:14``, in the action's units): how far the
-      servos lag their targets. 0 at reset, where the servos start on their targets.
+      servos lag their targets (the action as commanded: a target beyond a joint's range
+      counts in full). 0 at reset, where the servos start on their targets.
       :meth:`tracking` reads the arm joints' mean.
     - ``("pixels", camera)`` ``[3, h, w]`` uint8 for each of ``camera``, only when
       ``pixels=True``: rendered straight at ``size`` (ACT's 480 x 640 by default) by a

@@ -550,7 +550,8 @@ class AutoSpeedLoss(LossModule):
         if keys.candidates_is_pad in tensordict.keys(True):
             shape = candidates.shape[:-1]
             pad = read_mask(tensordict, keys.candidates_is_pad, shape, fill=False, owner=owner)
-        # Padding included: the fused error pass would turn an inf there into nan gradients.
+        # Padding included: an inf there would give the error's square, masked out, a nan
+        # gradient all the same (inf * 0).
         check_finite(candidates, repr(keys.candidates))
         feasible = read_mask(
             tensordict, keys.feasible, candidates.shape[:-2], fill=True, owner=owner, device=device
@@ -584,8 +585,9 @@ class AutoSpeedLoss(LossModule):
 
 def _selected(values: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
     """Each sample's selected candidate: ``values[..., index, ...]`` for ``values``
-    ``[*B, M, ...]`` and ``index`` ``[*B]``, as ``[*B, ...]``: one ``index_select`` over the
-    flattened ``B x M`` rows (``take_along_dim``'s broadcast index is several times slower)."""
+    ``[*B, M, ...]`` and ``index`` ``[*B]`` in ``[0, M)`` (what :func:`select_candidates`
+    returns), as ``[*B, ...]``: one ``index_select`` over the flattened ``B x M`` rows,
+    where ``take_along_dim`` would broadcast the index over every trailing dim."""
     batch, num = index.shape, values.shape[index.dim()]
     flat = values.reshape(-1, *values.shape[index.dim() + 1 :])
     rows = torch.arange(index.numel(), device=index.device) * num + index.reshape(-1)
