@@ -1,13 +1,14 @@
 """Optimisation-step time of a chunk policy under AutoSpeedLoss (M = 8) against vanilla (M = 1).
 
     python benchmarks/loss_overhead.py [--batch 256] [--horizon 16] [--dims 14] [--steps 60]
-        [--ratio-detach] [--error-space action|unit|path]
+        [--ratio-detach] [--error-space action|unit|path] [--ratio-cells 128]
 
 One step = loss forward, backward and the recipes' optimiser step (``make_optimizer``: AdamW),
 on a batch whose rows near their episode's end pad their candidates' tails, as real ones do.
 Five set-ups, timed interleaved (one step each, in turn) so that machine noise hits all
-alike: M = 1 (ratios=[1.0], vanilla) and M = 8, each without and with the default ratio head
-(one hidden layer of 128), and M = 8 with a linear ratio head (``autospeed.ratio_cells=[]``).
+alike: M = 1 (ratios=[1.0], vanilla) and M = 8, each without and with a ratio head of
+``--ratio-cells`` hidden sizes (default: ``autospeed.ratio_cells``'s default), and M = 8 with a
+linear ratio head (``autospeed.ratio_cells=[]``).
 Printed: the median step times, the ratios M = 8 / M = 1 at equal modules (the cost of
 selection) and each full method (M = 8 and its ratio head) against vanilla behaviour cloning
 with none (issue floor: <= 1.15). ``--ratio-detach`` stops the ratio loss at the features, as
@@ -22,6 +23,7 @@ from omegaconf import OmegaConf
 from tensordict import TensorDict
 from timing import interleaved_medians
 
+from autospeed_rl.config import AutoSpeedConfig
 from autospeed_rl.errors import ERROR_SPACES
 from autospeed_rl.makers import make_optimizer
 from autospeed_rl.modules import ChunkPolicy, RatioHead
@@ -30,8 +32,6 @@ from autospeed_rl.objectives import AutoSpeedLoss
 RATIOS = [0.8, 1.0, 1.2, 1.4, 1.6, 1.8, 2.0, 2.2]
 # the dims compared as deltas outside the action space: a Meta-World arm's xyz
 DELTA_DIMS = [0, 1, 2]
-# the ratio head's hidden sizes: none for vanilla, the default head, a linear one
-HEADS = {"no": None, "default": (128,), "linear": ()}
 
 
 def make_step(ratios, head_cells, args, detach):
@@ -87,12 +87,20 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=60)
     parser.add_argument("--ratio-detach", action="store_true")
     parser.add_argument("--error-space", choices=ERROR_SPACES, default="action")
+    parser.add_argument("--ratio-cells", type=int, nargs="*", default=AutoSpeedConfig().ratio_cells)
     args = parser.parse_args()
 
-    setups = [(1, "no"), (8, "no"), (1, "default"), (8, "default"), (8, "linear")]
+    # the ratio head's hidden sizes: none for vanilla, the chosen head, a linear one
+    heads = {"no": None, "chosen": tuple(args.ratio_cells), "linear": ()}
+    names = {
+        "no": "no ratio head",
+        "chosen": f"ratio head {list(args.ratio_cells)}",
+        "linear": "linear ratio head",
+    }
+    setups = [(1, "no"), (8, "no"), (1, "chosen"), (8, "chosen"), (8, "linear")]
     methods = {
         (m, head): make_step(
-            [1.0] if m == 1 else RATIOS, HEADS[head], args, detach=args.ratio_detach
+            [1.0] if m == 1 else RATIOS, heads[head], args, detach=args.ratio_detach
         )
         for m, head in setups
     }
@@ -104,14 +112,14 @@ def main() -> None:
         f"torch_threads={torch.get_num_threads()}"
     )
     for (m, head), median in medians.items():
-        label = f"M={m}, {head} ratio head"
+        label = f"M={m}, {names[head]}"
         print(f"{label:26s} {median * 1e3:8.3f} ms/step (median)")
-    for head in ("no", "default"):
+    for head in ("no", "chosen"):
         ratio = medians[8, head] / medians[1, head]
-        print(f"selection overhead M=8 / M=1, {head} ratio head: {ratio:.3f}")
-    for head in ("default", "linear"):
+        print(f"selection overhead M=8 / M=1, {names[head]}: {ratio:.3f}")
+    for head in ("chosen", "linear"):
         whole = medians[8, head] / medians[1, "no"]
-        print(f"autospeed (M=8 + {head} ratio head) / vanilla (M=1, no head): {whole:.3f}")
+        print(f"autospeed (M=8 + {names[head]}) / vanilla (M=1, no head): {whole:.3f}")
 
 
 if __name__ == "__main__":
