@@ -66,14 +66,15 @@ def method_summary(results: dict[str, list[EpisodeResult]]) -> dict:
     asked, stages = _traced(episodes, "head_ratio_trace")
     if asked:
         summary["head_ratio_by_stage"] = stage_speed(asked, stages)
-    speeds, stages = _traced([r for r in episodes if r.success], "speed_trace")
+    solved = [r for r in episodes if r.success]
+    speeds, stages = _traced(solved, "speed_trace")
     if speeds:
         summary["stage_speed"] = stage_speed(speeds, stages)
         for task, rs in results.items():
             speeds, stages = _traced([r for r in rs if r.success], "speed_trace")
             if speeds:
                 summary["per_task"][task]["stage_speed"] = stage_speed(speeds, stages)
-    lags, stages = _traced([r for r in episodes if r.success], "tracking_trace")
+    lags, stages = _traced(solved, "tracking_trace")
     if lags:
         summary["tracking_by_stage"] = stage_speed(lags, stages)
     return summary
@@ -245,14 +246,12 @@ def _markdown(summary: dict) -> str:
         lines += ["", "## Under the high-gain controller", ""]
         lines += _table(methods, summary["high_gain"], "_high_gain")
     # per controller (the default's first): vanilla, the other methods, the expert
-    tracked = sorted(
-        (n for n in methods if "tracking_by_stage" in methods[n]),
-        key=lambda n: (
-            n.endswith("_high_gain"),
-            n.removesuffix("_high_gain") == EXPERT,
-            n.removesuffix("_high_gain") != BASELINE,
-        ),
-    )
+    tracked = [
+        n
+        for suffix in ("", "_high_gain")
+        for n in [*_evaluated(methods, suffix), f"{EXPERT}{suffix}"]
+        if "tracking_by_stage" in methods.get(n, {})
+    ]
     if tracked:
         lines += ["", "## Arm tracking error by stage", ""]
         lines += _tracking_table(methods, tracked)

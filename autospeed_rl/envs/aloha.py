@@ -259,7 +259,7 @@ class AlohaEnv(CameraObservations, EnvBase):
             observation=Unbounded(shape=(OBS_DIM,)),
             task=Unbounded(shape=(1,), dtype=torch.int64),
             success=Categorical(2, shape=(1,), dtype=torch.bool),
-            tracking_error=Unbounded(shape=(14,)),
+            tracking_error=Unbounded(shape=self.action_spec.shape),
         )
         self.observation_spec = observation
         if pixels:
@@ -279,7 +279,8 @@ class AlohaEnv(CameraObservations, EnvBase):
     def _observe(self, success: bool, action: np.ndarray | None) -> dict:
         """The observations after ``action`` (None: at reset, the servos on their targets)."""
         observation = observation_of(self._task_model, self.physics)
-        lag = np.zeros(14) if action is None else action - observation[QPOS]
+        joints = observation[QPOS]
+        lag = np.zeros_like(joints) if action is None else action - joints
         values = {
             "observation": torch.as_tensor(observation, dtype=torch.float32),
             "task": torch.tensor([self.task_id]),
