@@ -70,6 +70,8 @@ class EpisodeResult:
         tracking_trace: how far the servos lag their targets after each step (a
             ``tracking_fn`` of the step's result: :meth:`AlohaEnv.tracking
             <autospeed_rl.envs.aloha.AlohaEnv.tracking>`, radians), when one was given.
+        reward_trace: the reward of each step (``("next", reward_key)``): with ALOHA's
+            staged reward its maximum is how far a failed episode got.
     """
 
     seed: int
@@ -81,6 +83,7 @@ class EpisodeResult:
     speed_trace: list[float] = field(default_factory=list)
     head_ratio_trace: list[float] = field(default_factory=list)
     tracking_trace: list[float] = field(default_factory=list)
+    reward_trace: list[float] = field(default_factory=list)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -93,6 +96,7 @@ def run_episode(
     *,
     max_steps: int,
     success_key: NestedKey = "success",
+    reward_key: NestedKey | None = "reward",
     progress_key: NestedKey | None = PROGRESS_KEY,
     ratio_key: NestedKey | None = RATIO_KEY,
     stage_fn: Callable[[TensorDictBase], list[int]] | None = None,
@@ -110,7 +114,7 @@ def run_episode(
     ``("next", ...)`` (the mean over the hands); ``tracking_fn`` maps the tensordict ``[T]``
     of each step's result (``("next", ...)``) to the servos' lag ``[T]``. ``progress_key``
     and ``ratio_key`` name the executed and the requested ratio (NTA's clock, the ratio
-    head's output), traced where the rollout holds them.
+    head's output), traced where the rollout holds them, as is the reward ``reward_key``.
     """
     if env.batch_size:
         raise ValueError(
@@ -141,6 +145,9 @@ def run_episode(
         moved = hand_fn(rollout.get("next")) - hand_fn(rollout)
         speeds = moved.norm(dim=-1).reshape(len(rollout), -1).mean(-1).tolist()
     lag = [] if tracking_fn is None else tracking_fn(rollout.get("next")).reshape(-1).tolist()
+    rewards = []
+    if reward_key is not None and ("next", reward_key) in rollout.keys(True):
+        rewards = rollout.get(("next", reward_key)).reshape(len(rollout)).tolist()
     return EpisodeResult(
         seed=int(seed),
         success=first is not None,
@@ -151,6 +158,7 @@ def run_episode(
         speed_trace=speeds,
         head_ratio_trace=asked,
         tracking_trace=lag,
+        reward_trace=rewards,
     )
 
 

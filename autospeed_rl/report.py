@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import json
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -43,7 +43,11 @@ def _traced(episodes: list[EpisodeResult], trace: str) -> tuple[list, list]:
     return values, stages
 
 
-def method_summary(results: dict[str, list[EpisodeResult]]) -> dict:
+def method_summary(
+    results: dict[str, list[EpisodeResult]],
+    *,
+    reward_levels: dict[str, Sequence[str]] | None = None,
+) -> dict:
     """SR and Len with intervals over every episode, per task, and the speeds by stage.
 
     ``ratio_by_stage`` is the mean executed ratio (the progress clock's rate, relative to
@@ -56,6 +60,11 @@ def method_summary(results: dict[str, list[EpisodeResult]]) -> dict:
     diluted by failures that stall; ``tracking_by_stage`` the mean lag of the servos behind
     their targets by stage over the same episodes (a position-controlled arm's, radians).
     Each is absent when the episodes carry no such trace.
+
+    ``reward_levels`` names the values of a staged reward per task (``{task: names}``, name
+    ``i`` for reward ``i``, e.g. :data:`~autospeed_rl.envs.aloha.REWARD_LEVELS`): each such
+    task's ``failures_by_reward`` then counts its failed episodes by the highest reward they
+    reached (``{name: count}``), where a failure stopped.
     """
     episodes = [r for task_results in results.values() for r in task_results]
     summary = summarize(episodes)
@@ -77,7 +86,30 @@ def method_summary(results: dict[str, list[EpisodeResult]]) -> dict:
     lags, stages = _traced(solved, "tracking_trace")
     if lags:
         summary["tracking_by_stage"] = stage_speed(lags, stages)
+    for task, names in (reward_levels or {}).items():
+        if task in results:
+            summary["per_task"][task]["failures_by_reward"] = _failures_by_reward(
+                results[task], names
+            )
     return summary
+
+
+def _failures_by_reward(episodes: list[EpisodeResult], names: Sequence[str]) -> dict[str, int]:
+    """``{name: count}``: the failed episodes by the highest staged reward they reached."""
+    counts = dict.fromkeys(names, 0)
+    for r in episodes:
+        if r.success:
+            continue
+        if not r.reward_trace:
+            raise ValueError(f"episode {r.seed} has no reward trace to read its furthest reward.")
+        highest = max(r.reward_trace)
+        if highest not in range(len(names)):
+            raise ValueError(
+                f"episode {r.seed} reached reward {highest}, not one of the staged levels "
+                f"0..{len(names) - 1} ({list(names)})."
+            )
+        counts[names[int(highest)]] += 1
+    return counts
 
 
 def demonstration_stage_speed(
@@ -126,6 +158,7 @@ def write_report(
     results: dict[str, dict[str, list[EpisodeResult]]],
     *,
     demonstrations: dict | None = None,
+    reward_levels: dict[str, Sequence[str]] | None = None,
 ) -> dict:
     """Writes ``results.json``, ``episodes.json``, ``report.md`` and the plots; returns the results.
 
@@ -135,7 +168,8 @@ def write_report(
     same policies under a stiffer controller), reported in a second table and under
     ``"high_gain"`` (with ``"expert_high_gain"``, the expert under that controller).
     ``demonstrations`` is :func:`demonstration_stage_speed` of the
-    training data.
+    training data; ``reward_levels`` (see :func:`method_summary`) adds each method's failed
+    episodes by the furthest reward they reached.
 
     results.json holds ``methods`` (each one's summary), and, for each method other than
     vanilla, ``len_ratio`` (its mean Len over vanilla's) and ``paired`` (the paired
@@ -145,13 +179,16 @@ def write_report(
     in each stage (``speedup``) and ``claim_holds``: whether that speed-up is larger in free
     motion than near contact (the paper's claim for AutoSpeed; None where a stage has no
     step). report.md shows them, and each method's ``tracking_by_stage`` (a position-
-    controlled arm's) in its own table.
+    controlled arm's) and failures by reward in their own tables.
     """
     if BASELINE not in results:
         raise ValueError(f"results must hold the baseline {BASELINE!r}, got {sorted(results)}.")
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    methods = {name: method_summary(per_task) for name, per_task in results.items()}
+    methods = {
+        name: method_summary(per_task, reward_levels=reward_levels)
+        for name, per_task in results.items()
+    }
     flat = {name: [r for rs in per_task.values() for r in rs] for name, per_task in results.items()}
     summary = {"methods": methods, **_pairs(methods, flat, ""), "config": config}
     speeds = _stage_speeds(methods, demonstrations)
@@ -245,17 +282,54 @@ def _markdown(summary: dict) -> str:
     if "high_gain" in summary:
         lines += ["", "## Under the high-gain controller", ""]
         lines += _table(methods, summary["high_gain"], "_high_gain")
-    # per controller (the default's first): vanilla, the other methods, the expert
-    tracked = [
-        n
-        for suffix in ("", "_high_gain")
-        for n in [*_evaluated(methods, suffix), f"{EXPERT}{suffix}"]
-        if "tracking_by_stage" in methods.get(n, {})
-    ]
+    rows = _by_controller(methods)
+    tracked = [n for n in rows if "tracking_by_stage" in methods[n]]
     if tracked:
         lines += ["", "## Arm tracking error by stage", ""]
         lines += _tracking_table(methods, tracked)
+    failed = [
+        n for n in rows if any("failures_by_reward" in t for t in methods[n]["per_task"].values())
+    ]
+    if failed:
+        lines += ["", "## Failed episodes by the furthest reward reached", ""]
+        lines += _failures_table(methods, failed)
     return "\n".join(lines) + "\n"
+
+
+def _by_controller(methods: dict) -> list[str]:
+    """The rows of a per-controller table, the default controller's first: vanilla, the
+    other methods, the expert."""
+    return [
+        n
+        for suffix in ("", "_high_gain")
+        for n in [*_evaluated(methods, suffix), f"{EXPERT}{suffix}"]
+        if n in methods
+    ]
+
+
+def _failures_table(methods: dict, names: list[str]) -> list[str]:
+    """Per task, one row per method and controller of names: its failures by reward."""
+    lines = []
+    tasks = [t for t, m in methods[names[0]]["per_task"].items() if "failures_by_reward" in m]
+    for task in tasks:
+        levels = list(methods[names[0]]["per_task"][task]["failures_by_reward"])
+        lines += [f"| {task}: method | " + " | ".join(levels) + " |"]
+        lines += ["|---" * (len(levels) + 1) + "|"]
+        for name in names:
+            counts = methods[name]["per_task"][task]["failures_by_reward"]
+            cells = [_controller_label(name), *(str(counts[level]) for level in levels)]
+            lines.append("| " + " | ".join(cells) + " |")
+        lines.append("")
+    return lines + [
+        "Failed episodes counted by the highest reward they reached (the task's staged "
+        "reward): the stage where each failure stopped.",
+    ]
+
+
+def _controller_label(name: str) -> str:
+    """A method's label, with its controller when not the default."""
+    base = name.removesuffix("_high_gain")
+    return _label(base) + (", high gain" if base != name else "")
 
 
 def _tracking_table(methods: dict, names: list[str]) -> list[str]:
@@ -263,9 +337,7 @@ def _tracking_table(methods: dict, names: list[str]) -> list[str]:
     lines = ["| source | free motion | near contact |", "|---|---|---|"]
     for name in names:
         lag = methods[name]["tracking_by_stage"]
-        base = name.removesuffix("_high_gain")
-        label = _label(base) + (", high gain" if base != name else "")
-        lines.append(f"| {label} | {lag['free']:.4f} | {lag['contact']:.4f} |")
+        lines.append(f"| {_controller_label(name)} | {lag['free']:.4f} | {lag['contact']:.4f} |")
     return lines + [
         "",
         "Mean |target - position| of the arm joints after each step (rad), by stage, over the "

@@ -61,5 +61,6 @@ if expert is not None:
 
 # ---- report ------------------------------------------------------------------------------
 config = OmegaConf.to_container(cfg, resolve=True)
-write_report(out_dir, config, results, demonstrations=demonstrations)
+reward_levels = getattr(env_class(cfg), "reward_levels", None)  # a staged reward's (ALOHA)
+write_report(out_dir, config, results, demonstrations=demonstrations, reward_levels=reward_levels)
 print((out_dir / "report.md").read_text())

@@ -182,13 +182,15 @@ def test_the_evaluation_probes_trace_the_servos_lag_on_aloha_only():
     env = AlohaEnv("transfer_cube", end_on_success=False)
     result = run_episode(env, ramp, 0, max_steps=4, **episode_probes(AlohaEnv, "transfer_cube"))
     env.set_seed(0)
-    td, reached = env.reset(), []
+    td, reached, rewards = env.reset(), [], []
     for action in commanded:  # the same episode again: the positions each step reached
         td = env.step(td.set("action", action))["next"]
         reached.append(td["observation"][:14])
+        rewards.append(td["reward"].item())
     lag = [(a - q)[ARM].abs().mean().item() for a, q in zip(commanded, reached, strict=True)]
     assert result.tracking_trace == pytest.approx(lag, abs=1e-6)
     assert min(lag) > 0
+    assert result.reward_trace == rewards
 
 
 def test_demonstrations_round_trip(tmp_path):

@@ -105,6 +105,9 @@ def test_episodes_match_the_closed_form(ratio):
         left = [distance - SPEED * ratio * n for n in range(1, steps)]
         assert result.tracking_trace[:-1] == pytest.approx(left, abs=1e-5)
         assert 0 <= result.tracking_trace[-1] <= TOLERANCE
+        # PointMassEnv's reward: minus the distance left after the step
+        assert result.reward_trace[:-1] == pytest.approx([-x for x in left], abs=1e-5)
+        assert -TOLERANCE <= result.reward_trace[-1] <= 0
     summary = summarize(results)
     assert summary["sr"] == 1.0 and summary["episodes"] == 4
     assert summary["len"] == pytest.approx(np.mean([r.steps_to_success for r in results]))

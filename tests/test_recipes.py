@@ -176,6 +176,7 @@ def test_pixel_compare_collects_trains_and_evaluates_on_frames(tmp_path):
 @pytest.mark.slow
 def test_aloha_compare_with_act_and_the_high_gain_evaluation(tmp_path):
     pytest.importorskip("gym_aloha")
+    from autospeed_rl.envs.aloha import REWARD_LEVELS
     tiny = [
         f"out_dir={tmp_path}",
         "data.num_demos=2",
@@ -185,7 +186,8 @@ def test_aloha_compare_with_act_and_the_high_gain_evaluation(tmp_path):
         "eval.max_steps=30",
         "progress=false",
     ]
-    assert "## Under the high-gain controller" in compare_py("aloha_transfer_cube.yaml", *tiny)
+    report = compare_py("aloha_transfer_cube.yaml", *tiny)
+    assert "## Under the high-gain controller" in report
     results = json.loads((tmp_path / "results.json").read_text())
     assert set(results["methods"]) == {
         "vanilla",
@@ -197,6 +199,11 @@ def test_aloha_compare_with_act_and_the_high_gain_evaluation(tmp_path):
     }
     assert results["methods"]["expert"]["episodes"] == 1
     assert results["high_gain"]["paired"]["autospeed"]["episodes"] == 1
+    for name, method in results["methods"].items():  # the failures by ALOHA's staged reward
+        fails = method["per_task"]["transfer_cube"]["failures_by_reward"]
+        assert list(fails) == list(REWARD_LEVELS["transfer_cube"]), name
+        assert sum(fails.values()) == round(method["episodes"] * (1 - method["sr"])), name
+    assert "## Failed episodes by the furthest reward reached" in report
     state = torch.load(tmp_path / "autospeed" / "checkpoint.pt", weights_only=True)
     assert state["config"]["model"]["head"] == "act" and state["step"] == 4
     meta = json.loads((tmp_path / "data" / "meta.json").read_text())

@@ -131,6 +131,51 @@ def test_the_tracking_error_is_summarised_by_stage_over_the_successful_episodes(
     ]
 
 
+def test_failures_are_counted_by_the_highest_staged_reward_they_reached(tmp_path):
+    levels = {"t": ("none", "touched", "lifted", "done")}
+
+    def rewarded(seed, rewards):
+        success = rewards[-1] == 3.0
+        steps = len(rewards)
+        return EpisodeResult(seed, success, steps if success else None, steps, reward_trace=rewards)
+
+    results = {  # the highest reward counts, not the last: 1 -> 2 -> 1 stopped at "lifted"
+        "vanilla": {
+            "t": [
+                rewarded(0, [0.0, 1.0, 3.0]),
+                rewarded(1, [0.0, 1.0, 2.0, 1.0]),
+                rewarded(2, [3.0]),
+            ]
+        },
+        "autospeed": {"t": [rewarded(0, [0.0, 0.0]), rewarded(1, [1.0, 1.0]), rewarded(2, [0.0])]},
+        "expert": {"t": [rewarded(0, [3.0]), rewarded(1, [3.0])]},
+    }
+    methods = write_report(tmp_path, {}, results, reward_levels=levels)["methods"]
+    by_reward = {n: m["per_task"]["t"]["failures_by_reward"] for n, m in methods.items()}
+    assert by_reward == {
+        "vanilla": {"none": 0, "touched": 0, "lifted": 1, "done": 0},
+        "autospeed": {"none": 2, "touched": 1, "lifted": 0, "done": 0},
+        "expert": {"none": 0, "touched": 0, "lifted": 0, "done": 0},
+    }
+    table = (tmp_path / "report.md").read_text().split("## Failed episodes by the furthest")[1]
+    rows = [line for line in table.splitlines() if line.startswith("| ")]
+    assert rows == [
+        "| t: method | none | touched | lifted | done |",
+        "| vanilla | 0 | 0 | 1 | 0 |",
+        "| AutoSpeed | 2 | 1 | 0 | 0 |",
+        "| expert | 0 | 0 | 0 | 0 |",
+    ]
+    # without levels (a dense reward) there is no such table
+    write_report(tmp_path, {}, results)
+    assert "furthest reward" not in (tmp_path / "report.md").read_text()
+    bad = {"vanilla": {"t": [rewarded(0, [0.0, 7.0])]}}
+    with pytest.raises(ValueError, match=r"reached reward 7.0, not one of the staged levels 0..3"):
+        write_report(tmp_path, {}, bad, reward_levels=levels)
+    untraced = {"vanilla": {"t": [EpisodeResult(4, False, None, 3)]}}
+    with pytest.raises(ValueError, match="episode 4 has no reward trace"):
+        write_report(tmp_path, {}, untraced, reward_levels=levels)
+
+
 def test_each_controller_has_its_expert_row_and_pairs_only_the_methods(tmp_path):
     def runs(steps):  # two seeds, both solved in ``steps``
         return {"t": [episode(seed, True, steps, 0.01, 0.005) for seed in (0, 1)]}

@@ -21,6 +21,7 @@ __all__ = [
     "ALOHA_TASKS",
     "HIGH_GAIN_FACTOR",
     "OBS_DIM",
+    "REWARD_LEVELS",
     "AlohaEnv",
     "aloha_stage",
     "pinch_positions",
@@ -29,6 +30,11 @@ __all__ = [
 
 #: The two bimanual tasks of ACT's simulation benchmark.
 ALOHA_TASKS = ("transfer_cube", "insertion")
+#: What each value of a task's staged reward (gym_aloha's ``get_reward``) means, 0 to 4.
+REWARD_LEVELS = {
+    "transfer_cube": ("none", "right touches", "lifted", "left touches", "transferred"),
+    "insertion": ("none", "both touch", "both lifted", "peg touches socket", "inserted"),
+}
 #: Length of ``"observation"`` (the same for both tasks, see :class:`AlohaEnv`).
 OBS_DIM = 48
 #: How much ``high_gain=True`` multiplies the arm joints' position gains by.
@@ -200,6 +206,8 @@ class AlohaEnv(CameraObservations, EnvBase):
 
     #: Control steps per second.
     fps = 50
+    #: The meaning of each reward value, per task (:data:`REWARD_LEVELS`).
+    reward_levels = REWARD_LEVELS
 
     @staticmethod
     def stage(task: str, observations: torch.Tensor) -> torch.Tensor:
