@@ -76,7 +76,9 @@ def speed_spec(cfg: DictConfig, meta: dict, method: str) -> SpeedSpec:
     """The :class:`~autospeed_rl.spec.SpeedSpec` of ``method`` on a dataset: ``model.horizon``,
     ``autospeed.w``, the dataset's action layout and the ratios (vanilla: ``[1.0]``;
     AutoSpeed: ``autospeed.ratios``; constant: ``[constant.ratio]``, one target per sample,
-    the demonstration retimed at that ratio)."""
+    the demonstration retimed at that ratio). Only AutoSpeed selects among candidates, so
+    only its spec takes ``autospeed.w``: the others keep the spec's default, and a vanilla
+    run serves every AutoSpeed variant's comparison, as ``resume_changes`` lets it."""
     if method not in METHODS:
         raise ValueError(f"method must be one of {METHODS}, got {method!r}.")
     ratios = {
@@ -85,7 +87,8 @@ def speed_spec(cfg: DictConfig, meta: dict, method: str) -> SpeedSpec:
         "constant": [float(cfg.constant.ratio)],
         "demospeedup": [1.0],  # trained on the downsampled demonstrations as they are
     }[method]
-    return SpeedSpec.from_meta(meta, ratios=ratios, horizon=cfg.model.horizon, w=cfg.autospeed.w)
+    style = {"w": cfg.autospeed.w} if method == "autospeed" else {}
+    return SpeedSpec.from_meta(meta, ratios=ratios, horizon=cfg.model.horizon, **style)
 
 
 def observation_dims(cfg: DictConfig, obs_dim: int) -> list[int] | None:

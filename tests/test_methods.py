@@ -69,6 +69,15 @@ def test_the_constant_baseline_trains_on_the_demonstrations_retimed_at_its_ratio
     torch.testing.assert_close(losses["loss_policy"], expected.mean())
 
 
+def test_only_autospeeds_spec_takes_the_style_constant():
+    # a vanilla run trained beside one AutoSpeed variant serves the comparison of another
+    default, styled = make_config(QUICK, []), make_config(QUICK, ["autospeed.w=-2.0"])
+    for method in ("vanilla", "constant", "demospeedup"):
+        assert speed_spec(styled, META, method) == speed_spec(default, META, method)
+        assert speed_spec(styled, META, method).w == 0.0
+    assert speed_spec(styled, META, "autospeed").w == -2.0
+
+
 def test_the_constant_baseline_is_executed_step_by_step_as_vanilla():
     cfg = make_config(QUICK, ["constant.ratio=2.0"])
     spec = speed_spec(cfg, META, "constant")
