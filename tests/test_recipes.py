@@ -177,6 +177,7 @@ def test_pixel_compare_collects_trains_and_evaluates_on_frames(tmp_path):
 def test_aloha_compare_with_act_and_the_high_gain_evaluation(tmp_path):
     pytest.importorskip("gym_aloha")
     from autospeed_rl.envs.aloha import REWARD_LEVELS
+
     tiny = [
         f"out_dir={tmp_path}",
         "data.num_demos=2",
