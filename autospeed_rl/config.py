@@ -77,6 +77,8 @@ class DataConfig:
     render_quality: str = "full"  # full | fast (no shadows, reflections, multisampling)
     contact_pace_max: float = 0.6  # ALOHA only
     free_pace_min: float = 0.7  # ALOHA only
+    # ALOHA only: how far above ACT's the grasps close, in m (AlohaDemoSettings.grasp_lift)
+    grasp_lift: float = 0.0
 
 
 @dataclass

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import atexit
 import contextlib
+import functools
 import math
 import multiprocessing
 import sys
@@ -495,7 +496,9 @@ def _make_player(
     if player[0] == "expert" and cfg.env.name == "aloha":
         from autospeed_rl.data.aloha_demos import AlohaExpertPolicy
 
-        return AlohaExpertPolicy, InitTracker  # it plans each episode at its first step
+        # the collection's grasps; it plans each episode at its first step
+        expert = functools.partial(AlohaExpertPolicy, grasp_lift=cfg.data.grasp_lift)
+        return expert, InitTracker
     if player[0] == "expert":
         from autospeed_rl.data.metaworld_demos import ScriptedExpert
 

@@ -24,7 +24,13 @@ from autospeed_rl.data.aloha_demos import (  # noqa: E402
     collect_aloha,
     record_episode,
 )
-from autospeed_rl.envs.aloha import ALOHA_TASKS, OBS_DIM, AlohaEnv, aloha_stage  # noqa: E402
+from autospeed_rl.envs.aloha import (  # noqa: E402
+    ALOHA_TASKS,
+    OBS_DIM,
+    AlohaEnv,
+    aloha_stage,
+    sample_object_poses,
+)
 
 ARM = [0, 1, 2, 3, 4, 5, 7, 8, 9, 10, 11, 12]
 # The arm joints' ranges, as bimanual_viperx_*.xml declare them (waist to wrist rotate).
@@ -290,6 +296,55 @@ def test_insertion_expert_aligns_the_peg_from_the_meeting_on():
     torch.testing.assert_close(cube[0]["action"], cube[1]["action"], rtol=0, atol=0)
     with pytest.raises(ValueError, match=r"align_gain must lie in \[0, 1\], got -0.1"):
         AlohaDemoSettings(("insertion",), align_gain=-0.1)
+
+
+@pytest.mark.parametrize("task", ALOHA_TASKS)
+def test_grasp_lift_raises_the_grasps_and_nothing_else(task):
+    start = np.array([0.0, 0.5, 0.3, 1.0, 0.0, 0.0, 0.0])
+    objects = sample_object_poses(task, np.random.default_rng(0))
+    paces = np.ones(len(SCHEDULES[task][1]))
+    act = ScriptedExpert(task, objects, start, start, paces)
+    lifted = ScriptedExpert(task, objects, start, start, paces, grasp_lift=0.01)
+    # ACT's grasps: 1.5 cm below the cube's centre (right arm), 3 cm below the peg's and
+    # the socket's (both arms), from the end of the descent to the end of the closing
+    grasps = {
+        "transfer_cube": {"right": (130, 170)},
+        "insertion": {"left": (170, 220), "right": (170, 220)},
+    }
+    for side in ("left", "right"):
+        ours, theirs = getattr(lifted, side), getattr(act, side)
+        assert ours.keys() == theirs.keys()
+        for time in ours:
+            expected = theirs[time].copy()
+            if time in grasps[task].get(side, ()):
+                expected[2] += 0.01
+            np.testing.assert_array_equal(ours[time], expected)
+    for bad in (-0.01, 0.05, float("nan")):
+        with pytest.raises(ValueError, match=r"grasp_lift must lie in \[0, 0.03\] \(m\), got"):
+            AlohaDemoSettings((task,), grasp_lift=bad)
+    with pytest.raises(ValueError, match=r"grasp_lift must lie in \[0, 0.03\]"):
+        AlohaExpertPolicy(task, grasp_lift=-0.01)
+
+
+def test_a_lifted_insertion_grasp_closes_its_fingers_clear_of_the_table():
+    heights = {}
+    for lift in (0.0, 0.01):
+        rows = record_episode("insertion", 0, AlohaDemoSettings(("insertion",), grasp_lift=lift))
+        assert rows is not None  # both succeed
+        closing = rows["segment"] == 2  # "close": the arms still, the grippers closing
+        # the pinch points' height while closing (observation 28:34, both grippers)
+        heights[lift] = rows["observation"][closing][:, [30, 33]].mean().item()
+    assert heights[0.01] - heights[0.0] == pytest.approx(0.01, abs=2e-3)
+
+
+def test_the_reference_expert_grasps_as_the_collection_does():
+    from autospeed_rl.eval import _make_player
+
+    config = ROOT / "recipes" / "configs" / "aloha_insertion.yaml"
+    for lift in (0.0, 0.01):
+        cfg = make_config(config, [f"data.grasp_lift={lift}"])
+        policy_for, _ = _make_player(cfg, ("expert",))
+        assert policy_for("insertion")._settings.grasp_lift == lift
 
 
 @pytest.mark.slow

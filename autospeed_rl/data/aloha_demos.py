@@ -18,6 +18,11 @@ the peg's offset from the socket's axis in the joint-space simulation, by at mos
 ``ALIGN_LIMIT`` per axis in all: an integral controller on the error that matters
 (``align_gain=0``: ACT's expert).
 
+The grasps can be raised (``grasp_lift``, m): ACT's insertion grasp closes the fingers 3 cm
+below the peg's and the socket's centres, which in the joint-space arm leaves the fingertips
+less than a millimetre above the table, so a policy that reaches a millimetre lower presses
+them on it and their friction keeps them from closing (the README has the measurement).
+
 Pace models:
 
 - ``"none"``: ACT's schedule (transfer cube 400 steps, insertion 400 steps);
@@ -100,6 +105,8 @@ ALIGN_FROM_SEGMENT = 4
 #: and once the peg bears on the socket's rim or walls the offset stops answering to the
 #: target, so an unbounded integral would wind up.
 ALIGN_LIMIT = 0.01
+#: The most the grasps can be raised (m): insertion's would then close at the objects' centres.
+MAX_GRASP_LIFT = 0.03
 
 #: Per task: the waypoint times (steps at full speed, ACT's) that bound the segments, and
 #: whether each segment is a contact segment (either arm grasping, handing over or inserting).
@@ -125,7 +132,8 @@ class AlohaDemoSettings:
     ``cameras`` (none by default) are recorded at ``image_size`` and ``render_quality``
     (:class:`~autospeed_rl.envs.cameras.CameraRenderer`). ``align_gain``: the insertion
     expert's feedback on the peg's offset from the socket's axis, per step (0: ACT's open
-    loop; see the module's docstring).
+    loop; see the module's docstring). ``grasp_lift``: how far above ACT's the grasps close
+    (m, in ``[0, MAX_GRASP_LIFT]``; 0: ACT's).
     """
 
     tasks: tuple[str, ...]
@@ -141,6 +149,7 @@ class AlohaDemoSettings:
     image_size: tuple[int, int] = (480, 640)
     render_quality: str = "full"
     align_gain: float = 0.05
+    grasp_lift: float = 0.0
 
     def __post_init__(self) -> None:
         check_cameras(self.cameras, self.image_size, self.render_quality)
@@ -163,6 +172,10 @@ class AlohaDemoSettings:
             raise ValueError(f"oversample must be an integer >= 1, got {self.oversample}.")
         if not (math.isfinite(self.align_gain) and 0 <= self.align_gain <= 1):
             raise ValueError(f"align_gain must lie in [0, 1], got {self.align_gain}.")
+        if not (math.isfinite(self.grasp_lift) and 0 <= self.grasp_lift <= MAX_GRASP_LIFT):
+            raise ValueError(
+                f"grasp_lift must lie in [0, {MAX_GRASP_LIFT}] (m), got {self.grasp_lift}."
+            )
 
     def to_dict(self) -> dict:
         """The settings as recorded in meta.json."""
@@ -181,6 +194,7 @@ class AlohaDemoSettings:
             seed=cfg.seed,
             max_steps=cfg.data.max_steps,
             oversample=cfg.data.oversample,
+            grasp_lift=cfg.data.grasp_lift,
             cameras=tuple(cfg.data.cameras),
             render_quality=cfg.data.render_quality,
             **image_size_of(cfg),
@@ -203,8 +217,16 @@ def _quat(axis, degrees: float) -> np.ndarray:
     return np.concatenate([[math.cos(half)], math.sin(half) * np.asarray(axis, dtype=float)])
 
 
-def _waypoints(task: str, objects: np.ndarray, start_left: np.ndarray, start_right: np.ndarray):
-    """Per arm, ``{time: [xyz (3), wxyz (4), gripper (1)]}`` (ACT's scripted waypoints)."""
+def _waypoints(
+    task: str,
+    objects: np.ndarray,
+    start_left: np.ndarray,
+    start_right: np.ndarray,
+    grasp_lift: float = 0.0,
+):
+    """Per arm, ``{time: [xyz (3), wxyz (4), gripper (1)]}`` (ACT's scripted waypoints, the
+    grasps ``grasp_lift`` higher)."""
+    grasp = np.array([0.0, 0.0, grasp_lift])
 
     def pose(xyz, quat, gripper):
         return np.concatenate([xyz, quat, [gripper]])
@@ -228,8 +250,8 @@ def _waypoints(task: str, objects: np.ndarray, start_left: np.ndarray, start_rig
         right = {
             0: pose(start_right[:3], start_right[3:], 0),
             90: pose(cube + [0, 0, 0.08], pitch_down, 1),
-            130: pose(cube + [0, 0, -0.015], pitch_down, 1),
-            170: pose(cube + [0, 0, -0.015], pitch_down, 0),
+            130: pose(cube + [0, 0, -0.015] + grasp, pitch_down, 1),
+            170: pose(cube + [0, 0, -0.015] + grasp, pitch_down, 0),
             200: pose(meet + [0.05, 0, 0], pitch_down, 0),
             220: pose(meet, pitch_down, 0),
             310: pose(meet, pitch_down, 1),
@@ -246,8 +268,8 @@ def _waypoints(task: str, objects: np.ndarray, start_left: np.ndarray, start_rig
         return {
             0: pose(start[:3], start[3:], 0),
             120: pose(obj + [0, 0, 0.08], quat, 1),
-            170: pose(obj + [0, 0, -0.03], quat, 1),
-            220: pose(obj + [0, 0, -0.03], quat, 0),
+            170: pose(obj + [0, 0, -0.03] + grasp, quat, 1),
+            220: pose(obj + [0, 0, -0.03] + grasp, quat, 0),
             285: pose(meet_far, quat, 0),
             340: pose(meet_near, quat, 0),
             400: pose(meet_near, quat, 0),
@@ -278,7 +300,8 @@ class ScriptedExpert:
 
     ``paces`` ``[segments]`` (see :data:`SCHEDULES`): segment ``k`` of nominal duration
     ``d_k`` steps lasts ``round(d_k / paces[k])`` steps. :meth:`__call__` gives the
-    end-effector action ``[16]`` (left xyz, wxyz, gripper, then right) at a step.
+    end-effector action ``[16]`` (left xyz, wxyz, gripper, then right) at a step; the
+    grasps close ``grasp_lift`` above ACT's.
     """
 
     def __init__(
@@ -288,9 +311,10 @@ class ScriptedExpert:
         start_left: np.ndarray,
         start_right: np.ndarray,
         paces: np.ndarray,
+        grasp_lift: float = 0.0,
     ) -> None:
         bounds, self.contact = SCHEDULES[task]
-        self.left, self.right = _waypoints(task, objects, start_left, start_right)
+        self.left, self.right = _waypoints(task, objects, start_left, start_right, grasp_lift)
         self.nominal = np.asarray(bounds, dtype=float)
         durations = np.maximum(np.round(np.diff(self.nominal) / paces), 1).astype(int)
         self.starts = np.concatenate([[0], np.cumsum(durations)])
@@ -358,12 +382,18 @@ class _JointTargets:
     """The expert of ``task`` run in the end-effector model from the placement ``objects``
     (``[7]`` or ``[14]``, as :func:`sample_object_poses`), one step at a time: :meth:`step`
     gives the ``[14]`` action of the next step (the arm joint positions after it and the
-    normalised gripper commands of it). For insertion with ``align_gain > 0`` the peg arm's
-    target follows the peg's offset from the socket's axis in the joint-space simulation
-    from the "insert" segment on (the module's docstring)."""
+    normalised gripper commands of it). ``settings`` give its ``grasp_lift`` and
+    ``align_gain``: for insertion with ``align_gain > 0`` the peg arm's target follows the
+    peg's offset from the socket's axis in the joint-space simulation from the "insert"
+    segment on (the module's docstring)."""
 
     def __init__(
-        self, task: str, objects: np.ndarray, paces: np.ndarray, align_gain: float, ee_model=None
+        self,
+        task: str,
+        objects: np.ndarray,
+        paces: np.ndarray,
+        settings: AlohaDemoSettings,
+        ee_model=None,
     ) -> None:
         from gym_aloha.constants import DT
 
@@ -372,12 +402,12 @@ class _JointTargets:
             ee_task.initialize_robots(physics)
             physics.data.qpos[16 : 16 + objects.shape[0]] = objects
         start = _consistent_mocap(physics)
-        self.expert = ScriptedExpert(task, objects, start[0], start[1], paces)
+        self.expert = ScriptedExpert(task, objects, start[0], start[1], paces, settings.grasp_lift)
         self.physics, self.ee_task = physics, ee_task
         self.substeps = round(DT / physics.model.opt.timestep)
-        aligned = task == "insertion" and align_gain > 0
+        self.align_gain = settings.align_gain
+        aligned = task == "insertion" and self.align_gain > 0
         self.align_from = int(self.expert.starts[ALIGN_FROM_SEGMENT]) if aligned else None
-        self.align_gain = align_gain
         self.right_offset = np.zeros(3)
         self.steps = 0
 
@@ -431,6 +461,8 @@ class AlohaExpertPolicy:
     Keyword Args:
         align_gain: insertion's alignment (:class:`AlohaDemoSettings`). Defaults to the
             collector's.
+        grasp_lift: how far above ACT's the grasps close (:class:`AlohaDemoSettings`; the
+            collection's, for the reference row of a policy trained on it). Defaults to 0.
 
     Examples:
         >>> from torchrl.envs import InitTracker, TransformedEnv
@@ -441,10 +473,18 @@ class AlohaExpertPolicy:
         True
     """
 
-    def __init__(self, task: str, *, align_gain: float = AlohaDemoSettings.align_gain) -> None:
+    def __init__(
+        self,
+        task: str,
+        *,
+        align_gain: float = AlohaDemoSettings.align_gain,
+        grasp_lift: float = AlohaDemoSettings.grasp_lift,
+    ) -> None:
         if task not in ALOHA_TASKS:
             raise ValueError(f"unknown ALOHA task {task!r}; choose one of {ALOHA_TASKS}.")
-        self.task, self.align_gain = task, float(align_gain)
+        self.task = task
+        # the collector's settings check both values
+        self._settings = AlohaDemoSettings((task,), align_gain=align_gain, grasp_lift=grasp_lift)
         self._paces = np.ones(len(SCHEDULES[task][1]))  # pace "none": ACT's schedule
         self._ee_model = _end_effector_physics(task)  # kept: loading the model costs more
         # the objects' free joints follow the 16 arm joints: 7 (cube) or 14 (peg, socket)
@@ -469,7 +509,7 @@ class AlohaExpertPolicy:
                 self.task,
                 objects[: self._object_width],
                 self._paces,
-                self.align_gain,
+                self._settings,
                 self._ee_model,
             )
         elif self._targets is None:
@@ -493,7 +533,7 @@ def record_episode(
     joint-space replay does not succeed. ``seed`` fixes the placement and the paces."""
     paces = segment_paces(settings, task, np.random.default_rng([seed, 1]))
     objects = sample_object_poses(task, np.random.default_rng(seed))
-    targets = _JointTargets(task, objects, paces, settings.align_gain, ee_model)
+    targets = _JointTargets(task, objects, paces, settings, ee_model)
     expert = targets.expert
     horizon = math.ceil(settings.max_steps * expert.length / SCHEDULES[task][0][-1])
     env = AlohaEnv(
