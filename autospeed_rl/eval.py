@@ -175,6 +175,7 @@ def evaluate(
     stage_fn: Callable[[TensorDictBase], list[int]] | None = None,
     hand_fn: Callable[[TensorDictBase], torch.Tensor] | None = None,
     tracking_fn: Callable[[TensorDictBase], torch.Tensor] | None = None,
+    reward_key: NestedKey | None = "reward",
     progress_bar: bool = True,
     description: str = "eval",
 ) -> list[EpisodeResult]:
@@ -194,6 +195,7 @@ def evaluate(
                 stage_fn=stage_fn,
                 hand_fn=hand_fn,
                 tracking_fn=tracking_fn,
+                reward_key=reward_key,
             )
         )
         bar.set_postfix(sr=f"{np.mean([r.success for r in results]):.2f}")
@@ -378,7 +380,8 @@ def evaluate_expert(
 
     Meta-World's :class:`~autospeed_rl.data.metaworld_demos.ScriptedExpert` and ALOHA's
     :class:`~autospeed_rl.data.aloha_demos.AlohaExpertPolicy` (ACT's schedule, under the
-    controller of ``env.high_gain``); None without a simulator.
+    controller of ``env.high_gain``, grasping as the collection of ``meta`` did); None
+    without a simulator.
     """
     if cfg.env.name not in ("metaworld", "aloha"):
         return None
@@ -403,7 +406,7 @@ def _evaluate_tasks(
     """
     tasks, workers = meta["tasks"], cfg.eval.workers
     if workers == 1:
-        policy_for, execution = _make_player(cfg, player)
+        policy_for, execution = _make_player(cfg, meta, player)
         return {
             task: _play(cfg, meta, policy_for, execution, task_id, eval_seeds(cfg, task_id),
                         progress_bar=progress, description=f"eval {label} {task}")
@@ -490,15 +493,16 @@ def _ray_jobs(cfg: DictConfig, jobs: list[tuple]) -> Iterator[tuple[int, list]]:
 
 
 def _make_player(
-    cfg: DictConfig, player: Player
+    cfg: DictConfig, meta: dict, player: Player
 ) -> tuple[Callable[[str], Callable], Callable[[], object] | None]:
-    """``policy_for(task)`` and the ``execution()`` transform factory (None: none) of a player."""
+    """``policy_for(task)`` and the ``execution()`` transform factory (None: none) of a
+    player; ALOHA's expert grasps as the dataset of ``meta`` was collected."""
     if player[0] == "expert" and cfg.env.name == "aloha":
-        from autospeed_rl.data.aloha_demos import AlohaExpertPolicy
+        from autospeed_rl.data.aloha_demos import AlohaDemoSettings, AlohaExpertPolicy
 
-        # the collection's grasps; it plans each episode at its first step
-        expert = functools.partial(AlohaExpertPolicy, grasp_lift=cfg.data.grasp_lift)
-        return expert, InitTracker
+        lift = AlohaDemoSettings.grasp_lift_of(meta)
+        # it plans each episode at its first step
+        return functools.partial(AlohaExpertPolicy, grasp_lift=lift), InitTracker
     if player[0] == "expert":
         from autospeed_rl.data.metaworld_demos import ScriptedExpert
 
@@ -535,7 +539,7 @@ def _play_block(
     thread: the workers share the machine's cores."""
     torch.set_num_threads(1)
     cfg = OmegaConf.create(config)
-    policy_for, execution = _make_player(cfg, player)
+    policy_for, execution = _make_player(cfg, meta, player)
     return _play(cfg, meta, policy_for, execution, task_id, seeds, progress_bar=False)
 
 

@@ -53,6 +53,7 @@ __all__ = [
     "make_training_buffer",
     "observation_dims",
     "policy_cameras",
+    "reward_levels",
     "speed_spec",
 ]
 
@@ -369,6 +370,13 @@ def episode_probes(cls: type[EnvBase], task: str) -> dict:
     if hasattr(cls, "tracking"):
         probes["tracking_fn"] = tracking_fn
     return probes
+
+
+def reward_levels(cfg: DictConfig) -> dict[str, tuple[str, ...]] | None:
+    """What each value of the env's staged reward means, per task (ALOHA's
+    :data:`~autospeed_rl.envs.aloha.REWARD_LEVELS`), for a report's failures by reward;
+    None for a dense reward."""
+    return getattr(env_class(cfg), "reward_levels", None)
 
 
 def make_execution(cfg: DictConfig, method: str, spec: SpeedSpec) -> Transform:

@@ -64,7 +64,7 @@ def method_summary(
     ``reward_levels`` names the values of a staged reward per task (``{task: names}``, name
     ``i`` for reward ``i``, e.g. :data:`~autospeed_rl.envs.aloha.REWARD_LEVELS`): each such
     task's ``failures_by_reward`` then counts its failed episodes by the highest reward they
-    reached (``{name: count}``), where a failure stopped.
+    reached (``{name: count}``; not the reward they ended with: a failure can lose ground).
     """
     episodes = [r for task_results in results.values() for r in task_results]
     summary = summarize(episodes)
@@ -89,24 +89,29 @@ def method_summary(
     for task, names in (reward_levels or {}).items():
         if task in results:
             summary["per_task"][task]["failures_by_reward"] = _failures_by_reward(
-                results[task], names
+                task, results[task], names
             )
     return summary
 
 
-def _failures_by_reward(episodes: list[EpisodeResult], names: Sequence[str]) -> dict[str, int]:
+def _failures_by_reward(
+    task: str, episodes: list[EpisodeResult], names: Sequence[str]
+) -> dict[str, int]:
     """``{name: count}``: the failed episodes by the highest staged reward they reached."""
     counts = dict.fromkeys(names, 0)
     for r in episodes:
         if r.success:
             continue
         if not r.reward_trace:
-            raise ValueError(f"episode {r.seed} has no reward trace to read its furthest reward.")
-        highest = max(r.reward_trace)
-        if highest not in range(len(names)):
             raise ValueError(
-                f"episode {r.seed} reached reward {highest}, not one of the staged levels "
-                f"0..{len(names) - 1} ({list(names)})."
+                f"{task} episode {r.seed} has no reward_trace (the rollout's ('next', "
+                "'reward')) to read the highest reward it reached."
+            )
+        highest = max(r.reward_trace)
+        if not (float(highest).is_integer() and 0 <= highest < len(names)):
+            raise ValueError(
+                f"{task} episode {r.seed} reached reward {highest}, not one of the staged "
+                f"levels 0..{len(names) - 1} ({list(names)})."
             )
         counts[names[int(highest)]] += 1
     return counts
@@ -287,12 +292,12 @@ def _markdown(summary: dict) -> str:
     if tracked:
         lines += ["", "## Arm tracking error by stage", ""]
         lines += _tracking_table(methods, tracked)
-    failed = [
+    staged = [
         n for n in rows if any("failures_by_reward" in t for t in methods[n]["per_task"].values())
     ]
-    if failed:
-        lines += ["", "## Failed episodes by the furthest reward reached", ""]
-        lines += _failures_table(methods, failed)
+    if staged:
+        lines += ["", "## Failed episodes by the highest reward reached", ""]
+        lines += _failures_table(methods, staged)
     return "\n".join(lines) + "\n"
 
 
@@ -321,8 +326,8 @@ def _failures_table(methods: dict, names: list[str]) -> list[str]:
             lines.append("| " + " | ".join(cells) + " |")
         lines.append("")
     return lines + [
-        "Failed episodes counted by the highest reward they reached (the task's staged "
-        "reward): the stage where each failure stopped.",
+        "Failed episodes counted by the highest staged reward they reached (not the one they "
+        "ended with).",
     ]
 
 

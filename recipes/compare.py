@@ -25,7 +25,7 @@ from omegaconf import OmegaConf
 
 from autospeed_rl.config import load_config
 from autospeed_rl.eval import evaluate_checkpoint, evaluate_expert
-from autospeed_rl.makers import env_class, episode_probes, make_demonstrations
+from autospeed_rl.makers import env_class, episode_probes, make_demonstrations, reward_levels
 from autospeed_rl.report import demonstration_stage_speed, write_report
 
 # ---- config ----------------------------------------------------------------------------
@@ -61,6 +61,7 @@ if expert is not None:
 
 # ---- report ------------------------------------------------------------------------------
 config = OmegaConf.to_container(cfg, resolve=True)
-reward_levels = getattr(env_class(cfg), "reward_levels", None)  # a staged reward's (ALOHA)
-write_report(out_dir, config, results, demonstrations=demonstrations, reward_levels=reward_levels)
+write_report(
+    out_dir, config, results, demonstrations=demonstrations, reward_levels=reward_levels(cfg)
+)
 print((out_dir / "report.md").read_text())

@@ -11,7 +11,7 @@ from pathlib import Path
 
 from autospeed_rl.config import load_config
 from autospeed_rl.eval import evaluate_checkpoint
-from autospeed_rl.makers import env_class
+from autospeed_rl.makers import reward_levels
 from autospeed_rl.report import method_summary
 
 # ---- config ----------------------------------------------------------------------------
@@ -24,8 +24,7 @@ try:
     results = evaluate_checkpoint(cfg, run_dir / "checkpoint.pt", progress=cfg.progress)
 except ValueError as error:  # an incomplete run, or another horizon
     raise SystemExit(str(error)) from None
-reward_levels = getattr(env_class(cfg), "reward_levels", None)  # a staged reward's (ALOHA)
-summary = method_summary(results, reward_levels=reward_levels)
+summary = method_summary(results, reward_levels=reward_levels(cfg))
 (run_dir / "eval.json").write_text(json.dumps(summary, indent=2))
 print(
     f"{method}: SR {summary['sr']:.2f} {summary['sr_ci']}, Len {summary['len']:.1f} "

@@ -337,14 +337,17 @@ def test_a_lifted_insertion_grasp_closes_its_fingers_clear_of_the_table():
     assert heights[0.01] - heights[0.0] == pytest.approx(0.01, abs=2e-3)
 
 
-def test_the_reference_expert_grasps_as_the_collection_does():
+def test_the_reference_expert_grasps_as_the_collection_did():
     from autospeed_rl.eval import _make_player
 
-    config = ROOT / "recipes" / "configs" / "aloha_insertion.yaml"
-    for lift in (0.0, 0.01):
-        cfg = make_config(config, [f"data.grasp_lift={lift}"])
-        policy_for, _ = _make_player(cfg, ("expert",))
-        assert policy_for("insertion")._settings.grasp_lift == lift
+    cfg = make_config(ROOT / "recipes" / "configs" / "aloha_insertion.yaml", [])
+    lifted = {"settings": AlohaDemoSettings(("insertion",), grasp_lift=0.01).to_dict()}
+    # ACT's grasps: recorded as no grasp_lift at all, as before it existed (and imported data)
+    act = {"settings": AlohaDemoSettings(("insertion",)).to_dict()}
+    assert "grasp_lift" not in act["settings"]
+    for meta, lift in ((lifted, 0.01), (act, 0.0), ({}, 0.0)):
+        policy_for, _ = _make_player(cfg, meta, ("expert",))
+        assert policy_for("insertion").settings.grasp_lift == lift
 
 
 @pytest.mark.slow
@@ -428,6 +431,8 @@ def test_settings_from_config():
     cfg = make_config(ROOT / "recipes/configs/aloha_insertion.yaml", overrides)
     settings = AlohaDemoSettings.from_config(cfg)
     assert settings == AlohaDemoSettings(("insertion",), 4, "human", 0.2, seed=5, max_steps=450)
+    lifted = make_config(ROOT / "recipes/configs/aloha_insertion.yaml", ["data.grasp_lift=0.01"])
+    assert AlohaDemoSettings.from_config(lifted).grasp_lift == 0.01
 
 
 def test_bad_inputs():

@@ -204,7 +204,7 @@ def test_aloha_compare_with_act_and_the_high_gain_evaluation(tmp_path):
         fails = method["per_task"]["transfer_cube"]["failures_by_reward"]
         assert list(fails) == list(REWARD_LEVELS["transfer_cube"]), name
         assert sum(fails.values()) == round(method["episodes"] * (1 - method["sr"])), name
-    assert "## Failed episodes by the furthest reward reached" in report
+    assert "## Failed episodes by the highest reward reached" in report
     state = torch.load(tmp_path / "autospeed" / "checkpoint.pt", weights_only=True)
     assert state["config"]["model"]["head"] == "act" and state["step"] == 4
     meta = json.loads((tmp_path / "data" / "meta.json").read_text())

@@ -157,7 +157,7 @@ def test_failures_are_counted_by_the_highest_staged_reward_they_reached(tmp_path
         "autospeed": {"none": 2, "touched": 1, "lifted": 0, "done": 0},
         "expert": {"none": 0, "touched": 0, "lifted": 0, "done": 0},
     }
-    table = (tmp_path / "report.md").read_text().split("## Failed episodes by the furthest")[1]
+    table = (tmp_path / "report.md").read_text().split("## Failed episodes by the highest")[1]
     rows = [line for line in table.splitlines() if line.startswith("| ")]
     assert rows == [
         "| t: method | none | touched | lifted | done |",
@@ -167,12 +167,13 @@ def test_failures_are_counted_by_the_highest_staged_reward_they_reached(tmp_path
     ]
     # without levels (a dense reward) there is no such table
     write_report(tmp_path, {}, results)
-    assert "furthest reward" not in (tmp_path / "report.md").read_text()
-    bad = {"vanilla": {"t": [rewarded(0, [0.0, 7.0])]}}
-    with pytest.raises(ValueError, match=r"reached reward 7.0, not one of the staged levels 0..3"):
-        write_report(tmp_path, {}, bad, reward_levels=levels)
+    assert "highest reward" not in (tmp_path / "report.md").read_text()
+    for reward in (7.0, 1.5, -1.0):
+        bad = {"vanilla": {"t": [rewarded(0, [reward])]}}
+        with pytest.raises(ValueError, match=rf"t episode 0 reached reward {reward}, not one of"):
+            write_report(tmp_path, {}, bad, reward_levels=levels)
     untraced = {"vanilla": {"t": [EpisodeResult(4, False, None, 3)]}}
-    with pytest.raises(ValueError, match="episode 4 has no reward trace"):
+    with pytest.raises(ValueError, match="t episode 4 has no reward_trace"):
         write_report(tmp_path, {}, untraced, reward_levels=levels)
 
 

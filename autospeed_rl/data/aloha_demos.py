@@ -18,10 +18,12 @@ the peg's offset from the socket's axis in the joint-space simulation, by at mos
 ``ALIGN_LIMIT`` per axis in all: an integral controller on the error that matters
 (``align_gain=0``: ACT's expert).
 
-The grasps can be raised (``grasp_lift``, m): ACT's insertion grasp closes the fingers 3 cm
-below the peg's and the socket's centres, which in the joint-space arm leaves the fingertips
-less than a millimetre above the table, so a policy that reaches a millimetre lower presses
-them on it and their friction keeps them from closing (the README has the measurement).
+The grasps can be raised (``grasp_lift``, m, at most ``MAX_GRASP_LIFT``): ACT's insertion
+grasp closes the fingers 3 cm below the peg's and the socket's centres, where in the
+joint-space arm the finger links stop about half a millimetre above where they touch the
+table; a policy that reaches a millimetre lower presses them on it, and the table's friction
+keeps them from closing (the README's Insertion section has the measurement). Transfer
+cube's grasp closes 1.5 cm below the cube's centre, 0.5 cm above its bottom.
 
 Pace models:
 
@@ -105,7 +107,8 @@ ALIGN_FROM_SEGMENT = 4
 #: and once the peg bears on the socket's rim or walls the offset stops answering to the
 #: target, so an unbounded integral would wind up.
 ALIGN_LIMIT = 0.01
-#: The most the grasps can be raised (m): insertion's would then close at the objects' centres.
+#: The most the grasps can be raised (m): insertion's would then close at the peg's and the
+#: socket's centres, transfer cube's 0.5 cm below the top of its 4 cm cube.
 MAX_GRASP_LIFT = 0.03
 
 #: Per task: the waypoint times (steps at full speed, ACT's) that bound the segments, and
@@ -178,8 +181,19 @@ class AlohaDemoSettings:
             )
 
     def to_dict(self) -> dict:
-        """The settings as recorded in meta.json."""
-        return camera_settings({**asdict(self), "tasks": list(self.tasks)})
+        """The settings as recorded in meta.json. ``grasp_lift`` is left out at ACT's grasps
+        (0), as the cameras are without cameras, so that a collection keeps the settings it
+        had before the grasps could be raised (and is reused, not collected again)."""
+        values = camera_settings({**asdict(self), "tasks": list(self.tasks)})
+        if not self.grasp_lift:
+            del values["grasp_lift"]
+        return values
+
+    @classmethod
+    def grasp_lift_of(cls, meta: dict) -> float:
+        """The ``grasp_lift`` a dataset's ``meta.json`` was collected with (ACT's grasps, 0,
+        for a collection that records none: collected before it existed, or imported)."""
+        return float((meta.get("settings") or {}).get("grasp_lift", cls.grasp_lift))
 
     @classmethod
     def from_config(cls, cfg) -> AlohaDemoSettings:
@@ -222,7 +236,7 @@ def _waypoints(
     objects: np.ndarray,
     start_left: np.ndarray,
     start_right: np.ndarray,
-    grasp_lift: float = 0.0,
+    grasp_lift: float,
 ):
     """Per arm, ``{time: [xyz (3), wxyz (4), gripper (1)]}`` (ACT's scripted waypoints, the
     grasps ``grasp_lift`` higher)."""
@@ -311,7 +325,7 @@ class ScriptedExpert:
         start_left: np.ndarray,
         start_right: np.ndarray,
         paces: np.ndarray,
-        grasp_lift: float = 0.0,
+        grasp_lift: float = AlohaDemoSettings.grasp_lift,
     ) -> None:
         bounds, self.contact = SCHEDULES[task]
         self.left, self.right = _waypoints(task, objects, start_left, start_right, grasp_lift)
@@ -462,7 +476,8 @@ class AlohaExpertPolicy:
         align_gain: insertion's alignment (:class:`AlohaDemoSettings`). Defaults to the
             collector's.
         grasp_lift: how far above ACT's the grasps close (:class:`AlohaDemoSettings`; the
-            collection's, for the reference row of a policy trained on it). Defaults to 0.
+            collection's, for the reference row of a policy trained on it). Defaults to
+            ACT's grasps.
 
     Examples:
         >>> from torchrl.envs import InitTracker, TransformedEnv
@@ -483,8 +498,8 @@ class AlohaExpertPolicy:
         if task not in ALOHA_TASKS:
             raise ValueError(f"unknown ALOHA task {task!r}; choose one of {ALOHA_TASKS}.")
         self.task = task
-        # the collector's settings check both values
-        self._settings = AlohaDemoSettings((task,), align_gain=align_gain, grasp_lift=grasp_lift)
+        #: the collector's settings of this expert (which check both values)
+        self.settings = AlohaDemoSettings((task,), align_gain=align_gain, grasp_lift=grasp_lift)
         self._paces = np.ones(len(SCHEDULES[task][1]))  # pace "none": ACT's schedule
         self._ee_model = _end_effector_physics(task)  # kept: loading the model costs more
         # the objects' free joints follow the 16 arm joints: 7 (cube) or 14 (peg, socket)
@@ -509,7 +524,7 @@ class AlohaExpertPolicy:
                 self.task,
                 objects[: self._object_width],
                 self._paces,
-                self._settings,
+                self.settings,
                 self._ee_model,
             )
         elif self._targets is None:
