@@ -43,7 +43,9 @@ model:
 
 autospeed:
   ratios: [1.0, 1.5, 2.0, 2.5, 3.0, 3.5, 4.0]   # the paper's [1x, 4x] ablation range
-  w: 0.0
+  # the cost's style constant: below 0 leans to faster candidates (the paper's w). At -2 every
+  # training seed ran faster than at 0 and kept at least as much success (README, Transfer Cube)
+  w: -2.0
   ratio_coef: 0.01       # the ratio loss reaches the decoder: at 1.0 it swamps ACT's L1 (see the note)
   error_space: action    # every ALOHA dim is an absolute joint target
   average: 0.0           # ACT is not generative: "select" throughout
