@@ -21,6 +21,9 @@ data:
   pace_min: 0.3          # contact segments run at a pace in [pace_min, contact_pace_max]
   contact_pace_max: 0.6
   free_pace_min: 0.7     # free motion at a pace in [free_pace_min, 1]
+  # the grasps 1 cm above ACT's: at ACT's the fingers close less than a millimetre above the
+  # table, and a policy a millimetre lower jams them on it (README, "Why Insertion fails")
+  grasp_lift: 0.01
   max_steps: 400
   oversample: 1
 
