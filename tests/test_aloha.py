@@ -430,9 +430,13 @@ def test_settings_from_config():
     overrides = ["data.num_demos=4", "data.pace_min=0.2", "data.max_steps=450", "seed=5"]
     cfg = make_config(ROOT / "recipes/configs/aloha_insertion.yaml", overrides)
     settings = AlohaDemoSettings.from_config(cfg)
-    assert settings == AlohaDemoSettings(("insertion",), 4, "human", 0.2, seed=5, max_steps=450)
-    lifted = make_config(ROOT / "recipes/configs/aloha_insertion.yaml", ["data.grasp_lift=0.01"])
-    assert AlohaDemoSettings.from_config(lifted).grasp_lift == 0.01
+    # the committed insertion config raises the grasps by 1 cm
+    expected = AlohaDemoSettings(
+        ("insertion",), 4, "human", 0.2, seed=5, max_steps=450, grasp_lift=0.01
+    )
+    assert settings == expected
+    lifted = make_config(ROOT / "recipes/configs/aloha_insertion.yaml", ["data.grasp_lift=0.02"])
+    assert AlohaDemoSettings.from_config(lifted).grasp_lift == 0.02
 
 
 def test_bad_inputs():
