@@ -182,8 +182,9 @@ class AlohaDemoSettings:
 
     def to_dict(self) -> dict:
         """The settings as recorded in meta.json. ``grasp_lift`` is left out at ACT's grasps
-        (0), as the cameras are without cameras, so that a collection keeps the settings it
-        had before the grasps could be raised (and is reused, not collected again)."""
+        (0), as :func:`camera_settings` leaves out the camera keys of a state-only
+        collection, so that a collection keeps the settings it had before the grasps could
+        be raised (and is reused, not collected again)."""
         values = camera_settings({**asdict(self), "tasks": list(self.tasks)})
         if not self.grasp_lift:
             del values["grasp_lift"]

@@ -31,6 +31,8 @@ __all__ = [
 #: The two bimanual tasks of ACT's simulation benchmark.
 ALOHA_TASKS = ("transfer_cube", "insertion")
 #: What each value of a task's staged reward (gym_aloha's ``get_reward``) means, 0 to 4.
+#: Transfer cube: 3 is the left gripper touching the cube, 4 the left holding it off the
+#: table; insertion: 3 is the peg touching the socket in the air, 4 the peg touching the pin.
 REWARD_LEVELS = {
     "transfer_cube": ("none", "right touches", "lifted", "left touches", "transferred"),
     "insertion": ("none", "both touch", "both lifted", "peg touches socket", "inserted"),
@@ -129,9 +131,7 @@ class AlohaEnv(CameraObservations, EnvBase):
       faster than its demonstrations.
 
     - ``("next", "reward")`` ``[1]``: ACT's staged reward in ``{0, ..., 4}`` (gym_aloha's
-      ``get_reward``; transfer cube: 1 right gripper touches the cube, 2 lifted, 3 left
-      touches it, 4 left holds it off the table; insertion: 1 both grippers touch peg and
-      socket, 2 both lifted, 3 peg touches socket in the air, 4 peg touches the pin).
+      ``get_reward``; what each value means per task: :data:`REWARD_LEVELS`).
     - ``"success"`` ``[1]``: reward 4. It is an observation, not a done key; the episode
       terminates on success when ``end_on_success`` and is truncated after ``max_steps``.
     - ``"task"`` ``[1]`` (long): ``task_id``.
