@@ -342,10 +342,10 @@ def test_the_reference_expert_grasps_as_the_collection_did():
 
     cfg = make_config(ROOT / "recipes" / "configs" / "aloha_insertion.yaml", [])
     lifted = {"settings": AlohaDemoSettings(("insertion",), grasp_lift=0.01).to_dict()}
-    # ACT's grasps: recorded as no grasp_lift at all, as before it existed (and imported data)
     act = {"settings": AlohaDemoSettings(("insertion",)).to_dict()}
-    assert "grasp_lift" not in act["settings"]
-    for meta, lift in ((lifted, 0.01), (act, 0.0), ({}, 0.0)):
+    # a collection written before grasp_lift existed records none (imported data no settings)
+    older = {"settings": {k: v for k, v in act["settings"].items() if k != "grasp_lift"}}
+    for meta, lift in ((lifted, 0.01), (act, 0.0), (older, 0.0), ({}, 0.0)):
         policy_for, _ = _make_player(cfg, meta, ("expert",))
         assert policy_for("insertion").settings.grasp_lift == lift
 

@@ -103,6 +103,31 @@ def test_a_collection_reuses_warns_or_refuses(tmp_path):
         reuse_collection(tmp_path / "notes", "metaworld", settings)
 
 
+def test_a_setting_added_since_a_collection_is_read_at_its_unrecorded_value(tmp_path):
+    rows, meta = demonstrations()
+    settings = {"tasks": ["insertion"], "num_demos": 2}  # recorded before "lift" existed
+    folder = tmp_path / "data"
+    write_demonstrations(rows, {**meta, "source": "aloha", "settings": settings}, folder)
+    unrecorded = {"lift": 0.0, "cameras": []}  # "cameras": not a key of these settings
+    assert reuse_collection(folder, "aloha", {**settings, "lift": 0.0}, unrecorded=unrecorded)
+    with pytest.warns(UserWarning, match=r"lift 0.0 -> 0.01"):
+        assert not reuse_collection(
+            folder, "aloha", {**settings, "lift": 0.01}, unrecorded=unrecorded
+        )
+    # without the value a collection lacking the setting is one of other settings
+    with pytest.warns(UserWarning, match=r"lift None -> 0.0"):
+        assert not reuse_collection(folder, "aloha", {**settings, "lift": 0.0})
+    # a recorded value is compared as it is, whatever the unrecorded one
+    recorded = tmp_path / "recorded"
+    write_demonstrations(
+        rows, {**meta, "source": "aloha", "settings": {**settings, "lift": 0.02}}, recorded
+    )
+    with pytest.warns(UserWarning, match=r"lift 0.02 -> 0.0"):
+        assert not reuse_collection(
+            recorded, "aloha", {**settings, "lift": 0.0}, unrecorded=unrecorded
+        )
+
+
 def test_the_collector_refuses_imported_data_before_collecting(tmp_path):
     pytest.importorskip("metaworld")
     from autospeed_rl.data import DemoSettings, collect_metaworld

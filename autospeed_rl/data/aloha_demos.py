@@ -51,6 +51,7 @@ from __future__ import annotations
 import contextlib
 import math
 from dataclasses import asdict, dataclass
+from typing import ClassVar
 from pathlib import Path
 
 import numpy as np
@@ -154,6 +155,10 @@ class AlohaDemoSettings:
     align_gain: float = 0.05
     grasp_lift: float = 0.0
 
+    #: What a collection that does not record a setting was made with (it was written
+    #: before the setting existed): ACT's open-loop insertion expert and ACT's grasps.
+    UNRECORDED: ClassVar[dict] = {"align_gain": 0.0, "grasp_lift": 0.0}
+
     def __post_init__(self) -> None:
         check_cameras(self.cameras, self.image_size, self.render_quality)
         unknown = [task for task in self.tasks if task not in ALOHA_TASKS]
@@ -181,20 +186,15 @@ class AlohaDemoSettings:
             )
 
     def to_dict(self) -> dict:
-        """The settings as recorded in meta.json. ``grasp_lift`` is left out at ACT's grasps
-        (0), as :func:`camera_settings` leaves out the camera keys of a state-only
-        collection, so that a collection keeps the settings it had before the grasps could
-        be raised (and is reused, not collected again)."""
-        values = camera_settings({**asdict(self), "tasks": list(self.tasks)})
-        if not self.grasp_lift:
-            del values["grasp_lift"]
-        return values
+        """The settings as recorded in meta.json (a collection written before a setting
+        existed lacks it: :attr:`UNRECORDED`)."""
+        return camera_settings({**asdict(self), "tasks": list(self.tasks)})
 
     @classmethod
     def grasp_lift_of(cls, meta: dict) -> float:
         """The ``grasp_lift`` a dataset's ``meta.json`` was collected with (ACT's grasps, 0,
         for a collection that records none: collected before it existed, or imported)."""
-        return float((meta.get("settings") or {}).get("grasp_lift", cls.grasp_lift))
+        return float({**cls.UNRECORDED, **(meta.get("settings") or {})}["grasp_lift"])
 
     @classmethod
     def from_config(cls, cfg) -> AlohaDemoSettings:
@@ -626,7 +626,7 @@ def collect_aloha(
     """
     out_dir = Path(out_dir)
     with folder_lock(out_dir, "an ALOHA collection"):  # from the check to the write
-        if reuse_collection(out_dir, "aloha", settings.to_dict()):
+        if reuse_collection(out_dir, "aloha", settings.to_dict(), unrecorded=settings.UNRECORDED):
             return out_dir
 
         @contextlib.contextmanager

@@ -219,12 +219,17 @@ def staged(
         raise
 
 
-def reuse_collection(out_dir: str | Path, source: str, settings: dict) -> bool:
+def reuse_collection(
+    out_dir: str | Path, source: str, settings: dict, *, unrecorded: dict | None = None
+) -> bool:
     """Whether ``out_dir`` already holds the ``source`` collection of these ``settings``.
 
     An absent or empty folder: False. A folder of another source (imported data, say) is
     refused, as is one that is not a demonstrations folder; a collection of other
     settings is to be replaced, and the warning names the settings that differ.
+    ``unrecorded`` maps a setting that a collection may not record (one added after it was
+    written) to the value such a collection was made with: where the recorded settings lack
+    a key of ``settings``, they are read as holding that value.
     """
     check_target(out_dir)
     out_dir = Path(out_dir)
@@ -237,7 +242,9 @@ def reuse_collection(out_dir: str | Path, source: str, settings: dict) -> bool:
             "replace them. To train on them set data.source=imported; to collect, choose "
             "another data.dir."
         )
-    old = meta.get("settings") or {}
+    recorded = meta.get("settings") or {}
+    implied = {key: value for key, value in (unrecorded or {}).items() if key in settings}
+    old = {**implied, **recorded}
     if old == settings:
         return True
     changed = [
