@@ -43,8 +43,9 @@ model:
 
 autospeed:
   ratios: [1.0, 1.5, 2.0, 2.5, 3.0, 3.5, 4.0]   # the paper's [1x, 4x] ablation range
-  # the cost's style constant: below 0 leans to faster candidates (the paper's w). At -2 every
-  # training seed ran faster than at 0 and kept at least as much success (README, Transfer Cube)
+  # the cost's style constant: below 0 leans to faster candidates (the paper's w). -2 ran
+  # faster than 0 on every training seed measured, at about the same success under these
+  # gains and less under high gain (README, Transfer Cube: the held-out seed)
   w: -2.0
   ratio_coef: 0.01       # the ratio loss reaches the decoder: at 1.0 it swamps ACT's L1 (see the note)
   error_space: action    # every ALOHA dim is an absolute joint target
