@@ -348,6 +348,9 @@ def test_the_reference_expert_grasps_as_the_collection_did():
     for meta, lift in ((lifted, 0.01), (act, 0.0), (older, 0.0), ({}, 0.0)):
         policy_for, _ = _make_player(cfg, meta, ("expert",))
         assert policy_for("insertion").settings.grasp_lift == lift
+    # what older collections were made with is one value for every reader: not writable
+    with pytest.raises(TypeError, match="does not support item assignment"):
+        AlohaDemoSettings.UNRECORDED["grasp_lift"] = 0.01
 
 
 @pytest.mark.slow

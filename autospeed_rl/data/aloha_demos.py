@@ -50,8 +50,10 @@ from __future__ import annotations
 
 import contextlib
 import math
+from collections.abc import Mapping
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from types import MappingProxyType
 from typing import ClassVar
 
 import numpy as np
@@ -157,7 +159,9 @@ class AlohaDemoSettings:
 
     #: What a collection that does not record a setting was made with (it was written
     #: before the setting existed): ACT's open-loop insertion expert and ACT's grasps.
-    UNRECORDED: ClassVar[dict] = {"align_gain": 0.0, "grasp_lift": 0.0}
+    UNRECORDED: ClassVar[Mapping[str, float]] = MappingProxyType(
+        {"align_gain": 0.0, "grasp_lift": 0.0}
+    )
 
     def __post_init__(self) -> None:
         check_cameras(self.cameras, self.image_size, self.render_quality)

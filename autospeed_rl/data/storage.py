@@ -31,7 +31,7 @@ import math
 import shutil
 import tempfile
 import warnings
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -220,7 +220,7 @@ def staged(
 
 
 def reuse_collection(
-    out_dir: str | Path, source: str, settings: dict, *, unrecorded: dict | None = None
+    out_dir: str | Path, source: str, settings: dict, *, unrecorded: Mapping | None = None
 ) -> bool:
     """Whether ``out_dir`` already holds the ``source`` collection of these ``settings``.
 
