@@ -393,6 +393,11 @@ def evaluate_expert(
 Player = tuple[str, ...]
 
 
+def _sees_cameras(player: Player) -> bool:
+    """Whether the player reads the policy's cameras (the scripted experts read the state)."""
+    return player[0] == "checkpoint"
+
+
 def _evaluate_tasks(
     cfg: DictConfig, meta: dict, player: Player, label: str, *, progress: bool
 ) -> dict[str, list[EpisodeResult]]:
@@ -409,7 +414,8 @@ def _evaluate_tasks(
         policy_for, execution = _make_player(cfg, meta, player)
         return {
             task: _play(cfg, meta, policy_for, execution, task_id, eval_seeds(cfg, task_id),
-                        progress_bar=progress, description=f"eval {label} {task}")
+                        cameras=_sees_cameras(player), progress_bar=progress,
+                        description=f"eval {label} {task}")
             for task_id, task in enumerate(tasks)
         }  # fmt: skip
 
@@ -522,10 +528,13 @@ def _play(
     execution: Callable[[], object] | None,
     task_id: int,
     seeds: Sequence[int],
+    *,
+    cameras: bool,
     **options,
 ) -> list[EpisodeResult]:
-    """Task ``task_id``'s episodes on ``seeds`` in a fresh env (and execution transform)."""
-    env, probes = make_eval_env(cfg, meta, task_id)
+    """Task ``task_id``'s episodes on ``seeds`` in a fresh env (and execution transform);
+    ``cameras=False`` (the scripted expert: it reads the state) renders none."""
+    env, probes = make_eval_env(cfg, meta, task_id, cameras=cameras)
     if execution is not None:
         env = TransformedEnv(env, execution())
     policy = policy_for(meta["tasks"][task_id])
@@ -540,7 +549,8 @@ def _play_block(
     torch.set_num_threads(1)
     cfg = OmegaConf.create(config)
     policy_for, execution = _make_player(cfg, meta, player)
-    return _play(cfg, meta, policy_for, execution, task_id, seeds, progress_bar=False)
+    return _play(cfg, meta, policy_for, execution, task_id, seeds,
+                 cameras=_sees_cameras(player), progress_bar=False)  # fmt: skip
 
 
 @contextlib.contextmanager

@@ -307,17 +307,22 @@ def env_class(cfg: DictConfig) -> type[EnvBase]:
     raise ValueError(f"env.name must be one of {ENVS}, got {cfg.env.name!r}.")
 
 
-def make_eval_env(cfg: DictConfig, meta: dict, task_id: int) -> tuple[EnvBase, dict]:
+def make_eval_env(
+    cfg: DictConfig, meta: dict, task_id: int, *, cameras: bool = True
+) -> tuple[EnvBase, dict]:
     """The simulator of ``env.name`` for task ``task_id`` of ``meta``, and its probes
     (:func:`episode_probes`).
 
     The env must run at the data's rate and observe what the data recorded: a policy trained
     on 2x-oversampled demonstrations, say, would otherwise move at half speed, so a mismatch
-    is an error rather than a quietly wrong evaluation.
+    is an error rather than a quietly wrong evaluation. ``cameras=False`` renders none of the
+    policy's cameras (:func:`camera_options`), for a player that reads only the state (the
+    scripted expert): a frame costs more than a simulator step.
     """
     cls, task = env_class(cfg), meta["tasks"][task_id]
     options = {"high_gain": cfg.env.high_gain} if cfg.env.name == "aloha" else {}
-    options.update(camera_options(cfg, meta))
+    if cameras:
+        options.update(camera_options(cfg, meta))
     env = cls(task, task_id=task_id, max_steps=cfg.eval.max_steps, **options)
     obs_dim = env.observation_spec["observation"].shape[-1]
     if obs_dim != meta["obs_dim"] or cls.fps != meta["fps"]:

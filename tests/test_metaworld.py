@@ -328,6 +328,35 @@ def test_the_expert_reference_runs_the_evaluation_seeds_at_full_speed():
     assert evaluate_expert(no_simulator, meta, progress=False) is None
 
 
+def test_a_pixel_policy_sees_its_cameras_and_the_expert_renders_none(monkeypatch):
+    import autospeed_rl.eval as evaluation
+    from autospeed_rl.config import make_config
+    from autospeed_rl.eval import evaluate_expert
+
+    config = (
+        Path(__file__).resolve().parents[1] / "recipes" / "configs" / "metaworld_pixels_cpu.yaml"
+    )
+    cfg = make_config(config, ["eval.episodes=1", "eval.max_steps=5"])
+    meta = {"tasks": ["reach-v3"], "obs_dim": 39, "fps": 80, "render_quality": "fast",
+            "cameras": {"corner2": [12, 16]}}  # fmt: skip
+    env, _ = make_eval_env(cfg, meta, 0)
+    assert env.reset()["pixels", "corner2"].shape == (3, 12, 16)
+    env, _ = make_eval_env(cfg, meta, 0, cameras=False)
+    assert "pixels" not in env.reset().keys()
+
+    observed = []  # what the expert's episodes observed, read from the real env
+
+    def make_env(*args, **kwargs):
+        env, probes = make_eval_env(*args, **kwargs)
+        observed.append(set(env.reset().keys()))
+        return env, probes
+
+    monkeypatch.setattr(evaluation, "make_eval_env", make_env)
+    results = evaluate_expert(cfg, meta, progress=False)
+    assert len(results["reach-v3"]) == 1
+    assert observed and all("pixels" not in keys and "observation" in keys for keys in observed)
+
+
 def test_the_human_gripper_lags_the_expert_at_the_pace(tmp_path):
     from autospeed_rl.data.metaworld_demos import ScriptedExpert
 
