@@ -22,7 +22,11 @@ from omegaconf.errors import OmegaConfBaseException
 from autospeed_rl.envs.cameras import RENDER_QUALITIES
 from autospeed_rl.errors import ERROR_SPACES
 from autospeed_rl.modules.factory import HEADS
-from autospeed_rl.modules.image_encoders import BATCH_NORMS, IMAGE_ENCODERS, ResNet18
+from autospeed_rl.modules.image_encoders import (
+    BATCH_NORMS,
+    IMAGE_ENCODERS,
+    check_backbone_options,
+)
 from autospeed_rl.modules.ratio_head import RATIO_RULES
 from autospeed_rl.spec import DEFAULT_HORIZON, DEFAULT_RATIOS
 
@@ -268,18 +272,13 @@ def check_config(cfg: DictConfig) -> None:
     image = cfg.model.image
     if image.shift < 0:
         raise ValueError(f"model.image.shift must be >= 0 pixels, got {image.shift}.")
-    if image.features is not None and image.features < 1:
-        raise ValueError(f"model.image.features must be >= 1 or null, got {image.features}.")
-    if image.encoder == "resnet18" and image.features not in (None, ResNet18.out_features):
+    try:
+        check_backbone_options(image.encoder, image.features, image.batch_norm)
+    except ValueError as error:
         raise ValueError(
-            f"model.image.features={image.features}: resnet18 gives {ResNet18.out_features} "
-            "features per camera (null or 512)."
-        )
-    if image.encoder == "conv" and image.batch_norm != "train":
-        raise ValueError(
-            f"model.image.batch_norm={image.batch_norm!r} is resnet18's; the conv encoder has no "
-            "batch norm."
-        )
+            f"model.image.encoder={image.encoder!r}, features={image.features} and batch_norm="
+            f"{image.batch_norm!r}: {error}"
+        ) from None
     if not cfg.data.cameras and (
         cfg.data.image_size is not None or cfg.data.render_quality != "full"
     ):

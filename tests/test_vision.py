@@ -324,6 +324,10 @@ def test_camera_encoder_refuses_bad_images():
         CameraEncoder({"a": (8, 8)}, backbone="resnet18", features=64)
     with pytest.raises(ValueError, match="the conv backbone has no batch norm"):
         CameraEncoder({"a": (8, 8)}, batch_norm="frozen")
+    with pytest.raises(ValueError, match="batch_norm must be one of"):
+        CameraEncoder({"a": (8, 8)}, backbone="resnet18", batch_norm="eval")
+    with pytest.raises(ValueError, match="features must be an integer >= 1 or None, got 0"):
+        CameraEncoder({"a": (8, 8)}, features=0)
 
 
 @pytest.mark.parametrize("head", ["mlp", "flow", "act"])

@@ -33,6 +33,7 @@ __all__ = [
     "ConvNet",
     "FrozenBatchNorm2d",
     "ResNet18",
+    "check_backbone_options",
     "image_stats",
     "load_backbone_weights",
     "random_shift",
@@ -44,6 +45,26 @@ IMAGE_ENCODERS = ("conv", "resnet18")
 BATCH_NORMS = ("train", "frozen")
 #: ``(loc, scale)`` per channel of the images torchvision's ImageNet weights were trained on.
 IMAGENET_STATS = ((0.485, 0.456, 0.406), (0.229, 0.224, 0.225))
+
+
+def check_backbone_options(backbone: str, features: int | None, batch_norm: str) -> None:
+    """Refuses a backbone, feature size and batch norm of :class:`CameraEncoder` that do not
+    go together, naming them (the recipes' config check reuses it before anything runs)."""
+    if backbone not in IMAGE_ENCODERS:
+        raise ValueError(f"backbone must be one of {IMAGE_ENCODERS}, got {backbone!r}.")
+    if batch_norm not in BATCH_NORMS:
+        raise ValueError(f"batch_norm must be one of {BATCH_NORMS}, got {batch_norm!r}.")
+    if features is not None and not (int(features) == features and features >= 1):
+        raise ValueError(f"features must be an integer >= 1 or None, got {features}.")
+    if backbone == "conv" and batch_norm != "train":
+        raise ValueError(
+            f"batch_norm={batch_norm!r} is ResNet-18's; the conv backbone has no batch norm."
+        )
+    if backbone == "resnet18" and features not in (None, ResNet18.out_features):
+        raise ValueError(
+            f"features={features}: ResNet-18 gives {ResNet18.out_features} per camera (None "
+            f"or {ResNet18.out_features})."
+        )
 
 
 def random_shift(
@@ -342,24 +363,15 @@ class CameraEncoder(nn.Module):
         super().__init__()
         if not cameras:
             raise ValueError("cameras must name at least one camera.")
-        if backbone not in IMAGE_ENCODERS:
-            raise ValueError(f"backbone must be one of {IMAGE_ENCODERS}, got {backbone!r}.")
+        check_backbone_options(backbone, features, batch_norm)
         if int(shift) != shift or shift < 0:
             raise ValueError(f"shift must be an integer >= 0, got {shift}.")
-        if backbone == "conv" and batch_norm != "train":
-            raise ValueError(
-                f"batch_norm={batch_norm!r} is ResNet-18's; the conv backbone has no batch norm."
-            )
         self.sizes = {name: tuple(int(s) for s in size) for name, size in cameras.items()}
         self.cameras, self.shift = list(self.sizes), int(shift)
         if backbone == "conv":
             self.backbone = ConvNet() if features is None else ConvNet(features)
         else:
             self.backbone = ResNet18(batch_norm=batch_norm)
-            if features not in (None, ResNet18.out_features):
-                raise ValueError(
-                    f"features={features}: ResNet-18 gives {ResNet18.out_features} per camera."
-                )
         self.out_features = len(self.cameras) * self.backbone.out_features
         stats = dict(stats or {})
         unknown = sorted(set(stats) - set(self.cameras))
