@@ -488,6 +488,23 @@ def test_frames_round_trip_through_lerobot_video_and_train(tmp_path):
     )
     info = json.loads((exported / "meta/info.json").read_text())
     assert info["features"]["observation.images.top"]["shape"] == [32, 32, 3]
+    # LeRobot's stats: per channel of frames in [0, 1], [3, 1, 1]; the index columns too
+    stats = json.loads((exported / "meta/stats.json").read_text())
+    scaled = frames.astype(np.float64) / 255.0
+    for name, reference in (
+        ("mean", scaled.mean((0, 2, 3))),
+        ("std", scaled.std((0, 2, 3))),
+        ("min", scaled.min((0, 2, 3))),
+        ("max", scaled.max((0, 2, 3))),
+    ):
+        value = np.asarray(stats["observation.images.top"][name])
+        assert value.shape == (3, 1, 1), name
+        np.testing.assert_allclose(value.ravel(), reference, rtol=0, atol=1e-9, err_msg=name)
+    assert stats["observation.images.top"]["count"] == [len(frames)]
+    assert stats["frame_index"]["max"] == [max(lengths) - 1]
+    assert stats["episode_index"]["mean"] == [np.mean(episode)]
+    assert stats["index"]["count"] == [len(frames)]
+    np.testing.assert_allclose(stats["action"]["std"], action.std(0), rtol=1e-6)
     assert info["features"]["observation.images.top"]["info"]["video.codec"] == "av1"
     assert len(list((exported / "videos").rglob("file-*.mp4"))) == 2
     imported = import_lerobot(

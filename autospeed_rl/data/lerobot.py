@@ -241,8 +241,9 @@ def export_lerobot(
     }
     cameras = meta.get("cameras", {})
     options = dict(VIDEO_OPTIONS if video_options is None else video_options)
+    camera_stats = {camera: _ChannelStats() for camera in cameras}
     with staged(dst, replaceable=is_lerobot_dataset, sources=[data_dir]) as staging:
-        episode_rows = []
+        episode_rows, index_columns = [], {}
         for file_index, first in enumerate(range(0, len(starts), episodes_per_file)):
             chosen = range(first, min(first + episodes_per_file, len(starts)))
             index = np.concatenate([np.arange(starts[e], ends[e]) for e in chosen])
@@ -252,19 +253,27 @@ def export_lerobot(
                 )
                 video.parent.mkdir(parents=True, exist_ok=True)
                 frames = rows[PIXELS_KEY, camera]  # memory-mapped: read an episode at a time
-                episode_frames = (frames[int(starts[e]) : int(ends[e])].numpy() for e in chosen)
+                episode_frames = (
+                    camera_stats[camera].update(frames[int(starts[e]) : int(ends[e])].numpy())
+                    for e in chosen
+                )
                 write_video(video, episode_frames, fps, codec=video_codec, options=options)
             frame = np.concatenate([np.arange(ends[e] - starts[e]) for e in chosen])
             episode = np.concatenate([np.full(ends[e] - starts[e], e) for e in chosen])
+            columns = {
+                "timestamp": (frame / fps).astype(np.float32),
+                "frame_index": frame,
+                "episode_index": episode,
+                "index": index,
+                "task_index": arrays["task_index"][index],
+            }
+            for name, values in columns.items():
+                index_columns.setdefault(name, []).append(values)
             table = pa.table(
                 {
                     "observation.state": _list_array(arrays["observation.state"][index]),
                     "action": _list_array(arrays["action"][index]),
-                    "timestamp": pa.array(frame / fps, pa.float32()),
-                    "frame_index": pa.array(frame, pa.int64()),
-                    "episode_index": pa.array(episode, pa.int64()),
-                    "index": pa.array(index, pa.int64()),
-                    "task_index": pa.array(arrays["task_index"][index], pa.int64()),
+                    **{name: pa.array(values) for name, values in columns.items()},
                 }
             )
             path = staging / f"data/chunk-000/file-{file_index:03d}.parquet"
@@ -338,21 +347,61 @@ def export_lerobot(
             "features": features,
         }
         (staging / "meta/info.json").write_text(json.dumps(info, indent=2))
-        stats = {
-            name: {
-                "min": values.min(0).tolist(),
-                "max": values.max(0).tolist(),
-                "mean": values.mean(0).tolist(),
-                "std": values.std(0).tolist(),
-                "count": [len(values)],
-            }
-            for name, values in (
-                ("observation.state", arrays["observation.state"]),
-                ("action", arrays["action"]),
-            )
+        # LeRobot's meta/stats.json: per dim for the vectors and the index columns, per
+        # channel ([3, 1, 1], of frames scaled to [0, 1]) for the cameras, whose normalisation
+        # a LeRobot policy reads from there
+        vectors = {
+            "observation.state": arrays["observation.state"],
+            "action": arrays["action"],
+            **{name: np.concatenate(parts)[:, None] for name, parts in index_columns.items()},
         }
+        stats = {name: _vector_stats(values) for name, values in vectors.items()}
+        for camera, accumulated in camera_stats.items():
+            stats[f"{_CAMERA_PREFIX}{camera}"] = accumulated.result()
         (staging / "meta/stats.json").write_text(json.dumps(stats, indent=2))
     return dst
+
+
+def _vector_stats(values: np.ndarray) -> dict[str, list]:
+    """LeRobot's statistics of a feature ``[N, d]``, per dim (``std`` without Bessel's
+    correction, as LeRobot's)."""
+    values = values.astype(np.float64)
+    return {
+        "min": values.min(0).tolist(),
+        "max": values.max(0).tolist(),
+        "mean": values.mean(0).tolist(),
+        "std": values.std(0).tolist(),
+        "count": [len(values)],
+    }
+
+
+class _ChannelStats:
+    """LeRobot's statistics of a camera, per channel over every pixel of every frame, of
+    frames scaled to ``[0, 1]``, each ``[3, 1, 1]``; gathered an episode at a time."""
+
+    def __init__(self) -> None:
+        self.frames, self.pixels = 0, 0
+        self.sum, self.sum_of_squares = np.zeros(3), np.zeros(3)
+        self.min, self.max = np.full(3, np.inf), np.full(3, -np.inf)
+
+    def update(self, frames: np.ndarray) -> np.ndarray:
+        """Adds uint8 frames ``[L, 3, h, w]``; returns them (to pass on to the encoder)."""
+        channels = frames.transpose(1, 0, 2, 3).reshape(3, -1).astype(np.float64) / 255.0
+        self.frames += len(frames)
+        self.pixels += channels.shape[1]
+        self.sum += channels.sum(1)
+        self.sum_of_squares += np.square(channels).sum(1)
+        self.min = np.minimum(self.min, channels.min(1))
+        self.max = np.maximum(self.max, channels.max(1))
+        return frames
+
+    def result(self) -> dict[str, list]:
+        mean = self.sum / self.pixels
+        std = np.sqrt(np.maximum(self.sum_of_squares / self.pixels - mean**2, 0.0))
+        values = {"min": self.min, "max": self.max, "mean": mean, "std": std}
+        return {name: v.reshape(3, 1, 1).tolist() for name, v in values.items()} | {
+            "count": [self.frames]
+        }
 
 
 _V3_VIDEO_PATH = "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4"
