@@ -404,8 +404,10 @@ def _table(methods: dict, pairs: dict, suffix: str) -> list[str]:
             asked = methods[name].get("head_ratio_by_stage")
             lines += [
                 "",
-                f"{_label(name.removesuffix(suffix))}'s executed ratio (relative to the "
-                f"demonstrations): {stage['free']:.2f} in free motion, {stage['contact']:.2f} "
+                f"{_label(name.removesuffix(suffix))}'s executed ratio (the rate of NTA's "
+                "progress clock against the demonstrations; with absolute actions it aligns "
+                "the chunks, and the hand speeds are how fast the robot moved): "
+                f"{stage['free']:.2f} in free motion, {stage['contact']:.2f} "
                 "near contact"
                 + (
                     f" (its ratio head asked for {asked['free']:.2f} and {asked['contact']:.2f})."
