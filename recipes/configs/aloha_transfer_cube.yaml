@@ -1,7 +1,7 @@
 # ALOHA Transfer Cube (state observations): ACT trained on 50 human-paced scripted
 # demonstrations, vanilla (ACT's temporal ensembling) against AutoSpeed (NTA), both evaluated
-# again under the high-gain controller. The small ACT below trains on 2 CPU cores in about
-# half an hour for both methods; the paper's size is
+# again under the high-gain controller. The small ACT below trains on one CPU core in about
+# 40 minutes (vanilla) and an hour (AutoSpeed); the paper's size is
 #   model.horizon=100 model.act.hidden_dim=256 model.act.nheads=8
 #   model.act.num_encoder_layers=4 model.act.num_decoder_layers=7
 seed: 0
@@ -53,7 +53,10 @@ autospeed:
   follow: 0.0
 
 train:
-  steps: 3000
+  # 3000 steps left AutoSpeed short of vanilla's success at the default gains, and vanilla
+  # faster than its demonstrations; at 6000 both methods' ACT fits them closer (README,
+  # Transfer Cube: the table of both lengths)
+  steps: 6000
   batch_size: 64
   lr: 3.0e-4
   log_every: 100
