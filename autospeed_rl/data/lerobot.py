@@ -252,11 +252,8 @@ def export_lerobot(
                     f"videos/{_CAMERA_PREFIX}{camera}/chunk-000/file-{file_index:03d}.mp4"
                 )
                 video.parent.mkdir(parents=True, exist_ok=True)
-                frames = rows[PIXELS_KEY, camera]  # memory-mapped: read an episode at a time
-                episode_frames = (
-                    camera_stats[camera].update(frames[int(starts[e]) : int(ends[e])].numpy())
-                    for e in chosen
-                )
+                frames = rows[PIXELS_KEY, camera]
+                episode_frames = _episode_frames(frames, starts, ends, chosen, camera_stats[camera])
                 write_video(video, episode_frames, fps, codec=video_codec, options=options)
             frame = np.concatenate([np.arange(ends[e] - starts[e]) for e in chosen])
             episode = np.concatenate([np.full(ends[e] - starts[e], e) for e in chosen])
@@ -375,6 +372,15 @@ def _vector_stats(values: np.ndarray) -> dict[str, list]:
     }
 
 
+def _episode_frames(frames, starts, ends, episodes, stats: _ChannelStats):
+    """Each episode's frames ``[L, 3, h, w]`` of a memory-mapped camera, read one episode at
+    a time and added to ``stats`` as they pass to the video encoder."""
+    for e in episodes:
+        episode = frames[int(starts[e]) : int(ends[e])].numpy()
+        stats.update(episode)
+        yield episode
+
+
 class _ChannelStats:
     """LeRobot's statistics of a camera, per channel over every pixel of every frame, of
     frames scaled to ``[0, 1]``, each ``[3, 1, 1]``; gathered an episode at a time."""
@@ -384,8 +390,8 @@ class _ChannelStats:
         self.sum, self.sum_of_squares = np.zeros(3), np.zeros(3)
         self.min, self.max = np.full(3, np.inf), np.full(3, -np.inf)
 
-    def update(self, frames: np.ndarray) -> np.ndarray:
-        """Adds uint8 frames ``[L, 3, h, w]``; returns them (to pass on to the encoder)."""
+    def update(self, frames: np.ndarray) -> None:
+        """Adds uint8 frames ``[L, 3, h, w]``."""
         channels = frames.transpose(1, 0, 2, 3).reshape(3, -1).astype(np.float64) / 255.0
         self.frames += len(frames)
         self.pixels += channels.shape[1]
@@ -393,7 +399,6 @@ class _ChannelStats:
         self.sum_of_squares += np.square(channels).sum(1)
         self.min = np.minimum(self.min, channels.min(1))
         self.max = np.maximum(self.max, channels.max(1))
-        return frames
 
     def result(self) -> dict[str, list]:
         mean = self.sum / self.pixels
