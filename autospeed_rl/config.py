@@ -22,11 +22,7 @@ from omegaconf.errors import OmegaConfBaseException
 from autospeed_rl.envs.cameras import RENDER_QUALITIES
 from autospeed_rl.errors import ERROR_SPACES
 from autospeed_rl.modules.factory import HEADS
-from autospeed_rl.modules.image_encoders import (
-    BATCH_NORMS,
-    IMAGE_ENCODERS,
-    check_backbone_options,
-)
+from autospeed_rl.modules.image_encoders import check_backbone_options
 from autospeed_rl.modules.ratio_head import RATIO_RULES
 from autospeed_rl.spec import DEFAULT_HORIZON, DEFAULT_RATIOS
 
@@ -234,9 +230,7 @@ _CHOICES = {
     "env.name": ENVS,
     "data.source": DATA_SOURCES,
     "model.head": POLICY_HEADS,
-    "model.image.encoder": IMAGE_ENCODERS,
     "model.image.normalize": ("dataset", "imagenet"),
-    "model.image.batch_norm": BATCH_NORMS,
     "data.render_quality": RENDER_QUALITIES,
     "autospeed.error_space": ERROR_SPACES,
     "execution.ratio_rule": RATIO_RULES,

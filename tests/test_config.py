@@ -72,7 +72,11 @@ def test_every_committed_config_loads_and_keeps_its_values(path):
         ("autospeed.ratio_cells=[128,0]", r"autospeed.ratio_cells must be sizes >= 1.*\[128, 0\]"),
         ("model.image.encoder=resnet18 model.image.features=64", "ResNet-18 gives 512 per camera"),
         ("model.image.batch_norm=frozen", "batch_norm='frozen' is ResNet-18's"),
-        ("model.image.batch_norm=none", "model.image.batch_norm must be one of"),
+        (
+            "model.image.batch_norm=none",
+            r"model.image.encoder=.*batch_norm='none': batch_norm must be one of",
+        ),
+        ("model.image.encoder=vit", r"model.image.encoder='vit'.*: backbone must be one of"),
         (
             "model.image.features=0",
             r"model.image.encoder='conv', features=0 .* features must be an integer >= 1",
