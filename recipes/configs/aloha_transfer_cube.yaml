@@ -42,7 +42,9 @@ model:
     kl_weight: 10.0
 
 autospeed:
-  ratios: [1.0, 1.5, 2.0, 2.5, 3.0, 3.5, 4.0]   # the paper's [1x, 4x] ablation range
+  # [1x, 3x]: with the paper's [1x, 4x] ablation range the 6000-step policies of two of three
+  # training seeds stalled after the lift at the set's top (README, Transfer Cube)
+  ratios: [1.0, 1.5, 2.0, 2.5, 3.0]
   # the cost's style constant: below 0 leans to faster candidates (the paper's w). -2 ran
   # faster than 0 on every training seed measured, at about the same success under these
   # gains and less under high gain (README, Transfer Cube: the held-out seed)
