@@ -14,11 +14,19 @@ selection) and each full method (M = 8 and its ratio head) against vanilla behav
 with none (issue floor: <= 1.15). ``--ratio-detach`` stops the ratio loss at the features, as
 the Meta-World configs do; ``--error-space unit`` compares the first three dims as deltas at
 unit speed, as they do.
+
+In the action space the same steps are also timed written in plain torch (the policy's and
+the ratio head's own layers called on tensors, the masked errors, the cost's arg-min over
+the feasible candidates, the selected candidate's MSE and the ratio head's cross-entropy; no
+TensorDict, no checks, no diagnostics): the ratio of those two is what the arithmetic alone
+costs, the floor any implementation of the loss could reach at these sizes.
 """
 
 import argparse
+import math
 
 import torch
+import torch.nn.functional as F
 from omegaconf import OmegaConf
 from tensordict import TensorDict
 from timing import interleaved_medians
@@ -32,6 +40,29 @@ from autospeed_rl.objectives import AutoSpeedLoss
 RATIOS = [0.8, 1.0, 1.2, 1.4, 1.6, 1.8, 2.0, 2.2]
 # the dims compared as deltas outside the action space: a Meta-World arm's xyz
 DELTA_DIMS = [0, 1, 2]
+
+
+def make_batch(ratios, args):
+    """A batch of ``args.batch`` rows and their candidates at ``ratios``."""
+    torch.manual_seed(1)
+    # As in a real batch, the rows close to their episode's end (a fifth: episodes of about
+    # 200 steps, the fastest candidate reaching 2.2 H ahead) pad their candidates' tails.
+    remaining = torch.randint(1, int(max(RATIOS) * args.horizon) + 1, (args.batch, 1))
+    valid_steps = (remaining / torch.tensor(ratios)).floor().clamp(max=args.horizon)
+    valid_steps = torch.where(torch.rand(args.batch, 1) < 0.2, valid_steps, args.horizon)
+    data = TensorDict(
+        {
+            "observation": torch.randn(args.batch, args.obs_dim),
+            ("autospeed", "candidates"): torch.randn(
+                args.batch, len(ratios), args.horizon, args.dims
+            ),
+            ("autospeed", "candidates_is_pad"): torch.arange(args.horizon)
+            >= valid_steps.unsqueeze(-1),
+            ("autospeed", "feasible"): valid_steps > 0,
+        },
+        [args.batch],
+    )
+    return data
 
 
 def make_step(ratios, head_cells, args, detach):
@@ -50,27 +81,54 @@ def make_step(ratios, head_cells, args, detach):
         delta_dims=None if args.error_space == "action" else DELTA_DIMS,
     )
     optimizer = make_optimizer(OmegaConf.create({"train": {"lr": 1e-4}}), loss_fn)
-    # As in a real batch, the rows close to their episode's end (a fifth: episodes of about
-    # 200 steps, the fastest candidate reaching 2.2 H ahead) pad their candidates' tails.
-    remaining = torch.randint(1, int(max(RATIOS) * args.horizon) + 1, (args.batch, 1))
-    valid_steps = (remaining / torch.tensor(ratios)).floor().clamp(max=args.horizon)
-    valid_steps = torch.where(torch.rand(args.batch, 1) < 0.2, valid_steps, args.horizon)
-    data = TensorDict(
-        {
-            "observation": torch.randn(args.batch, args.obs_dim),
-            ("autospeed", "candidates"): torch.randn(
-                args.batch, len(ratios), args.horizon, args.dims
-            ),
-            ("autospeed", "candidates_is_pad"): torch.arange(args.horizon)
-            >= valid_steps.unsqueeze(-1),
-            ("autospeed", "feasible"): valid_steps > 0,
-        },
-        [args.batch],
-    )
+    data = make_batch(ratios, args)
 
     def step():
         losses = loss_fn(data)
         total = sum(v for k, v in losses.items() if k.startswith("loss_"))
+        total.backward()
+        optimizer.step()
+        optimizer.zero_grad()
+
+    return step
+
+
+def make_plain_step(ratios, head_cells, args, detach):
+    """The step of :func:`make_step` (action space) in plain torch, on the same modules."""
+    torch.manual_seed(0)
+    policy = ChunkPolicy(args.obs_dim, args.dims, args.horizon)
+    head = (
+        None
+        if head_cells is None
+        else RatioHead(policy.feature_dim, ratios, num_cells=head_cells).module.mlp
+    )
+    modules = torch.nn.ModuleList([policy] + ([] if head is None else [head]))
+    optimizer = torch.optim.AdamW(modules.parameters(), lr=1e-4, weight_decay=1e-4)
+    data = make_batch(ratios, args)
+    observation = data["observation"]
+    candidates = data["autospeed", "candidates"]
+    pad = data["autospeed", "candidates_is_pad"]
+    infeasible = ~data["autospeed", "feasible"]
+    divisor = torch.tensor([math.log(args.horizon * r) for r in ratios])
+    dims_sum = torch.ones(args.dims)
+
+    def masked_mse(errors, pad):  # [B, M, H, D], [B, M, H] -> [B, M]
+        per_step = errors.square() @ dims_sum
+        valid = (~pad).sum(-1).clamp_min(1) * args.dims
+        return per_step.masked_fill(pad, 0.0).sum(-1) / valid
+
+    def step():
+        features = policy.trunk(policy.encoder(observation))
+        chunk = policy.head(features)
+        with torch.no_grad():
+            cost = masked_mse(chunk.unsqueeze(1) - candidates, pad) / divisor
+            index = cost.masked_fill(infeasible, math.inf).argmin(-1)
+        rows = torch.arange(len(index))
+        target, target_pad = candidates[rows, index], pad[rows, index]
+        total = masked_mse((chunk - target).unsqueeze(1), target_pad.unsqueeze(1)).mean()
+        if head is not None:
+            logits = head(features.detach() if detach else features)
+            total = total + F.cross_entropy(logits, index)
         total.backward()
         optimizer.step()
         optimizer.zero_grad()
@@ -104,6 +162,13 @@ def main() -> None:
         )
         for m, head in setups
     }
+    plain = args.error_space == "action"
+    if plain:  # the same steps in plain torch: vanilla and the full method
+        for m, head in ((1, "no"), (8, "chosen"), (8, "linear")):
+            ratios = [1.0] if m == 1 else RATIOS
+            methods["plain", m, head] = make_plain_step(
+                ratios, heads[head], args, detach=args.ratio_detach
+            )
     medians = interleaved_medians(methods, args.steps, warmup=5)
 
     print(
@@ -111,15 +176,20 @@ def main() -> None:
         f"steps={args.steps} ratio_detach={args.ratio_detach} error_space={args.error_space} "
         f"torch_threads={torch.get_num_threads()}"
     )
-    for (m, head), median in medians.items():
-        label = f"M={m}, {names[head]}"
-        print(f"{label:26s} {median * 1e3:8.3f} ms/step (median)")
+    for setup, median in medians.items():
+        *plain_torch, m, head = setup
+        label = f"{'plain torch ' if plain_torch else ''}M={m}, {names[head]}"
+        print(f"{label:38s} {median * 1e3:8.3f} ms/step (median)")
     for head in ("no", "chosen"):
         ratio = medians[8, head] / medians[1, head]
         print(f"selection overhead M=8 / M=1, {names[head]}: {ratio:.3f}")
     for head in ("chosen", "linear"):
         whole = medians[8, head] / medians[1, "no"]
         print(f"autospeed (M=8 + {names[head]}) / vanilla (M=1, no head): {whole:.3f}")
+    if plain:
+        for head in ("chosen", "linear"):
+            whole = medians["plain", 8, head] / medians["plain", 1, "no"]
+            print(f"plain torch: M=8 + {names[head]} / M=1, no head: {whole:.3f}")
 
 
 if __name__ == "__main__":
