@@ -113,7 +113,9 @@ def make_plain_step(ratios, head_cells, args, detach):
     dims_sum = torch.ones(args.dims)
 
     def masked_mse(errors, pad):  # [B, M, H, D], [B, M, H] -> [B, M]
-        per_step = errors.square() @ dims_sum
+        # squared in place out of autograd, as the loss does: no second buffer of B x M x H x D
+        squared = errors.square() if errors.requires_grad else errors.square_()
+        per_step = squared @ dims_sum
         valid = (~pad).sum(-1).clamp_min(1) * args.dims
         return per_step.masked_fill(pad, 0.0).sum(-1) / valid
 
