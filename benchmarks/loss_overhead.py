@@ -15,11 +15,12 @@ with none (issue floor: <= 1.15). ``--ratio-detach`` stops the ratio loss at the
 the Meta-World configs do; ``--error-space unit`` compares the first three dims as deltas at
 unit speed, as they do.
 
-In the action space the same steps are also timed written in plain torch (the policy's and
-the ratio head's own layers called on tensors, the masked errors, the cost's arg-min over
-the feasible candidates, the selected candidate's MSE and the ratio head's cross-entropy; no
-TensorDict, no checks, no diagnostics): the ratio of those two is what the arithmetic alone
-costs, the floor any implementation of the loss could reach at these sizes.
+In the action space three more set-ups time vanilla and the two full methods written in
+plain torch (the policy's and the ratio head's own layers called on tensors, the masked
+errors, the cost's arg-min over the feasible candidates, the selected candidate's MSE and the
+ratio head's cross-entropy; no TensorDict, no checks, no diagnostics), under the same
+optimiser: their ratios are what the arithmetic alone costs, the floor any implementation of
+the loss could reach at these sizes.
 """
 
 import argparse
@@ -40,6 +41,7 @@ from autospeed_rl.objectives import AutoSpeedLoss
 RATIOS = [0.8, 1.0, 1.2, 1.4, 1.6, 1.8, 2.0, 2.2]
 # the dims compared as deltas outside the action space: a Meta-World arm's xyz
 DELTA_DIMS = [0, 1, 2]
+OPTIMIZER_CONFIG = OmegaConf.create({"train": {"lr": 1e-4}})
 
 
 def make_batch(ratios, args):
@@ -80,7 +82,7 @@ def make_step(ratios, head_cells, args, detach):
         error_space=args.error_space,
         delta_dims=None if args.error_space == "action" else DELTA_DIMS,
     )
-    optimizer = make_optimizer(OmegaConf.create({"train": {"lr": 1e-4}}), loss_fn)
+    optimizer = make_optimizer(OPTIMIZER_CONFIG, loss_fn)
     data = make_batch(ratios, args)
 
     def step():
@@ -103,7 +105,7 @@ def make_plain_step(ratios, head_cells, args, detach):
         else RatioHead(policy.feature_dim, ratios, num_cells=head_cells).module.mlp
     )
     modules = torch.nn.ModuleList([policy] + ([] if head is None else [head]))
-    optimizer = torch.optim.AdamW(modules.parameters(), lr=1e-4, weight_decay=1e-4)
+    optimizer = make_optimizer(OPTIMIZER_CONFIG, modules)  # it reads only .parameters()
     data = make_batch(ratios, args)
     observation = data["observation"]
     candidates = data["autospeed", "candidates"]
