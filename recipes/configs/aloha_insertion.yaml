@@ -45,7 +45,9 @@ model:
     kl_weight: 10.0
 
 autospeed:
-  ratios: [1.0, 1.5, 2.0, 2.5, 3.0, 3.5, 4.0]   # the paper's [1x, 4x] ablation range
+  # [1x, 3x]: at the paper's [1x, 4x] AutoSpeed sped through the insertion and lost it at
+  # the default gains (README, the Insertion three-seed tables)
+  ratios: [1.0, 1.5, 2.0, 2.5, 3.0]
   w: 0.0
   ratio_coef: 0.01       # the ratio loss reaches the decoder: at 1.0 it swamps ACT's L1 (see the note)
   error_space: action    # every ALOHA dim is an absolute joint target
