@@ -19,6 +19,7 @@ from pathlib import Path
 from omegaconf import MISSING, DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
+from autospeed_rl.data.metaworld_demos import DemoSettings
 from autospeed_rl.envs.cameras import RENDER_QUALITIES
 from autospeed_rl.errors import ERROR_SPACES
 from autospeed_rl.modules.factory import HEADS
@@ -60,6 +61,20 @@ class EnvConfig:
 
 
 @dataclass
+class HumanPaceConfig:
+    """Meta-World's ``pace_model: human`` operator: the fields of the same names of
+    :class:`~autospeed_rl.data.DemoSettings`, which owns their defaults (the reasoning is in
+    :mod:`autospeed_rl.data.metaworld_demos`)."""
+
+    cruise_range: list[float] = field(default_factory=lambda: list(DemoSettings.cruise_range))
+    jitter_range: list[float] = field(default_factory=lambda: list(DemoSettings.jitter_range))
+    pause_rate: float = DemoSettings.pause_rate
+    correction_rate: float = DemoSettings.correction_rate
+    correction: float = DemoSettings.correction
+    gripper_rate: float = DemoSettings.gripper_rate
+
+
+@dataclass
 class DataConfig:
     """Where the demonstrations come from and, for the scripted experts, how they are paced."""
 
@@ -68,6 +83,7 @@ class DataConfig:
     num_demos: int = 50  # per task
     pace_model: str = "human"  # see DemoSettings / AlohaDemoSettings
     pace_min: float = 0.15
+    human: HumanPaceConfig = field(default_factory=HumanPaceConfig)  # Meta-World only
     max_steps: int = 500
     oversample: int = 1
     # the simulator's cameras whose frames are recorded, at image_size (height, width)
@@ -327,6 +343,13 @@ def check_config(cfg: DictConfig) -> None:
             f"env.name={cfg.env.name!r} would evaluate in another: set env.name="
             f"{cfg.data.source}, or data.source=imported for data of another origin."
         )
+    if cfg.data.source == "metaworld":
+        try:  # the collection's own checks, before anything runs
+            DemoSettings.from_config(cfg)
+        except ValueError as error:
+            raise ValueError(
+                f"data (a Meta-World collection; the human pace's fields are data.human.*): {error}"
+            ) from None
 
 
 def make_config(path: str | Path, overrides: Sequence[str] = ()) -> DictConfig:

@@ -83,6 +83,15 @@ def test_every_committed_config_loads_and_keeps_its_values(path):
         ),
         ("data.image_size=[64,64]", r"data.image_size=\[64, 64\] .* data.cameras is empty"),
         ("data.render_quality=fast", "render_quality='fast' set how data.cameras"),
+        (
+            "data.human.jitter_range=[1.2,1.0]",
+            r"data.human.\*\): jitter_range must satisfy 0 <= low <= high, got \(1.2, 1.0\)",
+        ),
+        ("data.human.cruise_range=[0.4]", r"cruise_range must be \[low, high\], got \[0.4\]"),
+        ("data.human.cruise_range=[0.1,0.5]", "cruise_range must satisfy pace_min=0.15 <= low"),
+        ("data.human.pause_rate=1.0", "need 0 <= pause_rate < 1 .* got 1.0, 0.05"),
+        ("data.human.correction=2.0", "correction must lie in"),
+        ("data.pace_min=0", r"pace_min must lie in \(0, 1\], got 0.0"),
     ],
 )
 def test_a_bad_override_names_the_key(override, message):

@@ -155,6 +155,33 @@ def test_human_pace_cruise_slowdown_pauses_and_corrections():
         DemoSettings(("reach-v3",), 1, "human", 0.5, cruise_range=(0.35, 0.55))
 
 
+def test_the_config_sets_the_human_operator():
+    from autospeed_rl.config import make_config
+
+    quick = Path(__file__).resolve().parents[1] / "recipes" / "configs" / "metaworld_quick.yaml"
+    near = observation_at([0.0, 0.6, 0.2], [0.0, 0.6, 0.21], [0.3, 0.8, 0.2])
+    # the schema's defaults are the settings' own
+    default = DemoSettings.from_config(make_config(quick))
+    assert default == DemoSettings(default.tasks, 20, "human", 0.15, seed=0, max_steps=500)
+    # a calm operator: no jitter, no pause, no drift near contact, only the slow-down
+    overrides = [
+        "data.human.jitter_range=[1.0,1.0]",
+        "data.human.pause_rate=0.0",
+        "data.human.correction_rate=0.0",
+        "data.human.cruise_range=[0.4,0.5]",
+        "data.human.gripper_rate=0.5",
+    ]
+    calm = DemoSettings.from_config(make_config(quick, overrides))
+    assert (calm.jitter_range, calm.pause_rate, calm.correction_rate) == ((1.0, 1.0), 0.0, 0.0)
+    assert (calm.cruise_range, calm.gripper_rate) == ((0.4, 0.5), 0.5)
+    human = HumanPace(calm, np.random.default_rng(0))
+    assert 0.4 <= human.cruise <= 0.5
+    steps = [human(near, step) for step in range(2000)]
+    assert all(o.pace == pytest.approx(0.15) and not o.pause for o in steps)
+    assert all(o.drift == (0.0, 0.0, 0.0) for o in steps)
+    assert calm.to_dict()["jitter_range"] == [1.0, 1.0]  # recorded in meta.json
+
+
 def test_a_carried_object_marks_no_contact():
     # the hand grasps an object 5 cm away at rest (z = 0.02; the reset state at step 0 is
     # stale, z = 0), lifts it by 3 cm and carries it to the goal: near contact at the

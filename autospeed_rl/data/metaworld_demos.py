@@ -20,8 +20,8 @@ goal, rising linearly to 1 at ``contact_radius``. Pace models:
     0.55 of the expert's step): an operator moves well below the robot's limit, steadily
     (``v (0.9 + 0.2 s(t))``), and operators differ;
   - near contact, slower and uneven: the pace slides to ``pace_min`` (0.15) times a jitter
-    ``u`` drawn each step in ``[0.5, 1.5]``, ``pace = (1 - c) v (0.9 + 0.2 s(t)) + c
-    pace_min u``;
+    ``u`` drawn each step in ``jitter_range`` (0.5 to 1.5), ``pace = (1 - c) v (0.9 + 0.2
+    s(t)) + c pace_min u``;
   - *hesitations* near contact: a pause of 2 to 6 steps (no arm motion) starts with
     probability ``pause_rate`` per step, where an operator stops to look;
   - *corrective motions* near contact: with probability ``correction_rate`` per step the
@@ -94,10 +94,11 @@ class DemoSettings:
     """Everything that determines a demonstration set (a rerun with equal settings reuses it).
 
     ``pace_model``, ``pace_min``, the radii, ``lift_height`` and the ``"human"`` model's
-    ``cruise_range``, ``pause_rate``, ``correction_rate``, ``correction`` and ``gripper_rate``
-    are described in the module docstring; ``seed`` seeds both the initial states and the
-    operator of each episode. ``cameras`` (none by default) are recorded at ``image_size``
-    and ``render_quality`` (:class:`~autospeed_rl.envs.cameras.CameraRenderer`).
+    ``cruise_range``, ``jitter_range``, ``pause_rate``, ``correction_rate``, ``correction``
+    and ``gripper_rate`` (a recipe's ``data.human``) are described in the module docstring;
+    ``seed`` seeds both the initial states and the operator of each episode. ``cameras``
+    (none by default) are recorded at ``image_size`` and ``render_quality``
+    (:class:`~autospeed_rl.envs.cameras.CameraRenderer`).
     """
 
     tasks: tuple[str, ...]
@@ -110,6 +111,7 @@ class DemoSettings:
     free_radius: float = FREE_RADIUS
     lift_height: float = LIFT_HEIGHT
     cruise_range: tuple[float, float] = (0.35, 0.55)
+    jitter_range: tuple[float, float] = (0.5, 1.5)
     pause_rate: float = 0.03
     correction_rate: float = 0.05
     correction: float = 0.3
@@ -133,11 +135,19 @@ class DemoSettings:
             raise ValueError(f"lift_height must be > 0 metres, got {self.lift_height}.")
         if int(self.oversample) != self.oversample or self.oversample < 1:
             raise ValueError(f"oversample must be an integer >= 1, got {self.oversample}.")
+        for name in ("cruise_range", "jitter_range"):
+            if len(getattr(self, name)) != 2:
+                raise ValueError(f"{name} must be [low, high], got {list(getattr(self, name))}.")
         low, high = self.cruise_range
         if self.pace_model == "human" and not self.pace_min <= low <= high <= 1:
             raise ValueError(
                 f"cruise_range must satisfy pace_min={self.pace_min} <= low <= high <= 1, got "
                 f"{tuple(self.cruise_range)}."
+            )
+        low, high = self.jitter_range
+        if not 0 <= low <= high:
+            raise ValueError(
+                f"jitter_range must satisfy 0 <= low <= high, got {tuple(self.jitter_range)}."
             )
         if not (0 <= self.pause_rate < 1 and 0 <= self.correction_rate < 1):
             raise ValueError(
@@ -155,18 +165,26 @@ class DemoSettings:
             **asdict(self),
             "tasks": list(self.tasks),
             "cruise_range": list(self.cruise_range),
+            "jitter_range": list(self.jitter_range),
         }
         return camera_settings(values)
 
     @classmethod
     def from_config(cls, cfg) -> DemoSettings:
         """The settings of a recipe config (``env.tasks``, ``data.*``, ``seed``)."""
+        human = cfg.data.human
         return cls(
             tasks=tuple(cfg.env.tasks),
             num_demos=cfg.data.num_demos,
             pace_model=cfg.data.pace_model,
             pace_min=cfg.data.pace_min,
             seed=cfg.seed,
+            cruise_range=tuple(human.cruise_range),
+            jitter_range=tuple(human.jitter_range),
+            pause_rate=human.pause_rate,
+            correction_rate=human.correction_rate,
+            correction=human.correction,
+            gripper_rate=human.gripper_rate,
             max_steps=cfg.data.max_steps,
             oversample=cfg.data.oversample,
             cameras=tuple(cfg.data.cameras),
@@ -235,7 +253,7 @@ class HumanPace:
         # human: the draws happen every step in a fixed order, so that an episode is a pure
         # function of its seed
         pause_draw, length = self.rng.random(), int(self.rng.integers(2, 7))
-        jitter, drift_draw = self.rng.uniform(0.5, 1.5), self.rng.random()
+        jitter, drift_draw = self.rng.uniform(*s.jitter_range), self.rng.random()
         direction = self.rng.normal(size=3)
         near = closeness > 0
         if near and step > self._paused_until and pause_draw < s.pause_rate:
