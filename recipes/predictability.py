@@ -14,7 +14,9 @@ config's ``train.steps``, ``batch_size``, ``lr`` and ``seed``. On the held-out f
 prints, per stage and error space, the median of ``E_m / E_{r=1}`` over the rows where every
 candidate is feasible, and the mean ratio the cost (``autospeed.w``) picks from these errors
 over all rows of the stage (infeasible candidates masked), after the fraction of each stage's
-rows where each candidate is feasible (within the action bounds). Writes
+rows where each candidate is feasible (within the action bounds). A stage without rows, or
+without a row where every candidate is feasible (the expert at full speed, ``data.pace_model=
+none``, saturates the bound in free motion), gets null for what needs them. Writes
 ``<out_dir>/predictability.json``.
 """
 
@@ -97,8 +99,10 @@ for step in range(cfg.train.steps):
 test = make_training_buffer(test_rows, spec, len(test_rows))[:]  # every held-out row, once
 feasible, stage = test[FEASIBLE_KEY], test["stage"].reshape(-1)
 results = {"ratios": list(spec.ratios), "w": spec.w, "held_out_rows": len(test_rows)}
+# null where the held-out rows have none of the stage
 results["feasible_fraction"] = {
-    name: feasible[stage == code].float().mean(dim=0).tolist() for code, name in STAGE_NAMES.items()
+    name: feasible[stage == code].float().mean(dim=0).tolist() if (stage == code).any() else None
+    for code, name in STAGE_NAMES.items()
 }
 with torch.no_grad():
     for error_space in ERROR_SPACES:
@@ -107,24 +111,33 @@ with torch.no_grad():
         picked = ratios[cost.argmin(dim=-1)]
         results[error_space] = {}
         for code, name in STAGE_NAMES.items():
-            rows_all_feasible = (stage == code) & feasible.all(dim=-1)
+            in_stage = stage == code
+            rows_all_feasible = in_stage & feasible.all(dim=-1)
             relative = error[rows_all_feasible] / error[rows_all_feasible][:, reference, None]
+            # null without a row to take it over: an expert at the action bound (pace "none")
+            # leaves no free-motion row where the faster candidates are feasible
             results[error_space][name] = {
+                "rows": int(in_stage.sum()),
                 "rows_all_feasible": int(rows_all_feasible.sum()),
-                "median_relative_error": relative.median(dim=0).values.tolist(),
-                "picked_ratio_mean": picked[stage == code].mean().item(),
+                "median_relative_error": (
+                    relative.median(dim=0).values.tolist() if len(relative) else None
+                ),
+                "picked_ratio_mean": picked[in_stage].mean().item() if in_stage.any() else None,
             }
 
 print(f"on {len(test_rows)} held-out rows, ratios {list(spec.ratios)}:")
 for name, fractions in results["feasible_fraction"].items():
-    print(f"feasible {name:>7}: " + " ".join(f"{value:5.2f}" for value in fractions))
-print("median E_r / E_1:")
+    shown = "no rows" if fractions is None else " ".join(f"{value:5.2f}" for value in fractions)
+    print(f"feasible {name:>7}: {shown}")
+print("median E_r / E_1 (over the rows where every candidate is feasible):")
 for error_space in ERROR_SPACES:
     for name, row in results[error_space].items():
-        curve = " ".join(f"{value:5.2f}" for value in row["median_relative_error"])
+        curve = row["median_relative_error"]
+        curve = "no such row" if curve is None else " ".join(f"{value:5.2f}" for value in curve)
+        picked = row["picked_ratio_mean"]
+        picked = f"the cost picks {picked:.2f} on average" if picked is not None else "no rows"
         print(
-            f"{error_space:>6} {name:>7} ({row['rows_all_feasible']:5d} rows): {curve}  "
-            f"| the cost picks {row['picked_ratio_mean']:.2f} on average"
+            f"{error_space:>6} {name:>7} ({row['rows_all_feasible']:5d} rows): {curve}  | {picked}"
         )
 out_path.parent.mkdir(parents=True, exist_ok=True)
 out_path.write_text(json.dumps(results, indent=1))

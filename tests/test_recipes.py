@@ -294,6 +294,18 @@ def test_predictability_reports_each_stage_and_error_space(tmp_path):
         assert len(fractions) == len(ratios) and fractions[1] == 1.0  # r = 1 is always feasible
         assert all(0.0 <= value <= 1.0 for value in fractions)
     assert "the cost picks" in printed
+    # the expert at full speed saturates the bound in free motion: no row there has every
+    # candidate feasible, and the curve is null rather than a median over nothing
+    expert = tmp_path / "expert"
+    printed = run(
+        "predictability.py", expert, "data.num_demos=3", "model.trunk_cells=[32]",
+        "data.pace_model=none", "data.pace_min=1.0",
+    )  # fmt: skip
+    results = json.loads((expert / "predictability.json").read_text())
+    free = results["unit"]["free"]
+    assert free["rows"] > 0 and free["rows_all_feasible"] == 0
+    assert free["median_relative_error"] is None and ratios[0] <= free["picked_ratio_mean"] < 1.5
+    assert results["feasible_fraction"]["free"][-1] == 0.0 and "no such row" in printed
     refused = run("predictability.py", out, "autospeed.ratios=[0.8,1.5]", returncode=1)
     assert "must hold 1.0" in refused
 
