@@ -6,7 +6,11 @@ One file per run, ``torch.save`` of plain tensors, numbers, strings, lists and d
 - ``policy`` and ``ratio_head`` (None for vanilla): the modules' ``state_dict``;
 - ``spec``: the :class:`~autospeed_rl.spec.SpeedSpec` (``to_dict``) both were trained with;
 - ``config`` (the resolved recipe config), ``meta`` (the dataset's meta.json), ``method``;
-- ``step`` and, to resume, ``optimizer``, ``schedule`` and the torch ``rng`` state.
+- ``step`` and, to resume, ``optimizer``, ``schedule``, the torch ``rng`` state and, for a
+  run on CUDA, its GPU's ``cuda_rng`` state (None otherwise).
+
+Every tensor is stored on the CPU, whatever device trained the run: the file loads on any
+machine, and ``load_state_dict`` puts the values back on the modules' devices.
 
 The loss is not stored: it holds no state of its own beyond what the policy, the ratio head
 and the spec already say.
@@ -63,8 +67,11 @@ def save_checkpoint(
     step: int,
     optimizer: torch.optim.Optimizer,
     schedule,
+    device: torch.device,
 ) -> None:
-    """Writes the checkpoint atomically: a temporary file renamed over the old one."""
+    """Writes the checkpoint atomically: a temporary file renamed over the old one.
+
+    ``device`` is the one the run trains on (its CUDA generator's state is kept to resume)."""
     path = Path(path)
     state = {
         "policy": policy.state_dict(),
@@ -77,10 +84,22 @@ def save_checkpoint(
         "optimizer": optimizer.state_dict(),
         "schedule": schedule.state_dict(),
         "rng": torch.get_rng_state(),
+        "cuda_rng": torch.cuda.get_rng_state(device) if device.type == "cuda" else None,
     }
     partial = path.with_suffix(".tmp")
-    torch.save(state, partial)
+    torch.save(_on_cpu(state), partial)
     partial.replace(path)
+
+
+def _on_cpu(value):
+    """``value`` (nested dicts, lists and tuples) with every tensor copied to the CPU."""
+    if torch.is_tensor(value):
+        return value.cpu()
+    if isinstance(value, dict):
+        return {key: _on_cpu(item) for key, item in value.items()}
+    if isinstance(value, list | tuple):
+        return type(value)(_on_cpu(item) for item in value)
+    return value
 
 
 def read_checkpoint(path: str | Path) -> dict:

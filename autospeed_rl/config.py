@@ -20,6 +20,7 @@ from omegaconf import MISSING, DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
 from autospeed_rl.data.metaworld_demos import DemoSettings
+from autospeed_rl.distributed import DEVICE_CHOICES
 from autospeed_rl.envs.cameras import RENDER_QUALITIES
 from autospeed_rl.errors import ERROR_SPACES
 from autospeed_rl.modules.factory import HEADS
@@ -195,6 +196,7 @@ class TrainConfig:
     log_every: int = 100
     checkpoint_every: int = 1000
     init_from: str | None = None  # a checkpoint whose policy weights start the run
+    device: str = "auto"  # where the policy trains: auto (a GPU if torch sees one) | cpu | cuda
 
 
 @dataclass
@@ -252,6 +254,7 @@ _CHOICES = {
     "execution.ratio_rule": RATIO_RULES,
     "demospeedup.proxy_head": ("flow", "diffusion"),
     "eval.engine": ("processes", "ray"),
+    "train.device": DEVICE_CHOICES,
 }
 _AT_LEAST_ONE = (
     "data.num_demos",
@@ -427,6 +430,7 @@ RESUME_MAY_CHANGE = (
     "train.log_every",
     "train.checkpoint_every",
     "train.init_from",
+    "train.device",
     "data.dir",
     "env",
     "eval",

@@ -11,11 +11,13 @@ one is left as it is), ``train_time.json`` and torchrl CSV logs. ``train.init_fr
 checkpoint) starts a new run from that run's policy weights (e.g. AutoSpeed fine-tuned from
 vanilla) with a fresh ratio head and optimiser.
 
-Data parallel on N processes: ``torchrun --nproc_per_node=N recipes/train.py ...`` (gloo; see
-:mod:`autospeed_rl.distributed`). Each rank trains on its share of every
-``train.batch_size`` batch and rank 0 writes the logs and checkpoints; with a deterministic
-loss the run is the one process's run at the same batch, up to float rounding (a sampling
-head's draws differ), and it resumes the same way.
+``train.device`` (``auto``: a GPU when torch sees one) is where the policy trains; the
+demonstrations stay in CPU memory and each batch is moved to it. Data parallel on N
+processes: ``torchrun --nproc_per_node=N recipes/train.py ...`` (gloo on CPU, NCCL between
+GPUs, one GPU per process; see :mod:`autospeed_rl.distributed`). Each rank trains on its
+share of every ``train.batch_size`` batch and rank 0 writes the logs and checkpoints; with a
+deterministic loss the run is the one process's run at the same batch, up to float rounding
+(a sampling head's draws differ), and it resumes the same way.
 """
 
 import json
@@ -37,6 +39,7 @@ from autospeed_rl.distributed import (
     mean_over_ranks,
     rank_random_stream,
     rank_zero_first,
+    training_device,
 )
 from autospeed_rl.locks import acquire_folder_lock
 from autospeed_rl.makers import (
@@ -55,7 +58,11 @@ from autospeed_rl.modules import load_backbone_weights, observation_stats
 # ---- config ----------------------------------------------------------------------------
 cfg = load_config(description=__doc__.splitlines()[0])
 method = cfg.method
-rank, world_size = init_distributed()  # (0, 1) unless torchrun started this process
+try:
+    device = training_device(cfg.train.device)
+except ValueError as error:
+    raise SystemExit(str(error)) from None
+rank, world_size = init_distributed(device)  # (0, 1) unless torchrun started this process
 writer = rank == 0  # of the logs and checkpoints
 run_dir = Path(cfg.out_dir) / method
 run_dir.mkdir(parents=True, exist_ok=True)
@@ -82,11 +89,17 @@ except ValueError as error:
 torch.manual_seed(cfg.seed)
 loc, scale = observation_stats(rows["observation"])
 policy, ratio_head = make_policy(cfg, meta, spec, loc, scale, image_statistics(cfg, rows, meta))
-loss_fn = make_loss(cfg, policy, ratio_head, spec, num_rows=len(buffer))
-optimizer = make_optimizer(cfg, loss_fn)
+# on the device before the loss is built: the loss keeps its own references to the policy's
+# buffers, and moving it afterwards would leave the policy's (what checkpoints save, what
+# loading fills) apart from the loss's (what training updates: batch-norm statistics)
+policy.to(device)
+if ratio_head is not None:
+    ratio_head.to(device)
+loss_fn = make_loss(cfg, policy, ratio_head, spec, num_rows=len(buffer)).to(device)
+optimizer = make_optimizer(cfg, loss_fn)  # of the parameters where they train
 schedule = make_schedule(cfg, policy, spec)
 # the ranks start alike (the same seed) and DDP averages their gradients
-model = data_parallel(loss_fn) if world_size > 1 else loss_fn
+model = data_parallel(loss_fn, device) if world_size > 1 else loss_fn
 
 # ---- resume this run, or start from another run's policy ----------------------------------
 start = 0
@@ -123,6 +136,8 @@ if checkpoint_path.exists():
                 f"{checkpoint_path}: {error} Retrain it, or use another out_dir."
             ) from None
         torch.set_rng_state(state["rng"])
+        if device.type == "cuda" and state.get("cuda_rng") is not None:  # None: a CPU run's
+            torch.cuda.set_rng_state(state["cuda_rng"], device)
 elif cfg.train.init_from:
     if cfg.model.image.weights is not None:
         raise SystemExit(
@@ -152,8 +167,8 @@ bar = tqdm(
 began = time.perf_counter()
 for step in bar:
     schedule.step(loss_fn)  # the loss's stage: average, select or follow
-    batch = buffer.sample()  # the global generator: every rank draws the same indices
-    with rank_random_stream():  # ... and its own noise for its share
+    batch = buffer.sample().to(device)  # the global generator: every rank draws the same indices
+    with rank_random_stream(device):  # ... and its own noise for its share
         losses = model(batch)
     terms = {k: v for k, v in losses.items() if k.startswith("loss_")}
     bad = {k: float(v) for k, v in terms.items() if not torch.isfinite(v).all()}
@@ -188,11 +203,19 @@ for step in bar:
             step=step + 1,
             optimizer=optimizer,
             schedule=schedule,
+            device=device,
         )
 if writer and start < cfg.train.steps:  # a complete run keeps the time of the run that made it
     seconds = time.perf_counter() - began
     (run_dir / "train_time.json").write_text(
-        json.dumps({"seconds": seconds, "steps": cfg.train.steps - start})
+        json.dumps(
+            {
+                "seconds": seconds,
+                "steps": cfg.train.steps - start,
+                "device": str(device),
+                "processes": world_size,
+            }
+        )
     )
 if world_size > 1:
     dist.destroy_process_group()

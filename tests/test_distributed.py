@@ -1,5 +1,7 @@
-"""Data-parallel training: torchrun with 2 gloo ranks takes the steps one process takes."""
+"""Data-parallel training: torchrun with 2 gloo ranks takes the steps one process takes; the
+training device (a GPU when there is one)."""
 
+import json
 import subprocess
 import sys
 from pathlib import Path
@@ -9,7 +11,12 @@ import torch
 from test_storage import demonstrations
 
 from autospeed_rl.data.storage import write_demonstrations
-from autospeed_rl.distributed import ShardSampler, rank_random_stream
+from autospeed_rl.distributed import (
+    ShardSampler,
+    process_group_backend,
+    rank_random_stream,
+    training_device,
+)
 from autospeed_rl.makers import make_training_buffer
 from autospeed_rl.spec import SpeedSpec
 
@@ -34,6 +41,27 @@ def train(data, out, ranks, *overrides):
 def trained(out):
     state = torch.load(out / "autospeed" / "checkpoint.pt", weights_only=True)
     return state["step"], {**state["policy"], **state["ratio_head"]}
+
+
+def assert_trained_alike(out, reference):
+    """The runs in ``out`` and ``reference`` took the same steps (same weights and logged
+    losses, up to float rounding)."""
+    (step, weights), (reference_step, reference_weights) = trained(out), trained(reference)
+    assert step == reference_step and weights.keys() == reference_weights.keys()
+    for name, value in reference_weights.items():
+        torch.testing.assert_close(weights[name], value, rtol=1e-5, atol=1e-6, msg=name)
+    losses = [
+        [
+            float(line.split(",")[1])
+            for f in sorted((run / "autospeed" / "logs").rglob("loss_policy.csv"))
+            for line in f.read_text().split()
+        ]
+        for run in (out, reference)
+    ]
+    assert len(losses[0]) == len(losses[1]) == step
+    torch.testing.assert_close(
+        torch.tensor(losses[0]), torch.tensor(losses[1]), rtol=1e-5, atol=1e-6
+    )
 
 
 def test_the_shares_of_the_ranks_are_the_one_process_batch():
@@ -78,26 +106,9 @@ def test_two_gloo_ranks_train_and_resume_as_one_process(tmp_path):
     two = train(data, tmp_path / "two", 2, "train.steps=6")  # ... and resumed by both ranks
     assert two.returncode == 0, two.stderr[-2000:]
 
-    (step_one, weights_one), (step_two, weights_two) = (
-        trained(tmp_path / "one"),
-        trained(tmp_path / "two"),
-    )
-    assert step_one == step_two == 6 and weights_one.keys() == weights_two.keys()
-    for name, value in weights_one.items():
-        torch.testing.assert_close(weights_two[name], value, rtol=1e-5, atol=1e-6, msg=name)
     # the logged losses are the whole batch's (the ranks' shares averaged)
-    logs = [
-        sorted((out / "autospeed" / "logs").rglob("loss_policy.csv"))
-        for out in (tmp_path / "one", tmp_path / "two")
-    ]
-    losses = [
-        [float(line.split(",")[1]) for f in files for line in f.read_text().split()]
-        for files in logs
-    ]
-    torch.testing.assert_close(
-        torch.tensor(losses[1]), torch.tensor(losses[0]), rtol=1e-5, atol=1e-6
-    )
-    assert len(losses[0]) == 6
+    assert_trained_alike(tmp_path / "two", tmp_path / "one")
+    assert trained(tmp_path / "one")[0] == 6
 
 
 def test_a_batch_that_does_not_split_into_equal_shares_is_refused(tmp_path):
@@ -141,3 +152,74 @@ def test_each_rank_draws_its_own_noise_and_the_shared_stream_stays_in_step(tmp_p
     torch.manual_seed(0)
     with rank_random_stream():  # without a process group: the global stream itself
         torch.testing.assert_close(torch.randn(4), expected, rtol=0, atol=0)
+
+
+def test_the_training_device_is_the_cpu_or_a_gpu_that_torch_sees():
+    assert training_device("cpu") == torch.device("cpu")
+    assert training_device("auto").type == ("cuda" if torch.cuda.is_available() else "cpu")
+    with pytest.raises(ValueError, match=r"train.device must be one of \(.*\), got 'gpu'"):
+        training_device("gpu")
+    # GPUs exchange the gradients over NCCL, the CPU control values go over gloo
+    assert process_group_backend(torch.device("cpu")) == "gloo"
+    assert process_group_backend(torch.device("cuda", 1)) == "cpu:gloo,cuda:nccl"
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="needs a machine without a GPU")
+def test_training_on_cuda_without_a_gpu_is_refused_before_anything_is_written(tmp_path):
+    rows, meta = demonstrations(lengths=(30, 30))
+    data = write_demonstrations(rows, meta, tmp_path / "data")
+    refused = train(data, tmp_path / "out", 1, "train.steps=2", "train.device=cuda")
+    assert refused.returncode != 0
+    assert "train.device=cuda, but torch sees no CUDA device" in refused.stderr
+    assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+def test_a_run_on_a_gpu_takes_the_cpu_runs_steps_resumes_and_saves_on_the_cpu(tmp_path):
+    rows, meta = demonstrations(lengths=(30, 40, 35))
+    data = write_demonstrations(rows, meta, tmp_path / "data")
+    cpu = train(data, tmp_path / "cpu", 1, "train.steps=6", "train.device=cpu")
+    assert cpu.returncode == 0, cpu.stderr[-2000:]
+    for steps in (3, 6):  # stopped at step 3, then resumed
+        gpu = train(data, tmp_path / "gpu", 1, f"train.steps={steps}", "train.device=cuda")
+        assert gpu.returncode == 0, gpu.stderr[-2000:]
+    assert_trained_alike(tmp_path / "gpu", tmp_path / "cpu")
+    state = torch.load(tmp_path / "gpu" / "autospeed" / "checkpoint.pt", weights_only=True)
+    devices = {t.device.type for t in [*state["policy"].values(), state["cuda_rng"]]}
+    assert devices == {"cpu"}  # loads on a machine without a GPU
+    timing = json.loads((tmp_path / "gpu" / "autospeed" / "train_time.json").read_text())
+    assert timing["device"].startswith("cuda") and timing["processes"] == 1
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(torch.cuda.device_count() < 2, reason="needs 2 GPUs")
+def test_two_nccl_ranks_train_as_one_process_on_a_gpu(tmp_path):
+    rows, meta = demonstrations(lengths=(30, 40, 35))
+    data = write_demonstrations(rows, meta, tmp_path / "data")
+    one = train(data, tmp_path / "one", 1, "train.steps=6", "train.device=cuda")
+    assert one.returncode == 0, one.stderr[-2000:]
+    two = train(data, tmp_path / "two", 2, "train.steps=6", "train.device=cuda")
+    assert two.returncode == 0, two.stderr[-2000:]
+    assert_trained_alike(tmp_path / "two", tmp_path / "one")
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+def test_a_rank_on_a_gpu_draws_its_noise_from_a_fork_of_the_gpus_generator(tmp_path):
+    import torch.distributed as dist
+
+    dist.init_process_group(
+        "gloo", init_method=f"file://{tmp_path / 'store'}", rank=0, world_size=1
+    )
+    try:
+        device = torch.device("cuda", torch.cuda.current_device())
+        torch.manual_seed(0)
+        expected = torch.randn(4, device=device)
+        torch.manual_seed(0)
+        with rank_random_stream(device):
+            own = torch.randn(4, device=device)
+        after = torch.randn(4, device=device)  # the GPU's generator as it was before the block
+    finally:
+        dist.destroy_process_group()
+    assert not torch.equal(own, expected)
+    torch.testing.assert_close(after, expected, rtol=0, atol=0)
