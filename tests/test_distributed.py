@@ -22,6 +22,8 @@ from autospeed_rl.spec import SpeedSpec
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIG = ROOT / "recipes" / "configs" / "metaworld_quick.yaml"
+# gloo ranks on the CPU, also on a machine with fewer GPUs than ranks
+ON_CPU = ("train.device=cpu",)
 
 
 def train(data, out, ranks, *overrides):
@@ -98,12 +100,12 @@ def test_two_gloo_ranks_train_and_resume_as_one_process(tmp_path):
     rows, meta = demonstrations(lengths=(30, 40, 35))
     data = write_demonstrations(rows, meta, tmp_path / "data")
 
-    one = train(data, tmp_path / "one", 1, "train.steps=6")
+    one = train(data, tmp_path / "one", 1, "train.steps=6", *ON_CPU)
     assert one.returncode == 0, one.stderr[-2000:]
-    two = train(data, tmp_path / "two", 2, "train.steps=3")  # stopped at step 3 ...
+    two = train(data, tmp_path / "two", 2, "train.steps=3", *ON_CPU)  # stopped at step 3 ...
     assert two.returncode == 0, two.stderr[-2000:]
     assert trained(tmp_path / "two")[0] == 3
-    two = train(data, tmp_path / "two", 2, "train.steps=6")  # ... and resumed by both ranks
+    two = train(data, tmp_path / "two", 2, "train.steps=6", *ON_CPU)  # ... resumed by both
     assert two.returncode == 0, two.stderr[-2000:]
 
     # the logged losses are the whole batch's (the ranks' shares averaged)
@@ -114,7 +116,7 @@ def test_two_gloo_ranks_train_and_resume_as_one_process(tmp_path):
 def test_a_batch_that_does_not_split_into_equal_shares_is_refused(tmp_path):
     rows, meta = demonstrations(lengths=(30, 30))
     data = write_demonstrations(rows, meta, tmp_path / "data")
-    refused = train(data, tmp_path / "out", 2, "train.steps=2", "train.batch_size=7")
+    refused = train(data, tmp_path / "out", 2, "train.steps=2", "train.batch_size=7", *ON_CPU)
     assert refused.returncode != 0
     assert "train.batch_size=7 must divide into 2 equal shares" in refused.stderr
 
@@ -124,7 +126,7 @@ def test_every_stage_of_a_generative_head_trains_on_two_ranks(tmp_path):
     # the follow stage trains no ratio head: DDP must be told which parameters sat out
     rows, meta = demonstrations(lengths=(30, 40))
     data = write_demonstrations(rows, meta, tmp_path / "data")
-    result = train(data, tmp_path / "out", 2, "train.steps=10", "model.head=flow")
+    result = train(data, tmp_path / "out", 2, "train.steps=10", "model.head=flow", *ON_CPU)
     assert result.returncode == 0, result.stderr[-2000:]
     state = torch.load(tmp_path / "out" / "autospeed" / "checkpoint.pt", weights_only=True)
     assert state["step"] == 10 and state["schedule"]
