@@ -1,7 +1,7 @@
 """Generative heads: optimisation-step time with M = 8 candidates against M = 1, and sampling.
 
     python benchmarks/generative_overhead.py [--batch 256] [--horizon 16] [--dims 14] [--steps 20]
-        [--hidden 256] [--trunk 256] [--rows 5000] [--every 200]
+        [--hidden 256] [--trunk 256] [--rows 5000] [--every 200] [--device cpu]
 
 For each head (diffusion and flow, DiT denoiser of make_chunk_policy's default size, no
 ratio head), the loss step (forward, backward, Adam) on batches drawn from ``--rows``
@@ -16,7 +16,8 @@ and a batch of 256 at 10 denoising steps.
 The M = 8 step runs the denoiser on B x M chunks (once without autograd to score every
 candidate, once with it on the selected one) while the encoder and trunk run once, so the
 ratio falls as the encoder and trunk grow: --hidden/--trunk widen them (a vision encoder,
-as in the paper's BAKU policies, is far heavier than this state MLP).
+as in the paper's BAKU policies, is far heavier than this state MLP). ``--device cuda`` times
+the same on a GPU (the rows held there too).
 """
 
 import argparse
@@ -41,9 +42,10 @@ def make_step(head, ratios, args, *, every=None):
         num_steps=10,
         hidden=args.hidden,
         trunk_cells=tuple(args.trunk),
-    )
+    ).to(args.device)  # before the loss: it keeps references to the policy's buffers
     cache = None if every is None else ScoreCache(args.rows, len(ratios), every=every)
     loss_fn = AutoSpeedLoss(policy, ratios=ratios, horizon=args.horizon, score_cache=cache)
+    loss_fn.to(args.device)
     optimizer = torch.optim.Adam(loss_fn.parameters(), lr=1e-4)
     data = TensorDict(
         {
@@ -54,6 +56,7 @@ def make_step(head, ratios, args, *, every=None):
             "index": torch.arange(args.rows),
         },
         [args.rows],
+        device=args.device,
     )
     rows = torch.Generator().manual_seed(1)  # every set-up draws the same batches
     losses = {}
@@ -66,7 +69,7 @@ def make_step(head, ratios, args, *, every=None):
         optimizer.zero_grad()
 
     def draw():
-        return data[torch.randint(args.rows, (args.batch,), generator=rows)]
+        return data[torch.randint(args.rows, (args.batch,), generator=rows).to(args.device)]
 
     return step, policy, losses, loss_fn, draw
 
@@ -82,10 +85,11 @@ def main() -> None:
     parser.add_argument("--trunk", type=int, nargs="+", default=[256], help="trunk hidden sizes")
     parser.add_argument("--rows", type=int, default=5000, help="rows the batches are drawn from")
     parser.add_argument("--every", type=int, default=200, help="the cache's re-scoring age")
+    parser.add_argument("--device", default="cpu", help="where the steps run (cpu, cuda)")
     args = parser.parse_args()
     print(
         f"B={args.batch} H={args.horizon} D={args.dims} obs_dim={args.obs_dim} "
-        f"steps={args.steps} hidden={args.hidden} trunk={args.trunk} "
+        f"steps={args.steps} hidden={args.hidden} trunk={args.trunk} device={args.device} "
         f"torch_threads={torch.get_num_threads()}"
     )
     for head in ("diffusion", "flow"):
@@ -96,7 +100,7 @@ def main() -> None:
             cached()
         before = float(out["stale_agreed"]), float(out["stale_compared"])
         medians = interleaved_medians(
-            {"M=1": vanilla, "M=8": autospeed, "cached": cached}, args.steps
+            {"M=1": vanilla, "M=8": autospeed, "cached": cached}, args.steps, device=args.device
         )
         one, eight, kept = medians["M=1"], medians["M=8"], medians["cached"]
         agreed, compared = float(out["stale_agreed"]), float(out["stale_compared"])
@@ -118,8 +122,12 @@ def main() -> None:
         )
         with torch.no_grad():
             for batch in (1, args.batch):
-                td = TensorDict({"observation": torch.randn(batch, args.obs_dim)}, [batch])
-                latency = median_seconds(lambda td=td, policy=policy: policy(td.clone()), 10)
+                td = TensorDict(
+                    {"observation": torch.randn(batch, args.obs_dim)}, [batch], device=args.device
+                )
+                latency = median_seconds(
+                    lambda td=td, policy=policy: policy(td.clone()), 10, device=args.device
+                )
                 print(
                     f"{head:9s} (DiT) sampling, 10 steps, B={batch:3d}: {latency * 1e3:8.2f} ms "
                     f"per call ({latency * 1e3 / batch:.3f} ms per chunk)"

@@ -1,7 +1,7 @@
 """Optimisation-step time of a chunk policy under AutoSpeedLoss (M = 8) against vanilla (M = 1).
 
     python benchmarks/loss_overhead.py [--batch 256] [--horizon 16] [--dims 14] [--steps 60]
-        [--ratio-detach] [--error-space action|unit|path] [--ratio-cells 128]
+        [--ratio-detach] [--error-space action|unit|path] [--ratio-cells 128] [--device cpu]
 
 One step = loss forward, backward and the recipes' optimiser step (``make_optimizer``: AdamW),
 on a batch whose rows near their episode's end pad their candidates' tails, as real ones do.
@@ -20,7 +20,7 @@ plain torch (the policy's and the ratio head's own layers called on tensors, the
 errors, the cost's arg-min over the feasible candidates, the selected candidate's MSE and the
 ratio head's cross-entropy; no TensorDict, no checks, no diagnostics), under the same
 optimiser: their ratios are what the arithmetic alone costs, the floor any implementation of
-the loss could reach at these sizes.
+the loss could reach at these sizes. ``--device cuda`` times all of them on a GPU.
 """
 
 import argparse
@@ -69,9 +69,12 @@ def make_batch(ratios, args):
 
 def make_step(ratios, head_cells, args, detach):
     torch.manual_seed(0)
-    policy = ChunkPolicy(args.obs_dim, args.dims, args.horizon)
+    # on the device before the loss: it keeps references to the policy's buffers
+    policy = ChunkPolicy(args.obs_dim, args.dims, args.horizon).to(args.device)
     head = (
-        None if head_cells is None else RatioHead(policy.feature_dim, ratios, num_cells=head_cells)
+        None
+        if head_cells is None
+        else RatioHead(policy.feature_dim, ratios, num_cells=head_cells).to(args.device)
     )
     loss_fn = AutoSpeedLoss(
         policy,
@@ -81,9 +84,9 @@ def make_step(ratios, head_cells, args, detach):
         ratio_detach=detach,
         error_space=args.error_space,
         delta_dims=None if args.error_space == "action" else DELTA_DIMS,
-    )
+    ).to(args.device)
     optimizer = make_optimizer(OPTIMIZER_CONFIG, loss_fn)
-    data = make_batch(ratios, args)
+    data = make_batch(ratios, args).to(args.device)
 
     def step():
         losses = loss_fn(data)
@@ -104,15 +107,15 @@ def make_plain_step(ratios, head_cells, args, detach):
         if head_cells is None
         else RatioHead(policy.feature_dim, ratios, num_cells=head_cells).module.mlp
     )
-    modules = torch.nn.ModuleList([policy] + ([] if head is None else [head]))
+    modules = torch.nn.ModuleList([policy] + ([] if head is None else [head])).to(args.device)
     optimizer = make_optimizer(OPTIMIZER_CONFIG, modules)  # it reads only .parameters()
-    data = make_batch(ratios, args)
+    data = make_batch(ratios, args).to(args.device)
     observation = data["observation"]
     candidates = data["autospeed", "candidates"]
     pad = data["autospeed", "candidates_is_pad"]
     infeasible = ~data["autospeed", "feasible"]
-    divisor = torch.tensor([math.log(args.horizon * r) for r in ratios])
-    dims_sum = torch.ones(args.dims)
+    divisor = torch.tensor([math.log(args.horizon * r) for r in ratios], device=args.device)
+    dims_sum = torch.ones(args.dims, device=args.device)
 
     def masked_mse(errors, pad):  # [B, M, H, D], [B, M, H] -> [B, M]
         # squared in place out of autograd, as the loss does: no second buffer of B x M x H x D
@@ -127,7 +130,7 @@ def make_plain_step(ratios, head_cells, args, detach):
         with torch.no_grad():
             cost = masked_mse(chunk.unsqueeze(1) - candidates, pad) / divisor
             index = cost.masked_fill(infeasible, math.inf).argmin(-1)
-        rows = torch.arange(len(index))
+        rows = torch.arange(len(index), device=args.device)
         target, target_pad = candidates[rows, index], pad[rows, index]
         total = masked_mse((chunk - target).unsqueeze(1), target_pad.unsqueeze(1)).mean()
         if head is not None:
@@ -150,6 +153,7 @@ def main() -> None:
     parser.add_argument("--ratio-detach", action="store_true")
     parser.add_argument("--error-space", choices=ERROR_SPACES, default="action")
     parser.add_argument("--ratio-cells", type=int, nargs="*", default=AutoSpeedConfig().ratio_cells)
+    parser.add_argument("--device", default="cpu", help="where the steps run (cpu, cuda)")
     args = parser.parse_args()
 
     # the ratio head's hidden sizes: none for vanilla, the chosen head, a linear one
@@ -173,12 +177,12 @@ def main() -> None:
             methods["plain", m, head] = make_plain_step(
                 ratios, heads[head], args, detach=args.ratio_detach
             )
-    medians = interleaved_medians(methods, args.steps, warmup=5)
+    medians = interleaved_medians(methods, args.steps, warmup=5, device=args.device)
 
     print(
         f"B={args.batch} H={args.horizon} D={args.dims} obs_dim={args.obs_dim} "
         f"steps={args.steps} ratio_detach={args.ratio_detach} error_space={args.error_space} "
-        f"torch_threads={torch.get_num_threads()}"
+        f"device={args.device} torch_threads={torch.get_num_threads()}"
     )
     for setup, median in medians.items():
         *plain_torch, m, head = setup
