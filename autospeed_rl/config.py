@@ -19,6 +19,7 @@ from pathlib import Path
 from omegaconf import MISSING, DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
+from autospeed_rl.data.aloha_demos import AlohaDemoSettings
 from autospeed_rl.data.metaworld_demos import DemoSettings
 from autospeed_rl.distributed import DEVICE_CHOICES
 from autospeed_rl.envs.cameras import RENDER_QUALITIES
@@ -346,13 +347,19 @@ def check_config(cfg: DictConfig) -> None:
             f"env.name={cfg.env.name!r} would evaluate in another: set env.name="
             f"{cfg.data.source}, or data.source=imported for data of another origin."
         )
-    if cfg.data.source == "metaworld":
+    collections = {
+        "metaworld": (
+            DemoSettings,
+            "a Meta-World collection; the human pace's fields are data.human.*",
+        ),
+        "aloha": (AlohaDemoSettings, "an ALOHA collection"),
+    }
+    if cfg.data.source in collections:
+        settings, what = collections[cfg.data.source]
         try:  # the collection's own checks, before anything runs
-            DemoSettings.from_config(cfg)
+            settings.from_config(cfg)
         except ValueError as error:
-            raise ValueError(
-                f"data (a Meta-World collection; the human pace's fields are data.human.*): {error}"
-            ) from None
+            raise ValueError(f"data ({what}): {error}") from None
 
 
 def make_config(path: str | Path, overrides: Sequence[str] = ()) -> DictConfig:

@@ -16,6 +16,7 @@ from autospeed_rl.spec import SpeedSpec
 ROOT = Path(__file__).resolve().parents[1]
 CONFIGS = sorted((ROOT / "recipes" / "configs").glob("*.yaml"))
 QUICK = ROOT / "recipes" / "configs" / "metaworld_quick.yaml"
+TRANSFER_CUBE = ROOT / "recipes" / "configs" / "aloha_transfer_cube.yaml"
 
 
 @pytest.mark.parametrize("path", CONFIGS, ids=lambda p: p.name)
@@ -98,6 +99,19 @@ def test_every_committed_config_loads_and_keeps_its_values(path):
 def test_a_bad_override_names_the_key(override, message):
     with pytest.raises(ValueError, match=message):
         make_config(QUICK, override.split(" "))
+
+
+@pytest.mark.parametrize(
+    "override, message",
+    [
+        ("data.grasp_lift=0.5", r"data \(an ALOHA collection\): grasp_lift must lie in \[0, "),
+        ("data.pace_min=0.9", r"need 0 < pace_min <= contact_pace_max <= free_pace_min <= 1"),
+        ("env.tasks=[sim_lift]", r"unknown ALOHA tasks \['sim_lift'\]"),
+    ],
+)
+def test_a_bad_aloha_collection_setting_is_refused_when_the_config_loads(override, message):
+    with pytest.raises(ValueError, match=message):
+        make_config(TRANSFER_CUBE, [override])
 
 
 def test_the_ratio_head_has_the_hidden_sizes_of_the_config():
