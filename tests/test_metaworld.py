@@ -1,5 +1,6 @@
 """Meta-World: the env, human-paced demonstrations on disk, the training buffer."""
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -14,6 +15,7 @@ pytest.importorskip("metaworld")
 
 from autospeed_rl.data import DemoSettings, HumanPace, collect_metaworld, load_demonstrations  # noqa: E402
 from autospeed_rl.data.metaworld_demos import PaceStep  # noqa: E402
+from autospeed_rl.data.storage import reuse_collection  # noqa: E402
 from autospeed_rl.envs.metaworld import MetaWorldEnv, contact_stage, lifted  # noqa: E402
 from autospeed_rl.makers import make_eval_env, make_training_buffer  # noqa: E402
 from autospeed_rl.spec import SpeedSpec  # noqa: E402
@@ -277,6 +279,24 @@ def test_rerun_reuses_and_changed_settings_rewrite(demos):
     stamp = (out / "meta.json").stat().st_mtime_ns
     assert collect_metaworld(settings, out, progress=False) == out
     assert (out / "meta.json").stat().st_mtime_ns == stamp
+    # a collection written before jitter_range existed records none: it was made with the
+    # jitter of [0.5, 1.5] that was fixed then, and is reused for those settings only
+    written = (out / "meta.json").read_text()
+    meta = json.loads(written)
+    del meta["settings"]["jitter_range"]
+    (out / "meta.json").write_text(json.dumps(meta))
+    try:
+        stamp = (out / "meta.json").stat().st_mtime_ns
+        assert settings.jitter_range == (0.5, 1.5)
+        assert collect_metaworld(settings, out, progress=False) == out
+        assert (out / "meta.json").stat().st_mtime_ns == stamp
+        calm = dataclasses.replace(settings, jitter_range=(1.0, 1.0))
+        with pytest.warns(UserWarning, match=r"jitter_range \[0.5, 1.5\] -> \[1.0, 1.0\]"):
+            assert not reuse_collection(
+                out, "metaworld", calm.to_dict(), unrecorded=calm.UNRECORDED
+            )
+    finally:
+        (out / "meta.json").write_text(written)
     with pytest.raises(ValueError, match="no scripted expert"):
         collect_metaworld(DemoSettings(("not-a-task-v3",), 1), out.parent / "bad", progress=False)
     assert not (out.parent / "bad").exists()

@@ -56,8 +56,11 @@ from __future__ import annotations
 
 import contextlib
 import math
+from collections.abc import Mapping
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from types import MappingProxyType
+from typing import ClassVar
 
 import numpy as np
 import torch
@@ -120,6 +123,10 @@ class DemoSettings:
     cameras: tuple[str, ...] = ()
     image_size: tuple[int, int] = (84, 84)
     render_quality: str = "full"
+
+    #: What a collection that does not record a setting was made with (it was written
+    #: before the setting existed): the operator's near-contact jitter was fixed then.
+    UNRECORDED: ClassVar[Mapping[str, object]] = MappingProxyType({"jitter_range": [0.5, 1.5]})
 
     def __post_init__(self) -> None:
         check_cameras(self.cameras, self.image_size, self.render_quality)
@@ -336,7 +343,9 @@ def collect_metaworld(
     """
     out_dir = Path(out_dir)
     with folder_lock(out_dir, "a Meta-World collection"):  # from the check to the write
-        if reuse_collection(out_dir, "metaworld", settings.to_dict()):
+        if reuse_collection(
+            out_dir, "metaworld", settings.to_dict(), unrecorded=settings.UNRECORDED
+        ):
             return out_dir
         experts = [ScriptedExpert(task) for task in settings.tasks]  # unknown tasks fail first
 
