@@ -2,6 +2,7 @@
 
     python benchmarks/loss_overhead.py [--batch 256] [--horizon 16] [--dims 14] [--steps 60]
         [--ratio-detach] [--error-space action|unit|path] [--ratio-cells 128] [--device cpu]
+        [--hidden 256] [--feature-dim 256] [--trunk 256]
 
 One step = loss forward, backward and the recipes' optimiser step (``make_optimizer``: AdamW),
 on a batch whose rows near their episode's end pad their candidates' tails, as real ones do.
@@ -21,6 +22,9 @@ errors, the cost's arg-min over the feasible candidates, the selected candidate'
 ratio head's cross-entropy; no TensorDict, no checks, no diagnostics), under the same
 optimiser: their ratios are what the arithmetic alone costs, the floor any implementation of
 the loss could reach at these sizes. ``--device cuda`` times all of them on a GPU.
+``--hidden``, ``--feature-dim`` and ``--trunk`` size the policy (``ChunkPolicy``'s defaults;
+metaworld_mt10.yaml's policy is ``--hidden 512 --feature-dim 512 --trunk 512 512``): the
+ratio head's share of the step falls as the policy grows.
 """
 
 import argparse
@@ -67,10 +71,21 @@ def make_batch(ratios, args):
     return data
 
 
+def make_policy(args):
+    return ChunkPolicy(
+        args.obs_dim,
+        args.dims,
+        args.horizon,
+        hidden=args.hidden,
+        feature_dim=args.feature_dim,
+        trunk_cells=tuple(args.trunk),
+    )
+
+
 def make_step(ratios, head_cells, args, detach):
     torch.manual_seed(0)
     # on the device before the loss: it keeps references to the policy's buffers
-    policy = ChunkPolicy(args.obs_dim, args.dims, args.horizon).to(args.device)
+    policy = make_policy(args).to(args.device)
     head = (
         None
         if head_cells is None
@@ -101,7 +116,7 @@ def make_step(ratios, head_cells, args, detach):
 def make_plain_step(ratios, head_cells, args, detach):
     """The step of :func:`make_step` (action space) in plain torch, on the same modules."""
     torch.manual_seed(0)
-    policy = ChunkPolicy(args.obs_dim, args.dims, args.horizon)
+    policy = make_policy(args)
     head = (
         None
         if head_cells is None
@@ -154,6 +169,9 @@ def main() -> None:
     parser.add_argument("--error-space", choices=ERROR_SPACES, default="action")
     parser.add_argument("--ratio-cells", type=int, nargs="*", default=AutoSpeedConfig().ratio_cells)
     parser.add_argument("--device", default="cpu", help="where the steps run (cpu, cuda)")
+    parser.add_argument("--hidden", type=int, default=256, help="the state encoder's width")
+    parser.add_argument("--feature-dim", type=int, default=256, help="the features' size")
+    parser.add_argument("--trunk", type=int, nargs="+", default=[256], help="trunk hidden sizes")
     args = parser.parse_args()
 
     # the ratio head's hidden sizes: none for vanilla, the chosen head, a linear one
@@ -182,6 +200,7 @@ def main() -> None:
     print(
         f"B={args.batch} H={args.horizon} D={args.dims} obs_dim={args.obs_dim} "
         f"steps={args.steps} ratio_detach={args.ratio_detach} error_space={args.error_space} "
+        f"hidden={args.hidden} feature_dim={args.feature_dim} trunk={args.trunk} "
         f"device={args.device} torch_threads={torch.get_num_threads()}"
     )
     for setup, median in medians.items():
