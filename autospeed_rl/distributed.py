@@ -64,9 +64,8 @@ def training_device(choice: str) -> torch.device:
             "train.device=cuda, but torch sees no CUDA device (a CPU build of torch, or no "
             "GPU visible to this process): use train.device=cpu or auto."
         )
-    count = torch.cuda.device_count()
     if dist.is_torchelastic_launched():
-        index = int(os.environ["LOCAL_RANK"])
+        index, count = int(os.environ["LOCAL_RANK"]), torch.cuda.device_count()
         if index >= count:
             raise ValueError(
                 f"train.device=cuda: this process has LOCAL_RANK={index}, but {count} CUDA "

@@ -71,7 +71,7 @@ def make_batch(ratios, args):
     return data
 
 
-def make_policy(args):
+def chunk_policy(args):
     return ChunkPolicy(
         args.obs_dim,
         args.dims,
@@ -85,7 +85,7 @@ def make_policy(args):
 def make_step(ratios, head_cells, args, detach):
     torch.manual_seed(0)
     # on the device before the loss: it keeps references to the policy's buffers
-    policy = make_policy(args).to(args.device)
+    policy = chunk_policy(args).to(args.device)
     head = (
         None
         if head_cells is None
@@ -116,7 +116,7 @@ def make_step(ratios, head_cells, args, detach):
 def make_plain_step(ratios, head_cells, args, detach):
     """The step of :func:`make_step` (action space) in plain torch, on the same modules."""
     torch.manual_seed(0)
-    policy = make_policy(args)
+    policy = chunk_policy(args)
     head = (
         None
         if head_cells is None
