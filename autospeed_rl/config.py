@@ -27,7 +27,8 @@ from autospeed_rl.errors import ERROR_SPACES
 from autospeed_rl.modules.factory import HEADS
 from autospeed_rl.modules.image_encoders import check_backbone_options
 from autospeed_rl.modules.ratio_head import RATIO_RULES
-from autospeed_rl.spec import DEFAULT_HORIZON, DEFAULT_RATIOS
+from autospeed_rl.retiming import check_ratios
+from autospeed_rl.spec import DEFAULT_HORIZON, DEFAULT_RATIOS, check_cost_denominator
 
 __all__ = [
     "DATA_SOURCES",
@@ -190,6 +191,18 @@ class DemoSpeedupConfig:
 
 
 @dataclass
+class FrontierConfig:
+    """``recipes/frontier.py``'s points beside vanilla, AutoSpeed as configured and the
+    expert at full speed (see :func:`~autospeed_rl.frontier.frontier_points`)."""
+
+    seeds: list[int] = field(default_factory=lambda: [0])  # training seeds (data and weights)
+    constant_ratios: list[float] = field(default_factory=lambda: [1.5, 2.0, 2.5, 3.0, 4.0])
+    w: list[float] = field(default_factory=list)  # AutoSpeed at each style constant
+    ratio_sets: list[list[float]] = field(default_factory=list)  # AutoSpeed at each ratio set
+    demospeedup: bool = True
+
+
+@dataclass
 class TrainConfig:
     steps: int = MISSING
     batch_size: int = 256
@@ -239,6 +252,7 @@ class RecipeConfig:
     autospeed: AutoSpeedConfig = field(default_factory=AutoSpeedConfig)
     constant: ConstantConfig = field(default_factory=ConstantConfig)
     demospeedup: DemoSpeedupConfig = field(default_factory=DemoSpeedupConfig)
+    frontier: FrontierConfig = field(default_factory=FrontierConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
     execution: ExecutionConfig = field(default_factory=ExecutionConfig)
     eval: EvalConfig = field(default_factory=EvalConfig)
@@ -331,6 +345,7 @@ def check_config(cfg: DictConfig) -> None:
         )
     if not (math.isfinite(cfg.demospeedup.bandwidth) and cfg.demospeedup.bandwidth > 0):
         raise ValueError(f"demospeedup.bandwidth must be > 0, got {cfg.demospeedup.bandwidth}.")
+    _check_frontier(cfg)
     methods = list(cfg.methods)
     unknown = [m for m in methods if m not in METHODS]
     if unknown or len(set(methods)) != len(methods) or "vanilla" not in methods:
@@ -360,6 +375,30 @@ def check_config(cfg: DictConfig) -> None:
             settings.from_config(cfg)
         except ValueError as error:
             raise ValueError(f"data ({what}): {error}") from None
+
+
+def _check_frontier(cfg: DictConfig) -> None:
+    """frontier.py's points: each AutoSpeed variant must make a valid cost (its w with the
+    configured ratio set, each ratio set with the configured w)."""
+    frontier = cfg.frontier
+    seeds = list(frontier.seeds)
+    if not seeds or len(set(seeds)) != len(seeds):
+        raise ValueError(f"frontier.seeds must be distinct and at least one, got {seeds}.")
+    for key in ("constant_ratios", "w"):
+        values = list(frontier[key])
+        if len(set(values)) != len(values):
+            raise ValueError(f"frontier.{key} must be distinct, got {values}.")
+    try:
+        check_ratios(frontier.constant_ratios or [1.0])
+        for w in frontier.w:
+            check_cost_denominator(cfg.autospeed.ratios, cfg.model.horizon, w)
+        sets = [check_ratios(ratios) for ratios in frontier.ratio_sets]
+        for ratios in sets:
+            check_cost_denominator(ratios, cfg.model.horizon, cfg.autospeed.w)
+    except ValueError as error:
+        raise ValueError(f"frontier: {error}") from None
+    if len(set(sets)) != len(sets):
+        raise ValueError(f"frontier.ratio_sets must be distinct, got {[list(s) for s in sets]}.")
 
 
 def make_config(path: str | Path, overrides: Sequence[str] = ()) -> DictConfig:
@@ -426,13 +465,15 @@ def load_config(argv: Sequence[str] | None = None, *, description: str = "") -> 
 #: see :class:`~autospeed_rl.objectives.AutoSpeedSchedule`); ``train.init_from`` is only read
 #: by a new run; ``data.dir`` may move, the dataset's meta.json being compared on its own;
 #: ``methods`` is compare.py's choice of runs, ``constant.ratio`` part of the speed spec and
-#: ``demospeedup`` of the dataset it makes (a change of either is refused on its own).
+#: ``demospeedup`` of the dataset it makes (a change of either is refused on its own);
+#: ``frontier`` is frontier.py's choice of runs.
 RESUME_MAY_CHANGE = (
     "progress",
     "out_dir",
     "methods",
     "constant",
     "demospeedup",
+    "frontier",
     "train.steps",
     "train.log_every",
     "train.checkpoint_every",

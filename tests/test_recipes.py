@@ -328,3 +328,47 @@ def test_ray_tasks_play_the_serial_episodes():
         assert ray.cluster_resources()["CPU"] == 2  # the local Ray that eval.workers asked for
     finally:
         ray.shutdown()
+
+
+@pytest.mark.slow
+def test_frontier_trains_each_point_once_and_reuses_runs_and_evaluations(tmp_path):
+    from autospeed_rl.config import make_config
+
+    out = tmp_path / "run"
+    sweep = [
+        "env.tasks=[reach-v3]", "frontier.constant_ratios=[2.0]", "frontier.w=[-1.0]",
+        "frontier.ratio_sets=[[1.0,2.0]]", "frontier.demospeedup=false",
+    ]  # fmt: skip
+    printed = run("frontier.py", out, *sweep)
+    root = out / "frontier"
+    runs = {
+        "vanilla": "vanilla", "constant_2": "constant", "autospeed": "autospeed",
+        "autospeed_w-1": "autospeed", "autospeed_r1-2x2": "autospeed",
+    }  # fmt: skip
+    checkpoints = {
+        name: root / "seed0" / name / method / "checkpoint.pt" for name, method in runs.items()
+    }
+    specs = {
+        name: torch.load(path, weights_only=True)["spec"] for name, path in checkpoints.items()
+    }
+    assert specs["constant_2"]["ratios"] == [2.0] and specs["autospeed_w-1"]["w"] == -1.0
+    assert specs["autospeed_r1-2x2"]["ratios"] == [1.0, 2.0]
+    assert specs["autospeed"]["ratios"] == list(make_config(CONFIG).autospeed.ratios)
+    frontier = json.loads((root / "frontier.json").read_text())["default"]
+    assert set(frontier["rows"]) == {*runs, "expert"}
+    seed_report = json.loads((root / "seed0" / "results.json").read_text())
+    for name in set(runs) - {"vanilla"}:  # the rows are the seed's report's
+        assert frontier["rows"][name]["sr"] == seed_report["methods"][name]["sr"]
+        assert frontier["rows"][name]["both"] == seed_report["paired"][name]["both"]
+    assert "| autospeed_r1-2x2 |" in printed and (root / "frontier.png").stat().st_size > 0
+
+    # a grown sweep trains and evaluates only its new point
+    kept = [
+        root / "seed0" / "autospeed" / "autospeed" / "frontier_episodes.json",
+        *checkpoints.values(),
+    ]
+    stamps = [path.stat().st_mtime_ns for path in kept]
+    run("frontier.py", out, *sweep, "frontier.constant_ratios=[2.0,3.0]")
+    assert [path.stat().st_mtime_ns for path in kept] == stamps
+    assert (root / "seed0" / "constant_3" / "constant" / "frontier_episodes.json").exists()
+    assert "constant_3" in json.loads((root / "frontier.json").read_text())["default"]["rows"]

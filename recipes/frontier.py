@@ -1,0 +1,129 @@
+"""The speed frontier: vanilla, the constant speed-up, DemoSpeedup and AutoSpeed's sweeps.
+
+    python recipes/frontier.py --config recipes/configs/metaworld_quick.yaml [key=value ...]
+
+For each training seed of ``frontier.seeds`` (the seed draws the demonstrations and the
+training; the evaluation seeds stay ``eval.seed``'s), collects (or reuses) the
+demonstrations, trains each point of :func:`~autospeed_rl.frontier.frontier_points` with
+``recipes/train.py`` (``recipes/demospeedup.py`` for DemoSpeedup) on them with the same
+config and budget, evaluates each on the same episodes, and the scripted expert at full
+speed too (``eval.high_gain=true``: each once more under ALOHA's stiffer controller). The
+points: vanilla; ``constant`` at each of ``frontier.constant_ratios``; DemoSpeedup
+(``frontier.demospeedup``); AutoSpeed as configured, at each style constant of
+``frontier.w`` and at each ratio set of ``frontier.ratio_sets``.
+
+Nothing is done twice: a finished run is left as it is (``train.py`` resumes it), and each
+run's evaluation is kept beside its checkpoint (``frontier_episodes[_high_gain].json``) and
+reused while the checkpoint's bytes and the evaluation's settings (``eval``, ``env``,
+``execution``) are the same. So a sweep can grow, or seeds be added, and only the new runs
+train.
+
+Writes ``<out_dir>/frontier/``: ``seed<N>/`` (its ``data/``, one folder per point, and the
+seed's compare report: results.json, report.md, plots) and, over the seeds,
+``frontier.json``, ``frontier.md`` (SR with Wilson intervals, Len, Len ratio, paired counts
+against vanilla, and whether any peer dominates AutoSpeed) and ``frontier.png`` (SR against
+Len ratio). Prints frontier.md.
+"""
+
+import hashlib
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+from omegaconf import OmegaConf
+
+from autospeed_rl.config import load_config
+from autospeed_rl.eval import EpisodeResult, evaluate_checkpoint, evaluate_expert
+from autospeed_rl.frontier import frontier_points, write_frontier
+from autospeed_rl.makers import env_class, episode_probes, make_demonstrations, reward_levels
+from autospeed_rl.report import demonstration_stage_speed, write_report
+
+# ---- config ----------------------------------------------------------------------------
+cfg = load_config(description=__doc__.splitlines()[0])
+frontier_dir = Path(cfg.out_dir) / "frontier"
+points = frontier_points(cfg)
+controllers = ("", "_high_gain") if cfg.eval.high_gain else ("",)
+scripts = {"demospeedup": Path(__file__).with_name("demospeedup.py")}
+train_py = Path(__file__).with_name("train.py")
+
+
+def with_controller(cfg, suffix):
+    return OmegaConf.merge(cfg, {"env": {"high_gain": True}}) if suffix else cfg
+
+
+def evaluated(cache, inputs, evaluate, *args):
+    """``evaluate(*args, progress=...)``'s ``{task: episodes}``, kept in ``cache`` under the
+    digest of ``inputs`` (the settings and files that decide the episodes) and reused while
+    it is the same."""
+    key = hashlib.sha256(json.dumps(inputs, sort_keys=True).encode()).hexdigest()
+    if cache.exists():
+        kept = json.loads(cache.read_text())
+        if kept["key"] == key:
+            return {t: [EpisodeResult(**r) for r in rs] for t, rs in kept["episodes"].items()}
+    episodes = evaluate(*args, progress=cfg.progress) or {}  # {}: no simulator, no expert
+    partial = cache.with_suffix(".partial")  # never a half-written cache
+    episodes_json = {t: [r.to_dict() for r in rs] for t, rs in episodes.items()}
+    partial.write_text(json.dumps({"key": key, "episodes": episodes_json}))
+    partial.replace(cache)
+    return episodes
+
+
+def evaluation_inputs(cfg):
+    """What decides the episodes: not how they are dealt out (the same episodes, tested)."""
+    inputs = {k: OmegaConf.to_container(cfg[k], resolve=True) for k in ("eval", "env", "execution")}
+    for key in ("workers", "engine", "ray_address"):
+        del inputs["eval"][key]
+    return inputs
+
+
+# ---- each training seed: data, the runs, their evaluations, the seed's report --------------
+summaries = []
+for seed in cfg.frontier.seeds:
+    seed_dir = frontier_dir / f"seed{seed}"
+    data_dir = seed_dir / "data"
+    seed_cfg = OmegaConf.merge(cfg, {"seed": seed, "data": {"dir": str(data_dir)}})
+    rows, meta = make_demonstrations(seed_cfg)
+    hand_fn = episode_probes(env_class(cfg), meta["tasks"][0])["hand_fn"]
+
+    results = {}
+    for point in points:
+        run_dir = seed_dir / point.name
+        command = [sys.executable, str(scripts.get(point.method, train_py)), *sys.argv[1:],
+                   f"seed={seed}", f"data.dir={data_dir}", f"out_dir={run_dir}",
+                   f"method={point.method}", *point.overrides]  # fmt: skip
+        subprocess.run(command, check=True)
+        checkpoint = run_dir / point.method / "checkpoint.pt"
+        digest = hashlib.sha256(checkpoint.read_bytes()).hexdigest()
+        for suffix in controllers:
+            eval_cfg = with_controller(seed_cfg, suffix)
+            results[f"{point.name}{suffix}"] = evaluated(
+                checkpoint.with_name(f"frontier_episodes{suffix}.json"),
+                {"checkpoint": digest, **evaluation_inputs(eval_cfg)},
+                evaluate_checkpoint, eval_cfg, checkpoint,
+            )  # fmt: skip
+
+    # the limit: the scripted expert at full speed on the same episodes
+    data_digest = hashlib.sha256((data_dir / "meta.json").read_bytes()).hexdigest()
+    for suffix in controllers:
+        eval_cfg = with_controller(seed_cfg, suffix)
+        expert = evaluated(
+            seed_dir / f"expert_episodes{suffix}.json",
+            {"data": data_digest, **evaluation_inputs(eval_cfg)},
+            evaluate_expert, eval_cfg, meta,
+        )  # fmt: skip
+        if expert:
+            results[f"expert{suffix}"] = expert
+
+    config = OmegaConf.to_container(seed_cfg, resolve=True)
+    summaries.append(
+        write_report(
+            seed_dir, config, results,
+            demonstrations=demonstration_stage_speed(rows, meta["tasks"], hand_fn),
+            reward_levels=reward_levels(cfg),
+        )
+    )  # fmt: skip
+
+# ---- over the seeds: the frontier ----------------------------------------------------------
+write_frontier(frontier_dir, summaries, points, controllers=controllers)
+print((frontier_dir / "frontier.md").read_text())
