@@ -29,6 +29,7 @@ from autospeed_rl.modules.image_encoders import check_backbone_options
 from autospeed_rl.modules.ratio_head import RATIO_RULES
 from autospeed_rl.retiming import check_ratios
 from autospeed_rl.spec import DEFAULT_HORIZON, DEFAULT_RATIOS, check_cost_denominator
+from autospeed_rl.transforms.speed_candidates import OUT_OF_BOUNDS
 
 __all__ = [
     "DATA_SOURCES",
@@ -161,6 +162,9 @@ class AutoSpeedConfig:
     # the ratio head's hidden layer sizes ([]: a linear classifier over the features)
     ratio_cells: list[int] = field(default_factory=lambda: [128])
     error_space: str = "action"
+    # a candidate outside the action bounds: infeasible (never selected) | clip (clamped
+    # into them, as an env that clips its actions executes it; SpeedCandidates)
+    out_of_bounds: str = "infeasible"
     average: float = 0.2  # the three-stage schedule's fractions, generative heads only
     follow: float = 0.2
     # score a row's candidates again only once its stored errors are this many steps old
@@ -199,6 +203,8 @@ class FrontierConfig:
     constant_ratios: list[float] = field(default_factory=lambda: [1.5, 2.0, 2.5, 3.0, 4.0])
     w: list[float] = field(default_factory=list)  # AutoSpeed at each style constant
     ratio_sets: list[list[float]] = field(default_factory=list)  # AutoSpeed at each ratio set
+    # AutoSpeed under other settings of its own: {name: [autospeed.key=value, ...]}
+    variants: dict[str, list[str]] = field(default_factory=dict)
     demospeedup: bool = True
 
 
@@ -266,6 +272,7 @@ _CHOICES = {
     "model.image.normalize": ("dataset", "imagenet"),
     "data.render_quality": RENDER_QUALITIES,
     "autospeed.error_space": ERROR_SPACES,
+    "autospeed.out_of_bounds": OUT_OF_BOUNDS,
     "execution.ratio_rule": RATIO_RULES,
     "demospeedup.proxy_head": ("flow", "diffusion"),
     "eval.engine": ("processes", "ray"),
@@ -399,6 +406,20 @@ def _check_frontier(cfg: DictConfig) -> None:
         raise ValueError(f"frontier: {error}") from None
     if len(set(sets)) != len(sets):
         raise ValueError(f"frontier.ratio_sets must be distinct, got {[list(s) for s in sets]}.")
+    for name, overrides in frontier.variants.items():
+        bad = [o for o in overrides if not (o.startswith("autospeed.") and "=" in o)]
+        if bad or not overrides or not name.replace("_", "").replace("-", "").isalnum():
+            raise ValueError(
+                f"frontier.variants.{name}: a name of letters, digits, - and _ with a non-empty "
+                "list of autospeed.key=value overrides (only AutoSpeed's own settings: the "
+                f"data, budget and evaluation are the frontier's), got {list(overrides)}."
+            )
+        try:  # the variant's config, checked as any other (its own variants aside)
+            variant = _on_schema(cfg, OmegaConf.from_dotlist(list(overrides)))
+            variant.frontier.variants = {}
+            check_config(variant)
+        except ValueError as error:
+            raise ValueError(f"frontier.variants.{name}: {error}") from None
 
 
 def make_config(path: str | Path, overrides: Sequence[str] = ()) -> DictConfig:

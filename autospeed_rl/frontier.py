@@ -66,7 +66,8 @@ class FrontierPoint:
         overrides: the ``key=value`` changes to the config that make it.
         family: the line it is drawn on: ``vanilla``, ``constant``, ``autospeed`` (the
             configured point, on both of AutoSpeed's sweeps), ``autospeed_w``,
-            ``autospeed_ratios`` or ``demospeedup``.
+            ``autospeed_ratios``, ``autospeed_variant`` (``frontier.variants``) or
+            ``demospeedup``.
     """
 
     name: str
@@ -81,7 +82,8 @@ def frontier_points(cfg: DictConfig) -> list[FrontierPoint]:
     A sweep value equal to the configured one (``autospeed.w``, ``autospeed.ratios``) is
     the configured point itself, so that nothing is trained twice. Ratio sets are named by
     their smallest and largest ratio and their size (``autospeed_r0.8-3x12``); two sets of
-    one name are refused.
+    one name are refused. ``frontier.variants`` adds AutoSpeed under other settings of its
+    own, each named ``autospeed_<name>``.
 
     Examples:
         >>> from autospeed_rl.config import make_config
@@ -118,6 +120,10 @@ def frontier_points(cfg: DictConfig) -> list[FrontierPoint]:
                     name, "autospeed", (f"autospeed.ratios=[{listed}]",), "autospeed_ratios"
                 )
             )
+    points += [
+        FrontierPoint(f"autospeed_{name}", "autospeed", tuple(overrides), "autospeed_variant")
+        for name, overrides in frontier.variants.items()
+    ]
     if frontier.demospeedup:
         points.append(FrontierPoint("demospeedup", "demospeedup", (), "demospeedup"))
     names = [p.name for p in points]
@@ -361,6 +367,7 @@ def _plot(path: Path, result: dict) -> None:
                               ("autospeed_ratios", "AutoSpeed, ratio-set sweep")):  # fmt: skip
             if family in by_family:
                 draw(["autospeed", *by_family[family]], "s--", label)
+        draw(by_family.get("autospeed_variant", []), "P", "AutoSpeed, other settings")
         draw(["autospeed"], "*", "AutoSpeed as configured")
         draw(by_family.get("demospeedup", []), "D", "DemoSpeedup")
         draw(by_family.get("expert", []), "^", "expert, full speed")

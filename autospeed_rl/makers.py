@@ -40,6 +40,7 @@ from autospeed_rl.transforms import NonlinearTemporalAggregation, SpeedCandidate
 
 __all__ = [
     "camera_options",
+    "candidate_bounds",
     "env_class",
     "image_statistics",
     "episode_probes",
@@ -234,6 +235,13 @@ def make_loss(
     )
 
 
+def candidate_bounds(cfg: DictConfig, method: str) -> str:
+    """What a candidate outside the action bounds is for ``method``: AutoSpeed's
+    ``autospeed.out_of_bounds``; a one-ratio method's single target is the demonstration
+    retimed as it is (``"infeasible"`` marks nothing there: the one candidate is kept)."""
+    return cfg.autospeed.out_of_bounds if method == "autospeed" else "infeasible"
+
+
 def make_training_buffer(
     rows: TensorDict,
     spec: SpeedSpec,
@@ -242,8 +250,12 @@ def make_training_buffer(
     cameras: Sequence[str] = (),
     rank: int = 0,
     world_size: int = 1,
+    out_of_bounds: str = "infeasible",
 ) -> TensorDictReplayBuffer:
     """Demonstration steps with their future windows; sampling yields the M candidates.
+
+    ``out_of_bounds`` is :class:`~autospeed_rl.transforms.SpeedCandidates`' (what a
+    candidate outside the action bounds is): see :func:`candidate_bounds`.
 
     The windows are gathered once over the whole flat dataset: ``ActionChunkTransform``
     cuts them at the episode ends that ``("next", "done")`` marks, so no window crosses
@@ -257,7 +269,7 @@ def make_training_buffer(
             f"train.batch_size={batch_size} must divide into {world_size} equal shares (one "
             "per rank)."
         )
-    candidates = SpeedCandidates.from_spec(spec)
+    candidates = SpeedCandidates.from_spec(spec, out_of_bounds=out_of_bounds)
     # "stage" is only known for scripted demonstrations; it is kept for diagnostics.
     kept = [key for key in ("observation", "task", "stage") if key in rows.keys()]
     flat = rows.select(*kept, "action", ("next", "done")).unsqueeze(0)

@@ -43,6 +43,7 @@ from autospeed_rl.distributed import (
 )
 from autospeed_rl.locks import acquire_folder_lock
 from autospeed_rl.makers import (
+    candidate_bounds,
     image_statistics,
     make_demonstrations,
     make_loss,
@@ -80,8 +81,9 @@ spec = speed_spec(cfg, meta, method)
 try:
     cameras = policy_cameras(cfg, meta)  # what the policy sees of the recorded cameras
     buffer = make_training_buffer(
-        rows, spec, cfg.train.batch_size, cameras=cameras, rank=rank, world_size=world_size
-    )
+        rows, spec, cfg.train.batch_size, cameras=cameras, rank=rank, world_size=world_size,
+        out_of_bounds=candidate_bounds(cfg, method),
+    )  # fmt: skip
 except ValueError as error:
     raise SystemExit(str(error)) from None
 

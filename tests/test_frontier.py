@@ -40,6 +40,12 @@ def test_each_point_once_and_the_configured_values_are_the_configured_point():
         ("autospeed_r1-4x3", "autospeed", ("autospeed.ratios=[1.0,2.0,4.0]",), "autospeed_ratios"),
         ("demospeedup", "demospeedup", (), "demospeedup"),
     ]
+    variant = points_of("frontier.variants.clipped=[autospeed.out_of_bounds=clip]")[-2]
+    assert (variant.name, variant.overrides) == (
+        "autospeed_clipped",
+        ("autospeed.out_of_bounds=clip",),
+    )
+    assert variant.family == "autospeed_variant"
     # every override is a config the recipe loads
     for point in points:
         make_config(CONFIG, list(point.overrides))
@@ -54,6 +60,9 @@ def test_each_point_once_and_the_configured_values_are_the_configured_point():
         ("frontier.constant_ratios=[2.0,2.0]", "frontier.constant_ratios must be distinct"),
         ("frontier.constant_ratios=[-1.0]", "ratios must be > 0"),
         ("frontier.seeds=[]", "frontier.seeds"),
+        ("frontier.variants.fast=[train.steps=10]", "only AutoSpeed's own settings"),
+        ("frontier.variants.fast=[autospeed.out_of_bounds=wrap]", "out_of_bounds must be one of"),
+        ("frontier.variants.fast=[autospeed.wide=1]", "Key 'wide' not in 'AutoSpeedConfig'"),
     ],
 )
 def test_bad_sweeps_are_refused_naming_the_key(override, message):

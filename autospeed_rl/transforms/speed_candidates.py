@@ -30,7 +30,10 @@ from autospeed_rl.retiming import (
 )
 from autospeed_rl.spec import SpeedSpec
 
-__all__ = ["SpeedCandidates", "candidate_is_pad", "candidate_feasible"]
+__all__ = ["OUT_OF_BOUNDS", "SpeedCandidates", "candidate_is_pad", "candidate_feasible"]
+
+#: What a candidate outside the action bounds is (:class:`SpeedCandidates`' ``out_of_bounds``).
+OUT_OF_BOUNDS = ("infeasible", "clip")
 
 # Sample times i * r that land on the last valid step up to float rounding are valid.
 _TIME_SLACK = 1e-6
@@ -67,7 +70,11 @@ class SpeedCandidates(Transform):
     infeasible candidate; the one whose ratio is closest to 1 is always
     feasible. Pass ``inf`` bounds for dims that should not be checked (a
     gripper that toggles between its limits overshoots them a little when
-    interpolated at fractional times).
+    interpolated at fractional times). With ``out_of_bounds="clip"`` a candidate
+    is instead clamped into the bounds, as an env that clips its actions executes
+    it (Meta-World's), and the bounds make none infeasible: a fast candidate then
+    saturates where the demonstration, played faster, would leave them
+    (``max_step_change`` still decides feasibility).
 
     Shapes: ``in_key`` ``[*B, H0, D]`` and ``pad_key`` ``[*B, H0]`` in;
     ``out_key`` ``[*B, M, H, D]``, ``candidates_pad_key`` ``[*B, M, H]``,
@@ -99,6 +106,9 @@ class SpeedCandidates(Transform):
         delta_dims: indices of the action dims that command displacements.
         action_low, action_high: scalar or ``[D]`` action bounds (None: unbounded).
         max_step_change: scalar or ``[D]`` bound on the per-step motion (None: unbounded).
+        out_of_bounds: what a candidate outside the action bounds is: ``"infeasible"``
+            (never selected; the default) or ``"clip"`` (clamped into them, as the env
+            executes it). One of :data:`OUT_OF_BOUNDS`.
 
     Examples:
         >>> import torch
@@ -155,8 +165,14 @@ class SpeedCandidates(Transform):
         action_low: float | Sequence[float] | torch.Tensor | None = None,
         action_high: float | Sequence[float] | torch.Tensor | None = None,
         max_step_change: float | Sequence[float] | torch.Tensor | None = None,
+        out_of_bounds: str = "infeasible",
     ) -> None:
         super().__init__(in_keys=[in_key], out_keys=[out_key])
+        if out_of_bounds not in OUT_OF_BOUNDS:
+            raise ValueError(
+                f"out_of_bounds must be one of {OUT_OF_BOUNDS}, got {out_of_bounds!r}."
+            )
+        self.out_of_bounds = out_of_bounds
         ratio_values = check_ratios(ratios)
         self._ratio_values = ratio_values
         self.horizon = int(horizon)
@@ -261,13 +277,16 @@ class SpeedCandidates(Transform):
 
         ratios = self.ratios.to(window.device, torch.float64)
         candidates_pad = candidate_is_pad(valid_len, ratios, self.horizon, is_delta)
+        bounds = {"low": self.action_low, "high": self.action_high}
+        if self.out_of_bounds == "clip":
+            candidates = _clamp(candidates, **bounds)
+            bounds = {}
         feasible = candidate_feasible(
             candidates,
             candidates_pad,
             is_delta,
-            low=self.action_low,
-            high=self.action_high,
             max_step_change=self.max_step_change,
+            **bounds,
         )
         feasible[..., unit_ratio_index(self._ratio_values)] = True
         tensordict.set(self.out_key, candidates)
@@ -329,6 +348,15 @@ def candidate_is_pad(
     if is_delta.any():
         pad |= (steps + 1) * ratios[:, None] > length + _TIME_SLACK
     return pad
+
+
+def _clamp(
+    candidates: torch.Tensor, *, low: torch.Tensor | None, high: torch.Tensor | None
+) -> torch.Tensor:
+    """``candidates`` clamped into ``[low, high]`` (either None: no bound on that side)."""
+    low = None if low is None else low.to(candidates)
+    high = None if high is None else high.to(candidates)
+    return candidates.clamp(min=low, max=high)
 
 
 def candidate_feasible(
