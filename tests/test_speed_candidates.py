@@ -99,11 +99,12 @@ def test_candidates_pad_and_feasibility_match_reference(delta_dims, out_of_bound
 def test_clipped_candidates_saturate_instead_of_being_dropped():
     """A demonstration played 3x faster than the bound allows: refused, or held at the bound."""
     window = torch.full((1, 16, 1), 0.5, dtype=torch.float64)  # 0.5 a step, bound 1.0
+    td = TensorDict({("vla_action", "chunk"): window}, [1])
+    bounds = {"delta_dims": [0], "action_low": -1.0, "action_high": 1.0}
     out = {
-        mode: SpeedCandidates([1.0, 3.0], 4, delta_dims=[0], action_low=-1.0, action_high=1.0,
-                              out_of_bounds=mode)(TensorDict({("vla_action", "chunk"): window}, [1]))
+        mode: SpeedCandidates([1.0, 3.0], 4, out_of_bounds=mode, **bounds)(td.clone())
         for mode in ("infeasible", "clip")
-    }  # fmt: skip
+    }
     assert out["infeasible"]["autospeed", "feasible"].tolist() == [[True, False]]
     assert out["clip"]["autospeed", "feasible"].tolist() == [[True, True]]
     torch.testing.assert_close(out["infeasible"]["autospeed", "candidates"][0, 1, :, 0],
