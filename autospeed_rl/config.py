@@ -162,8 +162,8 @@ class AutoSpeedConfig:
     # the ratio head's hidden layer sizes ([]: a linear classifier over the features)
     ratio_cells: list[int] = field(default_factory=lambda: [128])
     error_space: str = "action"
-    # a candidate outside the action bounds: infeasible (never selected) | clip (clamped
-    # into them, as an env that clips its actions executes it; SpeedCandidates)
+    # a candidate outside the action bounds: infeasible (never selected) | allow (selected
+    # like any other, for an env that clips its actions; SpeedCandidates)
     out_of_bounds: str = "infeasible"
     average: float = 0.2  # the three-stage schedule's fractions, generative heads only
     follow: float = 0.2

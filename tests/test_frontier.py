@@ -40,10 +40,10 @@ def test_each_point_once_and_the_configured_values_are_the_configured_point():
         ("autospeed_r1-4x3", "autospeed", ("autospeed.ratios=[1.0,2.0,4.0]",), "autospeed_ratios"),
         ("demospeedup", "demospeedup", (), "demospeedup"),
     ]
-    variant = points_of("frontier.variants.clipped=[autospeed.out_of_bounds=clip]")[-2]
+    variant = points_of("frontier.variants.unbounded=[autospeed.out_of_bounds=allow]")[-2]
     assert (variant.name, variant.overrides) == (
-        "autospeed_clipped",
-        ("autospeed.out_of_bounds=clip",),
+        "autospeed_unbounded",
+        ("autospeed.out_of_bounds=allow",),
     )
     assert variant.family == "autospeed_variant"
     # every override is a config the recipe loads

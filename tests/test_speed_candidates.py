@@ -15,11 +15,8 @@ RATIOS = [0.8, 1.0, 1.4, 2.0]
 HORIZON = 5
 
 
-def reference(
-    window: np.ndarray, valid: int, delta_dims, low=None, high=None, step=None, clip=False
-):
-    """Candidates, pad mask and feasibility of one [H0, D] window with `valid` valid steps
-    (`clip`: the candidates clamped into [low, high], which then make none infeasible)."""
+def reference(window: np.ndarray, valid: int, delta_dims, low=None, high=None, step=None):
+    """Candidates, pad mask and feasibility of one [H0, D] window with `valid` valid steps."""
     length, dims = window.shape
     filled = window.copy()
     for d in range(dims):
@@ -27,9 +24,6 @@ def reference(
     cand = paper_retime(filled, RATIOS, HORIZON)
     if delta_dims:
         cand[..., delta_dims] = paper_retime_delta(filled[:, delta_dims], RATIOS, HORIZON)
-    if clip:
-        cand = np.clip(cand, low, high)
-        low = high = None
     pad = np.zeros((len(RATIOS), HORIZON), dtype=bool)
     feasible = np.ones(len(RATIOS), dtype=bool)
     for m, r in enumerate(RATIOS):
@@ -62,7 +56,7 @@ def trajectory(steps: int, dims: int, seed: int) -> torch.Tensor:
     )
 
 
-@pytest.mark.parametrize("out_of_bounds", ["infeasible", "clip"])
+@pytest.mark.parametrize("out_of_bounds", ["infeasible", "allow"])
 @pytest.mark.parametrize("delta_dims", [[], [0, 2], [0, 1, 2]])
 def test_candidates_pad_and_feasibility_match_reference(delta_dims, out_of_bounds):
     low, high, step = [-0.9, -2.0, -0.95], [0.9, 2.0, 0.95], 0.4
@@ -83,36 +77,32 @@ def test_candidates_pad_and_feasibility_match_reference(delta_dims, out_of_bound
     assert (valid < transform.window_length).any()  # the episode end is exercised
     infeasible = 0
     for t in range(30):
-        cand, pad, feasible = reference(
-            windows[t], valid[t], delta_dims, low, high, step, clip=out_of_bounds == "clip"
-        )
+        bounds = (low, high) if out_of_bounds == "infeasible" else (None, None)  # allow
+        cand, pad, feasible = reference(windows[t], valid[t], delta_dims, *bounds, step)
         np.testing.assert_allclose(td["autospeed", "candidates"][0, t].numpy(), cand, atol=1e-9)
         np.testing.assert_array_equal(td["autospeed", "candidates_is_pad"][0, t].numpy(), pad)
         np.testing.assert_array_equal(td["autospeed", "feasible"][0, t].numpy(), feasible)
         infeasible += (~feasible).sum()
-    assert infeasible > 0  # the bounds (or, clipped, the step limit) bite somewhere
-    if out_of_bounds == "clip":
-        candidates = td["autospeed", "candidates"]
-        assert (candidates >= torch.tensor(low)).all() and (candidates <= torch.tensor(high)).all()
+    assert infeasible > 0  # the bounds (allowed: the step limit) bite somewhere
 
 
-def test_clipped_candidates_saturate_instead_of_being_dropped():
-    """A demonstration played 3x faster than the bound allows: refused, or held at the bound."""
+def test_allowed_candidates_outside_the_bounds_are_kept_as_retimed():
+    """A demonstration played 3x faster than the bound allows: refused, or kept as it is."""
     window = torch.full((1, 16, 1), 0.5, dtype=torch.float64)  # 0.5 a step, bound 1.0
     td = TensorDict({("vla_action", "chunk"): window}, [1])
     bounds = {"delta_dims": [0], "action_low": -1.0, "action_high": 1.0}
     out = {
         mode: SpeedCandidates([1.0, 3.0], 4, out_of_bounds=mode, **bounds)(td.clone())
-        for mode in ("infeasible", "clip")
+        for mode in ("infeasible", "allow")
     }
     assert out["infeasible"]["autospeed", "feasible"].tolist() == [[True, False]]
-    assert out["clip"]["autospeed", "feasible"].tolist() == [[True, True]]
-    torch.testing.assert_close(out["infeasible"]["autospeed", "candidates"][0, 1, :, 0],
-                               torch.full((4,), 1.5, dtype=torch.float64))  # fmt: skip
-    torch.testing.assert_close(out["clip"]["autospeed", "candidates"][0, 1, :, 0],
-                               torch.ones(4, dtype=torch.float64))  # fmt: skip
+    assert out["allow"]["autospeed", "feasible"].tolist() == [[True, True]]
+    for mode in out:  # 3 x 0.5 a step
+        torch.testing.assert_close(
+            out[mode]["autospeed", "candidates"][0, 1, :, 0], torch.full((4,), 1.5).double()
+        )
     with pytest.raises(ValueError, match="out_of_bounds must be one of"):
-        SpeedCandidates([1.0], 4, out_of_bounds="wrap")
+        SpeedCandidates([1.0], 4, out_of_bounds="clip")
 
 
 def test_padded_window_content_does_not_leak():

@@ -33,7 +33,7 @@ from autospeed_rl.spec import SpeedSpec
 __all__ = ["OUT_OF_BOUNDS", "SpeedCandidates", "candidate_is_pad", "candidate_feasible"]
 
 #: What a candidate outside the action bounds is (:class:`SpeedCandidates`' ``out_of_bounds``).
-OUT_OF_BOUNDS = ("infeasible", "clip")
+OUT_OF_BOUNDS = ("infeasible", "allow")
 
 # Sample times i * r that land on the last valid step up to float rounding are valid.
 _TIME_SLACK = 1e-6
@@ -70,11 +70,12 @@ class SpeedCandidates(Transform):
     infeasible candidate; the one whose ratio is closest to 1 is always
     feasible. Pass ``inf`` bounds for dims that should not be checked (a
     gripper that toggles between its limits overshoots them a little when
-    interpolated at fractional times). With ``out_of_bounds="clip"`` a candidate
-    is instead clamped into the bounds, as an env that clips its actions executes
-    it (Meta-World's), and the bounds make none infeasible: a fast candidate then
-    saturates where the demonstration, played faster, would leave them
-    (``max_step_change`` still decides feasibility).
+    interpolated at fractional times). With ``out_of_bounds="allow"`` the bounds
+    make no candidate infeasible, as they make no target of the constant speed-up
+    infeasible: for an env that clips its actions (Meta-World's), a candidate past
+    them is executed at the bound, and a policy may then ask for more speed than
+    the demonstration could be replayed at exactly (``max_step_change`` still
+    decides feasibility).
 
     Shapes: ``in_key`` ``[*B, H0, D]`` and ``pad_key`` ``[*B, H0]`` in;
     ``out_key`` ``[*B, M, H, D]``, ``candidates_pad_key`` ``[*B, M, H]``,
@@ -107,8 +108,8 @@ class SpeedCandidates(Transform):
         action_low, action_high: scalar or ``[D]`` action bounds (None: unbounded).
         max_step_change: scalar or ``[D]`` bound on the per-step motion (None: unbounded).
         out_of_bounds: what a candidate outside the action bounds is: ``"infeasible"``
-            (never selected; the default) or ``"clip"`` (clamped into them, as the env
-            executes it). One of :data:`OUT_OF_BOUNDS`.
+            (never selected; the default) or ``"allow"`` (a candidate like any other, for
+            an env that clips its actions). One of :data:`OUT_OF_BOUNDS`.
 
     Examples:
         >>> import torch
@@ -278,8 +279,7 @@ class SpeedCandidates(Transform):
         ratios = self.ratios.to(window.device, torch.float64)
         candidates_pad = candidate_is_pad(valid_len, ratios, self.horizon, is_delta)
         bounds = {"low": self.action_low, "high": self.action_high}
-        if self.out_of_bounds == "clip":
-            candidates = _clamp(candidates, **bounds)
+        if self.out_of_bounds == "allow":
             bounds = {}
         feasible = candidate_feasible(
             candidates,
@@ -348,15 +348,6 @@ def candidate_is_pad(
     if is_delta.any():
         pad |= (steps + 1) * ratios[:, None] > length + _TIME_SLACK
     return pad
-
-
-def _clamp(
-    candidates: torch.Tensor, *, low: torch.Tensor | None, high: torch.Tensor | None
-) -> torch.Tensor:
-    """``candidates`` clamped into ``[low, high]`` (either None: no bound on that side)."""
-    low = None if low is None else low.to(candidates)
-    high = None if high is None else high.to(candidates)
-    return candidates.clamp(min=low, max=high)
 
 
 def candidate_feasible(
