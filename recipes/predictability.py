@@ -14,7 +14,8 @@ config's ``train.steps``, ``batch_size``, ``lr`` and ``seed``. On the held-out f
 prints, per stage and error space, the median of ``E_m / E_{r=1}`` over the rows where every
 candidate is feasible, and the mean ratio the cost (``autospeed.w``) picks from these errors
 over all rows of the stage (infeasible candidates masked), after the fraction of each stage's
-rows where each candidate is feasible (within the action bounds). A stage without rows, or
+rows where each candidate is feasible (within the action bounds, unless
+``autospeed.out_of_bounds=allow``). A stage without rows, or
 without a row where every candidate is feasible (the expert at full speed, ``data.pace_model=
 none``, saturates the bound in free motion), gets null for what needs them. Writes
 ``<out_dir>/predictability.json``.
@@ -30,7 +31,12 @@ from torch import nn
 from autospeed_rl.config import load_config
 from autospeed_rl.errors import ERROR_SPACES, chunk_errors
 from autospeed_rl.keys import CANDIDATES_IS_PAD_KEY, CANDIDATES_KEY, FEASIBLE_KEY
-from autospeed_rl.makers import make_demonstrations, make_training_buffer, speed_spec
+from autospeed_rl.makers import (
+    candidate_bounds,
+    make_demonstrations,
+    make_training_buffer,
+    speed_spec,
+)
 from autospeed_rl.modules import observation_stats
 from autospeed_rl.objectives.selection import composite_cost
 
@@ -96,7 +102,9 @@ for step in range(cfg.train.steps):
         print(f"step {step}: oracle loss {loss.item():.3e}")
 
 # ---- per stage: how the error grows with the ratio, and what the cost picks ---------------
-test = make_training_buffer(test_rows, spec, len(test_rows))[:]  # every held-out row, once
+# every held-out row, once; feasible as the config's training makes them
+bounds = candidate_bounds(cfg, "autospeed")
+test = make_training_buffer(test_rows, spec, len(test_rows), out_of_bounds=bounds)[:]
 feasible, stage = test[FEASIBLE_KEY], test["stage"].reshape(-1)
 results = {"ratios": list(spec.ratios), "w": spec.w, "held_out_rows": len(test_rows)}
 # null where the held-out rows have none of the stage
