@@ -163,7 +163,9 @@ def frontier_rows(
     for name, family in families.items():
         methods = [s["methods"].get(f"{name}{suffix}") for s in summaries]
         if any(m is None for m in methods):
-            continue  # the expert of a simulator without one
+            if family == "expert":
+                continue  # a simulator without a scripted expert
+            raise ValueError(f"a seed's report lacks the run {name + suffix!r}.")
         pairs = [s[pairs_of] if pairs_of else s for s in summaries]
         srs = [m["sr"] for m in methods]
         if name == "vanilla":

@@ -138,6 +138,15 @@ def test_rows_are_means_over_seeds_with_the_pooled_wilson_interval():
     )
 
 
+def test_a_seed_without_a_run_is_refused_and_one_without_the_expert_is_not():
+    no_expert = {**SEED_B, "methods": dict(SEED_B["methods"])}
+    del no_expert["methods"]["expert"]
+    assert "expert" not in frontier_rows([SEED_A, no_expert], POINTS)
+    del no_expert["methods"]["constant_3"]
+    with pytest.raises(ValueError, match="lacks the run 'constant_3'"):
+        frontier_rows([SEED_A, no_expert], POINTS)
+
+
 def test_rows_of_the_high_gain_controller_read_its_own_entries():
     rows = frontier_rows([summary({"vanilla": (5, 100.0, None), "autospeed": (7, 50.0, (0, 2, 5)),
                                    "constant_2": (5, 55.0, (0, 0, 5))}, high_gain=True)],
