@@ -359,7 +359,8 @@ def _plot(path: Path, result: dict) -> None:
             y = np.array([rows[n]["sr"] for n in names])
             xerr = np.abs(np.array([rows[n]["len_ratio_range"] for n in names]).T - x)
             yerr = np.abs(np.array([rows[n]["sr_ci"] for n in names]).T - y)
-            ax.errorbar(x, y, xerr=xerr, yerr=yerr, fmt=style, capsize=3, label=label)
+            size = 14 if style == "*" else 7
+            ax.errorbar(x, y, xerr=xerr, yerr=yerr, fmt=style, ms=size, capsize=3, label=label)
 
         by_family = {}
         for name, r in rows.items():
@@ -374,8 +375,9 @@ def _plot(path: Path, result: dict) -> None:
         draw(by_family.get("demospeedup", []), "D", "DemoSpeedup")
         draw(by_family.get("expert", []), "^", "expert, full speed")
         for name, r in rows.items():
-            ax.annotate(name, (r["len_ratio"], r["sr"]), fontsize=6, xytext=(3, 3),
-                        textcoords="offset points")  # fmt: skip
+            short = name.replace("autospeed", "AS").replace("constant_", "c")
+            ax.annotate(short, (r["len_ratio"], r["sr"]), fontsize=6, rotation=30,
+                        xytext=(3, 3), textcoords="offset points")  # fmt: skip
         ax.set_xlabel("Len ratio (run / vanilla; lower is faster)")
         ax.set_ylabel("success rate")
         ax.set_title(_CONTROLLER_TITLES[controller])
