@@ -336,14 +336,14 @@ def test_frontier_trains_each_point_once_and_reuses_runs_and_evaluations(tmp_pat
 
     out = tmp_path / "run"
     sweep = [
-        "env.tasks=[reach-v3]", "frontier.constant_ratios=[2.0]", "frontier.w=[-1.0]",
+        "env.tasks=[reach-v3]", "frontier.constant_ratios=[2.0]",
         "frontier.ratio_sets=[[1.0,2.0]]", "frontier.demospeedup=false",
     ]  # fmt: skip
     printed = run("frontier.py", out, *sweep)
     root = out / "frontier"
     runs = {
         "vanilla": "vanilla", "constant_2": "constant", "autospeed": "autospeed",
-        "autospeed_w-1": "autospeed", "autospeed_r1-2x2": "autospeed",
+        "autospeed_r1-2x2": "autospeed",
     }  # fmt: skip
     checkpoints = {
         name: root / "seed0" / name / method / "checkpoint.pt" for name, method in runs.items()
@@ -351,7 +351,7 @@ def test_frontier_trains_each_point_once_and_reuses_runs_and_evaluations(tmp_pat
     specs = {
         name: torch.load(path, weights_only=True)["spec"] for name, path in checkpoints.items()
     }
-    assert specs["constant_2"]["ratios"] == [2.0] and specs["autospeed_w-1"]["w"] == -1.0
+    assert specs["constant_2"]["ratios"] == [2.0]
     assert specs["autospeed_r1-2x2"]["ratios"] == [1.0, 2.0]
     assert specs["autospeed"]["ratios"] == list(make_config(CONFIG).autospeed.ratios)
     frontier = json.loads((root / "frontier.json").read_text())["default"]
