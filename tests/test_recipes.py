@@ -372,3 +372,17 @@ def test_frontier_trains_each_point_once_and_reuses_runs_and_evaluations(tmp_pat
     assert [path.stat().st_mtime_ns for path in kept] == stamps
     assert (root / "seed0" / "constant_3" / "constant" / "frontier_episodes.json").exists()
     assert "constant_3" in json.loads((root / "frontier.json").read_text())["default"]["rows"]
+
+
+@pytest.mark.slow
+def test_feasible_speed_finds_no_room_where_the_expert_saturates_the_bounds(tmp_path):
+    """Meta-World's expert at full speed saturates the action bound in free motion, so no
+    ratio above 1 replays it within the bounds there; the human pace leaves room."""
+    table = {}
+    for pace in ("none", "human"):
+        printed = run("feasible_speed.py", tmp_path / pace, f"data.pace_model={pace}",
+                      "env.tasks=[reach-v3]", "--ratios", "1.0", "1.5", "2.0", "3.0")  # fmt: skip
+        cells = next(line for line in printed.splitlines() if line.startswith("| free motion"))
+        table[pace] = [float(c) for c in cells.strip("|").split("|")[2:]]  # p10 .. p90
+    assert table["none"][2] == 1.0  # the median step: only the demonstration's own speed
+    assert table["human"][2] >= 1.5
