@@ -28,7 +28,8 @@ in :func:`~autospeed_rl.demospeedup.precise_stretches`.
 Writes ``<out_dir>/demospeedup/``: ``proxy/vanilla/`` (the proxy's run), ``labels.npz`` (per
 demonstration step: entropy, precise, and the scripted stage where the data has one; plain
 arrays), ``labels.png`` (entropy against the stages, one demonstration per task), ``data/``
-(the downsampled demonstrations) and the retrained run (``checkpoint.pt``, logs).
+(the downsampled demonstrations) and the retrained run (``checkpoint.pt``, logs). A
+finished run is left as it is, its labels and dataset kept: nothing is sampled again.
 """
 
 import subprocess
@@ -68,6 +69,22 @@ try:  # the dataset this run writes: one writer (held until this process exits)
     data_lock = acquire_folder_lock(run_dir / "data", "recipes/demospeedup.py")
 except RuntimeError as error:
     raise SystemExit(str(error)) from None
+
+
+def retrain():
+    """``train.py`` on the downsampled demonstrations (a finished run is left as it is)."""
+    subprocess.run(
+        [sys.executable, str(train_py), *overrides, f"out_dir={cfg.out_dir}",
+         "method=demospeedup", "data.source=imported", f"data.dir={run_dir / 'data'}"],
+        check=True,
+    )  # fmt: skip
+
+
+# a finished run keeps its labels and dataset: nothing is sampled again (train.py still
+# checks that the config may resume it)
+if checkpoint.exists() and read_checkpoint(checkpoint)["step"] >= cfg.train.steps:
+    retrain()
+    raise SystemExit(0)
 
 # ---- 1. the proxy: a sampling policy trained on the demonstrations as they are -------------
 rows, meta = make_demonstrations(cfg)
@@ -144,8 +161,4 @@ fig.savefig(run_dir / "labels.png", dpi=110)
 plt.close(fig)
 
 # ---- 4. the policy retrained on the downsampled demonstrations -----------------------------
-subprocess.run(
-    [sys.executable, str(train_py), *overrides, f"out_dir={cfg.out_dir}", "method=demospeedup",
-     "data.source=imported", f"data.dir={run_dir / 'data'}"],
-    check=True,
-)  # fmt: skip
+retrain()
