@@ -331,7 +331,11 @@ def _verdict_text(rows: dict, verdict: dict) -> str:
     ]
     at = verdict["constant_sr_at_autospeed"]
     if at is None:
-        text.append("It is faster than every constant point: the sweep says nothing at its speed.")
+        curve = [r["len_ratio"] for r in rows.values() if r["family"] in ("vanilla", "constant")]
+        text.append(
+            f"Its Len ratio is outside the constant sweep's ({min(curve):.2f} to "
+            f"{max(curve):.2f}): the sweep says nothing at its speed."
+        )
     else:
         text.append(
             f"The constant sweep at its Len ratio: SR {at:.2f}, against vanilla's "

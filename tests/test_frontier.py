@@ -200,4 +200,13 @@ def test_write_frontier_writes_the_table_the_verdict_and_the_plot(tmp_path):
     table = (tmp_path / "frontier.md").read_text()
     assert "| autospeed | 0.95 [" in table and "| 0 / 1 / 18 |" in table
     assert "No constant or DemoSpeedup point dominates it." in table
+    slow = {
+        **SEED_A,
+        "methods": {
+            **SEED_A["methods"],
+            "autospeed": {**SEED_A["methods"]["autospeed"], "len": 260.0},
+        },
+    }
+    write_frontier(tmp_path, [slow], POINTS)  # slower than vanilla: outside the sweep
+    assert "outside the constant sweep's (0.35 to 1.00)" in (tmp_path / "frontier.md").read_text()
     assert (tmp_path / "frontier.png").stat().st_size > 0
