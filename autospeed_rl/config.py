@@ -408,15 +408,17 @@ def _check_frontier(cfg: DictConfig) -> None:
         raise ValueError(f"frontier.ratio_sets must be distinct, got {[list(s) for s in sets]}.")
     for name, overrides in frontier.variants.items():
         bad = [o for o in overrides if not (o.startswith("autospeed.") and "=" in o)]
-        if bad or not overrides or not name.replace("_", "").replace("-", "").isalnum():
+        plain = name.replace("_", "").replace("-", "").isalnum()
+        if bad or not overrides or not plain or name.endswith("high_gain"):
             raise ValueError(
-                f"frontier.variants.{name}: a name of letters, digits, - and _ with a non-empty "
+                f"frontier.variants.{name}: a name of letters, digits, - and _ (not ending in "
+                "high_gain, the second controller's suffix) with a non-empty "
                 "list of autospeed.key=value overrides (only AutoSpeed's own settings: the "
                 f"data, budget and evaluation are the frontier's), got {list(overrides)}."
             )
         try:  # the variant's config, checked as any other (its own variants aside)
             variant = _on_schema(cfg, OmegaConf.from_dotlist(list(overrides)))
-            variant.frontier.variants = {}
+            variant.frontier = OmegaConf.structured(FrontierConfig)  # its own sweeps aside
             check_config(variant)
         except ValueError as error:
             raise ValueError(f"frontier.variants.{name}: {error}") from None

@@ -130,8 +130,9 @@ def frontier_points(cfg: DictConfig) -> list[FrontierPoint]:
     repeated = sorted({n for n in names if names.count(n) > 1})
     if repeated:
         raise ValueError(
-            f"frontier.ratio_sets: two sets share the name(s) {repeated} (smallest, largest "
-            "and count): make them differ in one of those."
+            f"frontier: two points share the name(s) {repeated}: sweep values that print "
+            "alike (ratio sets are named by their smallest, largest and count; w and the "
+            "constant ratios by their value), or a variant named as a sweep's point."
         )
     return points
 
@@ -151,7 +152,8 @@ def frontier_rows(
         ``{name: row}``: ``sr`` (the mean over the seeds, which is the pooled SR since each
         seed plays the same episodes), ``sr_ci`` (Wilson 95% of the pooled episodes),
         ``sr_range`` (over the seeds), ``len`` (the mean of the seeds' Len), ``len_ratio``
-        (the mean of the seeds' Len over their vanilla's) and ``len_ratio_range``, the
+        (the mean of the seeds' Len over their vanilla's) and ``len_ratio_range``, both over
+        the ``len_seeds`` seeds where the run succeeded at all (NaN if none did), the
         paired counts against each seed's vanilla summed over the seeds (``only_vanilla``,
         ``only_method``, ``both``; not for vanilla and the expert), ``seeds``, ``family``.
     """
@@ -185,9 +187,11 @@ def frontier_rows(
                 )
             ),
             "sr_range": [min(srs), max(srs)],
-            "len": float(np.mean([m["len"] for m in methods])),
-            "len_ratio": float(np.mean(ratios)),
-            "len_ratio_range": [min(ratios), max(ratios)],
+            # a seed without a success has no Len: the means are over the seeds with one
+            "len_seeds": int(np.isfinite(ratios).sum()),
+            "len": _nan_stat(np.nanmean, [m["len"] for m in methods]),
+            "len_ratio": _nan_stat(np.nanmean, ratios),
+            "len_ratio_range": [_nan_stat(np.nanmin, ratios), _nan_stat(np.nanmax, ratios)],
         }
         if name not in ("vanilla", "expert"):
             for key, field in (("only_vanilla", "only_baseline"), ("only_method", "only_method"),
@@ -195,6 +199,12 @@ def frontier_rows(
                 row[key] = sum(p["paired"][name][field] for p in pairs)
         rows[name] = row
     return rows
+
+
+def _nan_stat(statistic, values) -> float:
+    """``statistic`` over the finite ``values``; NaN when none is."""
+    values = np.asarray(values, dtype=np.float64)
+    return float(statistic(values[np.isfinite(values)])) if np.isfinite(values).any() else math.nan
 
 
 def interpolate_sr(curve: Sequence[tuple[float, float]], len_ratio: float) -> float | None:

@@ -32,6 +32,8 @@ arrays), ``labels.png`` (entropy against the stages, one demonstration per task)
 finished run is left as it is, its labels and dataset kept: nothing is sampled again.
 """
 
+import hashlib
+import json
 import subprocess
 import sys
 from pathlib import Path
@@ -80,9 +82,22 @@ def retrain():
     )  # fmt: skip
 
 
-# a finished run keeps its labels and dataset: nothing is sampled again (train.py still
-# checks that the config may resume it)
-if checkpoint.exists() and read_checkpoint(checkpoint)["step"] >= cfg.train.steps:
+def source_digest() -> str | None:
+    """The sha256 of the source demonstrations' meta.json (None before they are collected)."""
+    path = Path(cfg.data.dir) / "meta.json"
+    return hashlib.sha256(path.read_bytes()).hexdigest() if path.exists() else None
+
+
+# a finished run of these source demonstrations keeps its labels and dataset: nothing is
+# sampled again (train.py still checks that the config may resume it)
+made, source = run_dir / "data" / "meta.json", source_digest()
+if (
+    source is not None
+    and checkpoint.exists()
+    and read_checkpoint(checkpoint)["step"] >= cfg.train.steps
+    and made.exists()
+    and json.loads(made.read_text()).get("source_meta_sha256") == source
+):
     retrain()
     raise SystemExit(0)
 
@@ -127,6 +142,7 @@ write_demonstrations(
         "source": "demospeedup",
         "demospeedup": OmegaConf.to_container(settings),
         "downsampled_from": cfg.data.dir,
+        "source_meta_sha256": source_digest(),
     },
     run_dir / "data",
 )

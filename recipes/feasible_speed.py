@@ -9,8 +9,10 @@ bounds (:class:`~autospeed_rl.transforms.SpeedCandidates`' feasibility, the rule
 ``autospeed.out_of_bounds=infeasible`` trains under): the room a ratio set can use there.
 Prints its quantiles per stage (0 free motion, 1 near contact, where the data records
 stages) and over all steps. A ratio set whose top is above what most steps allow is cut by
-the bounds, not by the cost; a top below it leaves that room unused. Reads (or collects) the
-config's demonstrations; writes nothing.
+the bounds, not by the cost; a top below it leaves that room unused. As in training, only a
+candidate's valid steps count: near an episode's end a fast candidate is mostly padding, and
+feasible. Reads the config's demonstrations (a scripted source collects them first, as
+``train.py`` does); writes nothing else.
 """
 
 import argparse
@@ -33,11 +35,17 @@ parser.add_argument("--config", required=True)
 parser.add_argument("--ratios", type=float, nargs="+", default=np.arange(0.8, 6.01, 0.2).round(1))
 parser.add_argument("overrides", nargs="*")
 args = parser.parse_args()
-cfg = make_config(args.config, args.overrides)
+try:
+    cfg = make_config(args.config, args.overrides)
+except ValueError as error:
+    parser.error(str(error))
+ratios = sorted(float(r) for r in args.ratios)
+if 1.0 not in ratios or len(set(ratios)) != len(ratios):
+    # the ratio closest to 1 is kept feasible whatever it asks: it must be the demonstration
+    parser.error(f"--ratios must be distinct and hold 1.0, got {ratios}.")
 
 # ---- each step's future at every ratio of the grid ---------------------------------------
 rows, meta = make_demonstrations(cfg)
-ratios = sorted(float(r) for r in args.ratios)
 spec = SpeedSpec.from_meta(meta, ratios=ratios, horizon=cfg.model.horizon)
 candidates = SpeedCandidates.from_spec(spec)
 flat = rows.select("action", ("next", "done")).unsqueeze(0)

@@ -10,7 +10,9 @@ config and budget, evaluates each on the same episodes, and the scripted expert 
 speed too (``eval.high_gain=true``: each once more under ALOHA's stiffer controller). The
 points: vanilla; ``constant`` at each of ``frontier.constant_ratios``; DemoSpeedup
 (``frontier.demospeedup``); AutoSpeed as configured, at each style constant of
-``frontier.w`` and at each ratio set of ``frontier.ratio_sets``.
+``frontier.w``, at each ratio set of ``frontier.ratio_sets`` and under each of
+``frontier.variants`` (other settings of AutoSpeed's own). Imported data
+(``data.source=imported``) is the same for every seed, which then draws the weights only.
 
 Nothing is done twice: a finished run is left as it is (``train.py`` resumes it), and each
 run's evaluation is kept beside its checkpoint (``frontier_episodes[_high_gain].json``) and
@@ -70,10 +72,11 @@ def evaluated(cache, inputs, evaluate, *args):
 
 
 def evaluation_inputs(cfg):
-    """What decides the episodes: not how they are dealt out (the same episodes, tested)."""
+    """What decides the episodes: not how they are dealt out (the same episodes, tested),
+    nor whether a second controller is evaluated too."""
     inputs = {k: OmegaConf.to_container(cfg[k], resolve=True) for k in ("eval", "env", "execution")}
-    for key in ("workers", "engine", "ray_address"):
-        del inputs["eval"][key]
+    for key in ("workers", "engine", "ray_address", "high_gain", "allow_incomplete"):
+        del inputs["eval"][key]  # the controller that plays is env.high_gain
     return inputs
 
 
@@ -81,7 +84,8 @@ def evaluation_inputs(cfg):
 summaries = []
 for seed in cfg.frontier.seeds:
     seed_dir = frontier_dir / f"seed{seed}"
-    data_dir = seed_dir / "data"
+    # a scripted source collects each seed's own demonstrations; imported ones are the data
+    data_dir = Path(cfg.data.dir) if cfg.data.source == "imported" else seed_dir / "data"
     seed_cfg = OmegaConf.merge(cfg, {"seed": seed, "data": {"dir": str(data_dir)}})
     rows, meta = make_demonstrations(seed_cfg)
     hand_fn = episode_probes(env_class(cfg), meta["tasks"][0])["hand_fn"]
@@ -89,7 +93,10 @@ for seed in cfg.frontier.seeds:
     results = {}
     for point in points:
         run_dir = seed_dir / point.name
+        # the run's own config: the sweeps are this script's, checked here against the
+        # configured AutoSpeed (a point's overrides would make them another's)
         command = [sys.executable, str(scripts.get(point.method, train_py)), *sys.argv[1:],
+                   "frontier.w=[]", "frontier.ratio_sets=[]", "frontier.variants={}",
                    f"seed={seed}", f"data.dir={data_dir}", f"out_dir={run_dir}",
                    f"method={point.method}", *point.overrides]  # fmt: skip
         subprocess.run(command, check=True)

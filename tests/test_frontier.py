@@ -63,11 +63,31 @@ def test_each_point_once_and_the_configured_values_are_the_configured_point():
         ("frontier.variants.fast=[train.steps=10]", "only AutoSpeed's own settings"),
         ("frontier.variants.fast=[autospeed.out_of_bounds=wrap]", "out_of_bounds must be one of"),
         ("frontier.variants.fast=[autospeed.wide=1]", "Key 'wide' not in 'AutoSpeedConfig'"),
+        ("frontier.variants.fast_high_gain=[autospeed.w=1.0]", "second controller's suffix"),
     ],
 )
 def test_bad_sweeps_are_refused_naming_the_key(override, message):
     with pytest.raises(ValueError, match=message):
         points_of(override)
+
+
+def test_each_sweep_is_checked_against_the_configured_autospeed_not_a_points():
+    """A w and a ratio set that are each valid with the configured AutoSpeed, though not
+    with each other: the frontier, and each of its runs, loads (the runs train with their
+    point's overrides and the sweeps emptied, as recipes/frontier.py starts them)."""
+    sweeps = ["frontier.w=[-2.5]", "frontier.ratio_sets=[[0.5,1.0,2.0]]",
+              "frontier.variants.bold=[autospeed.w=-2.5]"]  # fmt: skip
+    for point in points_of(*sweeps):
+        runs = [*sweeps, "frontier.w=[]", "frontier.ratio_sets=[]", "frontier.variants={}"]
+        make_config(CONFIG, [*runs, *point.overrides])
+
+
+def test_a_seed_without_a_success_leaves_the_len_to_the_others():
+    failed = {**SEED_B, "methods": {**SEED_B["methods"]}}
+    failed["methods"]["autospeed"] = {"sr": 0.0, "successes": 0, "episodes": 10, "len": math.nan}
+    auto = frontier_rows([SEED_A, failed], POINTS)["autospeed"]
+    assert auto["sr"] == 0.5 and auto["len_seeds"] == 1
+    assert auto["len_ratio"] == pytest.approx(0.45) and auto["len_ratio_range"] == [0.45, 0.45]
 
 
 @pytest.mark.parametrize("at", [1.0, 0.9, 0.62, 0.5, 0.41, 0.3])

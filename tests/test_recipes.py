@@ -143,6 +143,9 @@ def test_collect_train_evaluate_compare(tmp_path):
     final = torch.load(out / "demospeedup" / "checkpoint.pt", weights_only=True)
     assert final["method"] == "demospeedup" and final["meta"]["source"] == "demospeedup"
     assert (out / "demospeedup" / "labels.png").stat().st_size > 0
+    labelled = (out / "demospeedup" / "labels.npz").stat().st_mtime_ns
+    run("demospeedup.py", out, "train.steps=30")  # finished: the proxy is not sampled again
+    assert (out / "demospeedup" / "labels.npz").stat().st_mtime_ns == labelled
     assert results["methods"]["expert"]["sr"] == 1.0  # the scripted expert at full speed
     speeds = results["stage_speed"]
     assert set(speeds["demonstrations"]["per_task"]) == {"reach-v3", "drawer-close-v3"}
