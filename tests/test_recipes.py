@@ -338,25 +338,31 @@ def test_frontier_trains_each_point_once_and_reuses_runs_and_evaluations(tmp_pat
     from autospeed_rl.config import make_config
 
     out = tmp_path / "run"
-    sweep = [
-        "env.tasks=[reach-v3]", "frontier.constant_ratios=[2.0]",
-        "frontier.ratio_sets=[[1.0,2.0]]", "frontier.demospeedup=false",
-    ]  # fmt: skip
-    printed = run("frontier.py", out, *sweep)
+    sweep = ["env.tasks=[reach-v3]", "frontier.constant_ratios=[2.0]", "frontier.demospeedup=false"]
+    run("frontier.py", out, *sweep)
     root = out / "frontier"
-    runs = {
-        "vanilla": "vanilla", "constant_2": "constant", "autospeed": "autospeed",
-        "autospeed_r1-2x2": "autospeed",
-    }  # fmt: skip
+    runs = {"vanilla": "vanilla", "constant_2": "constant", "autospeed": "autospeed"}
     checkpoints = {
         name: root / "seed0" / name / method / "checkpoint.pt" for name, method in runs.items()
     }
+    kept = [
+        root / "seed0" / "autospeed" / "autospeed" / "frontier_episodes.json",
+        *checkpoints.values(),
+    ]
+    stamps = [path.stat().st_mtime_ns for path in kept]
+
+    # a grown sweep (a ratio set) trains and evaluates only its new point
+    printed = run("frontier.py", out, *sweep, "frontier.ratio_sets=[[1.0,2.0]]")
+    assert [path.stat().st_mtime_ns for path in kept] == stamps
+    runs["autospeed_r1-2x2"] = "autospeed"
+    checkpoints["autospeed_r1-2x2"] = root / "seed0" / "autospeed_r1-2x2/autospeed/checkpoint.pt"
     specs = {
         name: torch.load(path, weights_only=True)["spec"] for name, path in checkpoints.items()
     }
     assert specs["constant_2"]["ratios"] == [2.0]
     assert specs["autospeed_r1-2x2"]["ratios"] == [1.0, 2.0]
     assert specs["autospeed"]["ratios"] == list(make_config(CONFIG).autospeed.ratios)
+    assert (root / "seed0" / "autospeed_r1-2x2" / "autospeed" / "frontier_episodes.json").exists()
     frontier = json.loads((root / "frontier.json").read_text())["default"]
     assert set(frontier["rows"]) == {*runs, "expert"}
     seed_report = json.loads((root / "seed0" / "results.json").read_text())
@@ -364,17 +370,6 @@ def test_frontier_trains_each_point_once_and_reuses_runs_and_evaluations(tmp_pat
         assert frontier["rows"][name]["sr"] == seed_report["methods"][name]["sr"]
         assert frontier["rows"][name]["both"] == seed_report["paired"][name]["both"]
     assert "| autospeed_r1-2x2 |" in printed and (root / "frontier.png").stat().st_size > 0
-
-    # a grown sweep trains and evaluates only its new point
-    kept = [
-        root / "seed0" / "autospeed" / "autospeed" / "frontier_episodes.json",
-        *checkpoints.values(),
-    ]
-    stamps = [path.stat().st_mtime_ns for path in kept]
-    run("frontier.py", out, *sweep, "frontier.constant_ratios=[2.0,3.0]")
-    assert [path.stat().st_mtime_ns for path in kept] == stamps
-    assert (root / "seed0" / "constant_3" / "constant" / "frontier_episodes.json").exists()
-    assert "constant_3" in json.loads((root / "frontier.json").read_text())["default"]["rows"]
 
 
 @pytest.mark.slow
