@@ -39,6 +39,7 @@ __all__ = [
     "RecipeConfig",
     "RESUME_MAY_CHANGE",
     "check_config",
+    "check_frontier_sweeps",
     "config_of",
     "resume_changes",
     "load_config",
@@ -385,8 +386,8 @@ def check_config(cfg: DictConfig) -> None:
 
 
 def _check_frontier(cfg: DictConfig) -> None:
-    """frontier.py's points: each AutoSpeed variant must make a valid cost (its w with the
-    configured ratio set, each ratio set with the configured w)."""
+    """frontier.py's sweeps, each on its own (:func:`check_frontier_sweeps` checks them
+    against the configured AutoSpeed, which a run's overrides change)."""
     frontier = cfg.frontier
     seeds = list(frontier.seeds)
     if not seeds or len(set(seeds)) != len(seeds):
@@ -397,11 +398,7 @@ def _check_frontier(cfg: DictConfig) -> None:
             raise ValueError(f"frontier.{key} must be distinct, got {values}.")
     try:
         check_ratios(frontier.constant_ratios or [1.0])
-        for w in frontier.w:
-            check_cost_denominator(cfg.autospeed.ratios, cfg.model.horizon, w)
         sets = [check_ratios(ratios) for ratios in frontier.ratio_sets]
-        for ratios in sets:
-            check_cost_denominator(ratios, cfg.model.horizon, cfg.autospeed.w)
     except ValueError as error:
         raise ValueError(f"frontier: {error}") from None
     if len(set(sets)) != len(sets):
@@ -416,10 +413,23 @@ def _check_frontier(cfg: DictConfig) -> None:
                 "list of autospeed.key=value overrides (only AutoSpeed's own settings: the "
                 f"data, budget and evaluation are the frontier's), got {list(overrides)}."
             )
-        try:  # the variant's config, checked as any other (its own variants aside)
-            variant = _on_schema(cfg, OmegaConf.from_dotlist(list(overrides)))
-            variant.frontier = OmegaConf.structured(FrontierConfig)  # its own sweeps aside
-            check_config(variant)
+
+
+def check_frontier_sweeps(cfg: DictConfig) -> None:
+    """Raises ValueError unless each AutoSpeed point of ``cfg.frontier`` makes a valid run:
+    each ``w`` with the configured ratio set, each ratio set with the configured ``w`` (a
+    valid cost), each variant's settings checked as any config's."""
+    frontier = cfg.frontier
+    try:
+        for w in frontier.w:
+            check_cost_denominator(cfg.autospeed.ratios, cfg.model.horizon, w)
+        for ratios in frontier.ratio_sets:
+            check_cost_denominator(ratios, cfg.model.horizon, cfg.autospeed.w)
+    except ValueError as error:
+        raise ValueError(f"frontier: {error}") from None
+    for name, overrides in frontier.variants.items():
+        try:
+            check_config(_on_schema(cfg, OmegaConf.from_dotlist(list(overrides))))
         except ValueError as error:
             raise ValueError(f"frontier.variants.{name}: {error}") from None
 

@@ -37,6 +37,7 @@ from pathlib import Path
 import numpy as np
 from omegaconf import DictConfig
 
+from autospeed_rl.config import check_frontier_sweeps
 from autospeed_rl.eval import wilson_interval
 
 __all__ = [
@@ -83,7 +84,8 @@ def frontier_points(cfg: DictConfig) -> list[FrontierPoint]:
     the configured point itself, so that nothing is trained twice. Ratio sets are named by
     their smallest and largest ratio and their size (``autospeed_r0.8-3x12``); two sets of
     one name are refused. ``frontier.variants`` adds AutoSpeed under other settings of its
-    own, each named ``autospeed_<name>``.
+    own, each named ``autospeed_<name>``. Each AutoSpeed point is checked to make a valid run
+    first (:func:`~autospeed_rl.config.check_frontier_sweeps`).
 
     Examples:
         >>> from autospeed_rl.config import make_config
@@ -95,6 +97,7 @@ def frontier_points(cfg: DictConfig) -> list[FrontierPoint]:
         >>> frontier_points(cfg)[-1].overrides
         ('autospeed.ratios=[1.0,2.0,3.0]',)
     """
+    check_frontier_sweeps(cfg)
     frontier = cfg.frontier
     points = [FrontierPoint("vanilla", "vanilla", (), "vanilla")]
     points += [

@@ -44,7 +44,10 @@ from autospeed_rl.report import demonstration_stage_speed, write_report
 # ---- config ----------------------------------------------------------------------------
 cfg = load_config(description=__doc__.splitlines()[0])
 frontier_dir = Path(cfg.out_dir) / "frontier"
-points = frontier_points(cfg)
+try:
+    points = frontier_points(cfg)  # each AutoSpeed point checked before anything runs
+except ValueError as error:
+    raise SystemExit(str(error)) from None
 controllers = ("", "_high_gain") if cfg.eval.high_gain else ("",)
 scripts = {"demospeedup": Path(__file__).with_name("demospeedup.py")}
 train_py = Path(__file__).with_name("train.py")
@@ -93,10 +96,7 @@ for seed in cfg.frontier.seeds:
     results = {}
     for point in points:
         run_dir = seed_dir / point.name
-        # the run's own config: the sweeps are this script's, checked here against the
-        # configured AutoSpeed (a point's overrides would make them another's)
         command = [sys.executable, str(scripts.get(point.method, train_py)), *sys.argv[1:],
-                   "frontier.w=[]", "frontier.ratio_sets=[]", "frontier.variants={}",
                    f"seed={seed}", f"data.dir={data_dir}", f"out_dir={run_dir}",
                    f"method={point.method}", *point.overrides]  # fmt: skip
         subprocess.run(command, check=True)
