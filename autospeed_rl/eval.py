@@ -30,8 +30,8 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictSequential
 from tensordict.utils import NestedKey
 from torchrl.envs import EnvBase, InitTracker, TransformedEnv
-from tqdm import tqdm
 
+from autospeed_rl import _progress
 from autospeed_rl.checkpoint import load_checkpoint, read_checkpoint
 from autospeed_rl.keys import PROGRESS_KEY, RATIO_KEY
 from autospeed_rl.makers import make_eval_env, make_execution
@@ -181,7 +181,7 @@ def evaluate(
 ) -> list[EpisodeResult]:
     """Runs one episode per seed (see :func:`run_episode`), with a progress bar."""
     results = []
-    bar = tqdm(seeds, desc=description, disable=not progress_bar, leave=False)
+    bar = _progress.progress_bar(seeds, desc=description, enabled=progress_bar, leave=False)
     for seed in bar:
         results.append(
             run_episode(
@@ -198,7 +198,7 @@ def evaluate(
                 reward_key=reward_key,
             )
         )
-        bar.set_postfix(sr=f"{np.mean([r.success for r in results]):.2f}")
+        bar.set_postfix(sr=f"{np.mean([r.success for r in results]):.2f}", refresh=False)
     return results
 
 
@@ -428,8 +428,10 @@ def _evaluate_tasks(
     ]
     run = _ray_jobs if cfg.eval.engine == "ray" else _process_jobs
     episodes: dict[tuple[int, int], EpisodeResult] = {}  # by (task id, seed)
-    bar = tqdm(total=sum(len(job[-1]) for job in jobs), desc=f"eval {label} x{workers}",
-               disable=not progress, leave=False)  # fmt: skip
+    bar = _progress.progress_bar(
+        total=sum(len(job[-1]) for job in jobs), desc=f"eval {label} x{workers}",
+        enabled=progress, leave=False,
+    )  # fmt: skip
     with bar:
         for task_id, block in run(cfg, jobs):
             episodes.update(((task_id, r.seed), r) for r in block)

@@ -28,8 +28,8 @@ import torch
 import torch.distributed as dist
 from omegaconf import OmegaConf
 from torchrl.record.loggers import CSVLogger
-from tqdm import tqdm
 
+from autospeed_rl._progress import progress_bar
 from autospeed_rl.checkpoint import read_checkpoint, save_checkpoint
 from autospeed_rl.config import RESUME_MAY_CHANGE, load_config, resume_changes
 from autospeed_rl.distributed import (
@@ -163,8 +163,8 @@ elif cfg.model.image.weights is not None:  # a pretrained image encoder
 
 # ---- the loop ------------------------------------------------------------------------------
 logger = CSVLogger(exp_name=method, log_dir=str(run_dir / "logs")) if writer else None
-bar = tqdm(
-    range(start, cfg.train.steps), desc=f"train {method}", disable=not (cfg.progress and writer)
+bar = progress_bar(
+    range(start, cfg.train.steps), desc=f"train {method}", enabled=cfg.progress and writer
 )
 began = time.perf_counter()
 for step in bar:
@@ -191,7 +191,9 @@ for step in bar:
             for name, value in metrics.items():
                 logger.log_scalar(name, value, step=step)
             bar.set_postfix(
-                loss=f"{metrics['loss_policy']:.4f}", ratio=f"{metrics['selected_ratio_mean']:.2f}"
+                loss=f"{metrics['loss_policy']:.4f}",
+                ratio=f"{metrics['selected_ratio_mean']:.2f}",
+                refresh=False,
             )
     if writer and ((step + 1) % cfg.train.checkpoint_every == 0 or last):
         save_checkpoint(

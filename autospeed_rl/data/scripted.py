@@ -8,8 +8,8 @@ from contextlib import AbstractContextManager
 
 import torch
 from tensordict import TensorDict
-from tqdm import tqdm
 
+from autospeed_rl._progress import progress_bar
 from autospeed_rl.data.oversample import oversample
 
 __all__ = [
@@ -21,7 +21,7 @@ __all__ = [
 ]
 
 #: Attempts allowed per demonstration asked for: peg-insert-side's expert at the human pace
-#: fails in most of its attempts (the README has the rate), and a limit close to that rate
+#: fails in most of its attempts (docs/metaworld.md has the rate), and a limit close to that rate
 #: would make a collection succeed or stop by luck.
 MAX_ATTEMPTS_PER_DEMO = 5
 #: The settings of the recorded cameras, left out of a collection's without cameras.
@@ -51,7 +51,7 @@ def collect_successes(
     rows, counts = [], {}
     for task_id, task in enumerate(settings.tasks):
         attempts = successes = 0
-        bar = tqdm(total=settings.num_demos, desc=f"collect {task}", disable=not progress)
+        bar = progress_bar(total=settings.num_demos, desc=f"collect {task}", enabled=progress)
         with make_recorder(task_id, task) as record:
             while successes < settings.num_demos:
                 if attempts >= MAX_ATTEMPTS_PER_DEMO * settings.num_demos:
