@@ -25,8 +25,8 @@ retiming-demo: $(STAMP)
 	MPLBACKEND=Agg $(BIN)/python recipes/retiming_demo.py --out-dir out/retiming_demo
 
 lint: $(STAMP)
-	$(BIN)/ruff check autospeed_rl tests benchmarks recipes
-	$(BIN)/ruff format --check autospeed_rl tests benchmarks recipes
+	$(BIN)/ruff check autospeed_rl tests benchmarks recipes docs
+	$(BIN)/ruff format --check autospeed_rl tests benchmarks recipes docs
 
 test: lint
 	MPLBACKEND=Agg $(BIN)/python -m pytest

@@ -43,6 +43,7 @@ from autospeed_rl.eval import wilson_interval
 __all__ = [
     "FrontierPoint",
     "dominating_peers",
+    "frontier_markdown",
     "frontier_points",
     "frontier_rows",
     "frontier_verdict",
@@ -290,7 +291,7 @@ def write_frontier(
             "verdict": frontier_verdict(rows),
         }
     (out_dir / "frontier.json").write_text(json.dumps(result, indent=2))
-    (out_dir / "frontier.md").write_text(_markdown(result, len(summaries)))
+    (out_dir / "frontier.md").write_text(frontier_markdown(result, len(summaries)))
     _plot(out_dir / "frontier.png", result)
     return result
 
@@ -298,7 +299,9 @@ def write_frontier(
 _CONTROLLER_TITLES = {"default": "default controller", "high_gain": "high-gain controller"}
 
 
-def _markdown(result: dict, seeds: int) -> str:
+def frontier_markdown(result: dict, seeds: int) -> str:
+    """frontier.md: per controller of ``result`` (what :func:`write_frontier` returns), the
+    table of its rows from the slowest to the fastest and the verdict in words."""
     lines = [f"# The speed frontier ({seeds} training seed{'s' if seeds > 1 else ''})", ""]
     for controller, part in result.items():
         rows, verdict = part["rows"], part["verdict"]

@@ -745,7 +745,7 @@ def test_fps_must_be_finite_and_positive(tmp_path):
 
 def test_the_default_min_length_is_the_default_training_window(tmp_path):
     src = write_lerobot_v3(tmp_path / "lerobot", make_episodes([40, 33]), files=1)
-    assert ImportSettings().min_length == 34  # horizon 16, ratios up to 2.2: README
+    assert ImportSettings().min_length == 34  # horizon 16, ratios up to 2.2: docs/own_data.md
     with pytest.raises(ValueError, match="33 steps, shorter than the 34 steps"):
         import_lerobot(src, tmp_path / "data", DECLARED)
     with pytest.raises(ValueError, match="min_length must be an integer >= 1, got 0"):

@@ -114,9 +114,11 @@ def test_collect_train_evaluate_compare(tmp_path):
         assert list(results) == ["reach-v3", "drawer-close-v3"]
         assert [r.seed for r in results["drawer-close-v3"]] == [2000, 2001, 2002]
 
-    report = run(  # the recipe itself with 2 evaluation workers
+    # the recipe itself with 2 evaluation workers; DemoSpeedup's proxy sampled sparsely
+    sparse_proxy = ("demospeedup.samples=2",)
+    report = run(
         "compare.py", out, "train.steps=30", "methods=[vanilla,autospeed,constant,demospeedup]",
-        "eval.workers=2",
+        "eval.workers=2", *sparse_proxy,
     )  # fmt: skip
     for label in ("| constant |", "| AutoSpeed |", "| DemoSpeedup |"):
         assert label in report
@@ -144,7 +146,7 @@ def test_collect_train_evaluate_compare(tmp_path):
     assert final["method"] == "demospeedup" and final["meta"]["source"] == "demospeedup"
     assert (out / "demospeedup" / "labels.png").stat().st_size > 0
     labelled = (out / "demospeedup" / "labels.npz").stat().st_mtime_ns
-    run("demospeedup.py", out, "train.steps=30")  # finished: the proxy is not sampled again
+    run("demospeedup.py", out, "train.steps=30", *sparse_proxy)  # finished: not sampled again
     assert (out / "demospeedup" / "labels.npz").stat().st_mtime_ns == labelled
     assert results["methods"]["expert"]["sr"] == 1.0  # the scripted expert at full speed
     speeds = results["stage_speed"]

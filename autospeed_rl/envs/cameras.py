@@ -21,7 +21,7 @@ __all__ = [
 
 #: ``"full"``: the model's own rendering (shadows, reflections, skybox, multisampling);
 #: ``"fast"``: without them. On a software OpenGL (a CPU-only machine's EGL) the shadow
-#: maps and multisampling cost most of a frame; the README has the frame rates of each.
+#: maps and multisampling cost most of a frame; docs/cameras.md has the frame rates of each.
 RENDER_QUALITIES = ("full", "fast")
 
 

@@ -43,11 +43,11 @@ model:
 
 autospeed:
   # [1x, 3x]: with the paper's [1x, 4x] ablation range the 6000-step policies of two of three
-  # training seeds stalled after the lift at the set's top (README, Transfer Cube)
+  # training seeds stalled after the lift at the set's top (docs/aloha.md, Transfer Cube)
   ratios: [1.0, 1.5, 2.0, 2.5, 3.0]
   # the cost's style constant: below 0 leans to faster candidates (the paper's w). -2 ran
   # faster than 0 on every training seed measured, at about the same success under these
-  # gains and less under high gain (README, Transfer Cube: the held-out seed)
+  # gains and less under high gain (docs/aloha.md: the held-out seed)
   w: -2.0
   ratio_coef: 0.01       # the ratio loss reaches the decoder: at 1.0 it swamps ACT's L1 (see the note)
   error_space: action    # every ALOHA dim is an absolute joint target
@@ -56,7 +56,7 @@ autospeed:
 
 train:
   # 3000 steps left AutoSpeed short of vanilla's success at the default gains, and vanilla
-  # faster than its demonstrations; at 6000 both methods' ACT fits them closer (README,
+  # faster than its demonstrations; at 6000 both methods' ACT fits them closer (docs/aloha.md,
   # Transfer Cube: the table of both lengths)
   steps: 6000
   batch_size: 64

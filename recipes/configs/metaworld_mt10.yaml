@@ -2,7 +2,7 @@
 # Run once per training seed (seed=0, 1, 2) and head (model.head=mlp | flow | diffusion: the
 # generative two compare their noise or velocity errors at unit speed too); for the
 # experts' own speed add data.pace_model=none data.pace_min=1.0. The runtime on 2 CPU cores
-# and the results are in the README's "MT10 at the human pace".
+# and the results are in docs/metaworld.md, "MT10 at the human pace".
 seed: 0
 out_dir: out/metaworld_mt10/${model.head}-${data.pace_model}-seed${seed}
 progress: true
@@ -32,7 +32,7 @@ autospeed:
   ratios: [0.8, 1.0, 1.2, 1.4, 1.6, 1.8, 2.0, 2.2]
   w: 0.0
   ratio_coef: 1.0
-  ratio_detach: true     # the ratio head reads the features without reshaping them (README)
+  ratio_detach: true     # the ratio head reads the features without reshaping them (docs/metaworld.md)
   error_space: unit      # Meta-World's xyz are delta dims: compare them at unit speed
   average: 0.2
   follow: 0.2

@@ -4,7 +4,7 @@
 # image. Rendered at the fast quality (no shadows, reflections, multisampling: several
 # times the frame rate of a software OpenGL). Runtime on 2 CPU cores: 39 minutes (7 to
 # collect, 9 and 10 to train vanilla and AutoSpeed, the rest evaluating); the results are in
-# the README's "Cameras". metaworld_pixels.yaml is the ResNet-18 variant for a GPU.
+# docs/cameras.md. metaworld_pixels.yaml is the ResNet-18 variant for a GPU.
 seed: 0
 out_dir: out/metaworld_pixels_cpu
 progress: true

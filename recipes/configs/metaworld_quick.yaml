@@ -28,7 +28,7 @@ autospeed:
   ratios: [0.8, 1.0, 1.2, 1.4, 1.6, 1.8, 2.0, 2.2]
   w: 0.0
   ratio_coef: 1.0
-  ratio_detach: true     # the ratio head reads the features without reshaping them (README)
+  ratio_detach: true     # the ratio head reads the features without reshaping them (docs/metaworld.md)
   error_space: unit      # Meta-World's xyz are delta dims: compare them at unit speed
   average: 0.2           # three-stage schedule, generative heads only
   follow: 0.2
