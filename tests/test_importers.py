@@ -1,6 +1,7 @@
 """Importers: LeRobot v3.0 / v2.1 folders and ACT HDF5 episodes written here, then imported."""
 
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -17,7 +18,7 @@ from autospeed_rl.data import load_demonstrations  # noqa: E402
 from autospeed_rl.data.act_hdf5 import import_act_hdf5  # noqa: E402
 from autospeed_rl.data.importing import ImportSettings  # noqa: E402
 from autospeed_rl.data.lerobot import export_lerobot, import_lerobot  # noqa: E402
-from autospeed_rl.data.video import resize_frames  # noqa: E402
+from autospeed_rl.data.video import resize_frames, write_video  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 QUICK_CONFIG = ROOT / "recipes/configs/metaworld_quick.yaml"
@@ -52,17 +53,10 @@ def synthetic_frames(length, seed, size=(48, 64)):
 
 
 def encode(path, frames, fps, codec="libsvtav1"):
-    """Frames ``[T, 3, h, w]`` into a video, with PyAV as LeRobot's encoder writes it."""
-    import av
-
+    """Frames ``[T, 3, h, w]`` into a video, as LeRobot's encoder writes it (a key frame
+    every 2 frames)."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    with av.open(str(path), "w") as container:
-        stream = container.add_stream(codec, rate=fps, options={"crf": "20", "g": "2"})
-        stream.height, stream.width, stream.pix_fmt = frames.shape[2], frames.shape[3], "yuv420p"
-        for image in frames:
-            frame = av.VideoFrame.from_ndarray(image.transpose(1, 2, 0).copy(), format="rgb24")
-            container.mux(stream.encode(frame))
-        container.mux(stream.encode())
+    write_video(path, frames, fps, codec=codec, options={"crf": "20", "g": "2"})
 
 
 def write_lerobot_v3(root, episodes, *, files=2, fps=30, stats=True, videos=False):
@@ -391,6 +385,14 @@ def test_lerobot_v21_videos_are_one_per_episode(tmp_path):
     for e in range(2):
         frames = rows["pixels", "top"][rows["episode"] == e].numpy()
         assert_frames_match(frames, synthetic_frames(len(episodes[e][2]), e))
+
+
+@pytest.mark.skipif(not hasattr(os, "sched_getscheduler"), reason="Linux's scheduling policies")
+def test_encoding_leaves_the_threads_scheduling_as_it_was(tmp_path):
+    # SVT-AV1 opened as root turns the opening thread real-time (SCHED_FIFO, priority 99)
+    before = os.sched_getscheduler(0), os.sched_getparam(0)
+    write_video(tmp_path / "v.mp4", synthetic_frames(4, seed=0), 10)
+    assert (os.sched_getscheduler(0), os.sched_getparam(0)) == before
 
 
 def test_video_frames_are_read_at_timestamps_in_any_order(tmp_path):

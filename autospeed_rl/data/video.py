@@ -11,7 +11,9 @@ here hold them); a frame's time is its presentation timestamp in seconds.
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Sequence
+import contextlib
+import os
+from collections.abc import Iterable, Iterator, Sequence
 from fractions import Fraction
 from pathlib import Path
 
@@ -83,7 +85,7 @@ def write_video(
 
     blocks = [frames] if isinstance(frames, (np.ndarray, torch.Tensor)) else frames
     rate = Fraction(fps).limit_denominator(1001)
-    with av.open(str(path), mode="w") as container:
+    with _thread_scheduling_kept(), av.open(str(path), mode="w") as container:
         stream = None
         for block in blocks:
             block = np.asarray(block)
@@ -111,6 +113,27 @@ def write_video(
         if stream is None:
             raise ValueError(f"{path}: no frame to write.")
         container.mux(stream.encode())  # flush
+
+
+@contextlib.contextmanager
+def _thread_scheduling_kept() -> Iterator[None]:
+    """Puts the calling thread's scheduling policy and priority back as they were.
+
+    SVT-AV1 (``libsvtav1``), opened by a process running as root, switches the thread that
+    opens it to real-time scheduling (``SCHED_FIFO`` at priority 99) and leaves it so.
+    Whatever that thread computes afterwards then holds its core against every process
+    that is not real-time, and a process it waits on there (a spawned worker of a
+    ``ParallelEnv``, say) may never run again.
+    """
+    if not hasattr(os, "sched_getscheduler"):  # not Linux: no such policies
+        yield
+        return
+    policy, param = os.sched_getscheduler(0), os.sched_getparam(0)
+    try:
+        yield
+    finally:
+        if (os.sched_getscheduler(0), os.sched_getparam(0)) != (policy, param):
+            os.sched_setscheduler(0, policy, param)
 
 
 def read_video_frames(
