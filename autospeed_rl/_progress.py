@@ -52,7 +52,11 @@ def progress_bar(
         return tqdm(iterable, desc=desc, disable=True, **kwargs)
     if file.isatty():
         return tqdm(iterable, desc=desc, file=file, **kwargs)
-    kwargs.update(mininterval=LOG_INTERVAL_S, ascii=True, ncols=LOG_COLUMNS, leave=True)
+    # maxinterval: tqdm's monitor thread redraws a bar that has not drawn for that long
+    kwargs.update(
+        mininterval=LOG_INTERVAL_S, maxinterval=LOG_INTERVAL_S, ascii=True, ncols=LOG_COLUMNS,
+        leave=True,
+    )  # fmt: skip
     return tqdm(iterable, desc=desc, file=_Lines(file), **kwargs)
 
 
