@@ -50,18 +50,28 @@ class Benchmark:
 
 HEADLINE = (
     Benchmark(
-        "make demo: 4 Meta-World tasks, MLP head",
-        "docs/frontier.md",
+        "make demo's 4 Meta-World tasks, MLP head",
+        "docs/frontier.md#make-demos-setup-nothing-there-costs-success",
         "frontier/make_demo/frontier.json",
     ),
-    Benchmark("MT10, MLP head", "docs/frontier.md", "frontier/mt10/frontier.json"),
+    Benchmark(
+        "MT10, MLP head",
+        "docs/frontier.md#mt10-one-training-seed",
+        "frontier/mt10/frontier.json",
+    ),
     Benchmark(
         "door-lock (Meta-World, outside make demo's set)",
-        "docs/frontier.md",
+        "docs/frontier.md#door-lock-where-speed-costs-success",
         "frontier/door_lock/frontier.json",
     ),
-    Benchmark("ALOHA Transfer Cube, ACT", "docs/aloha.md", None),
-    Benchmark("ALOHA Insertion, ACT", "docs/aloha.md", None),
+    Benchmark("ALOHA Transfer Cube, ACT", "docs/aloha.md#transfer-cube", None),
+    Benchmark("ALOHA Insertion, ACT", "docs/aloha.md#insertion", "aloha_insertion/results.json"),
+    Benchmark(
+        "ALOHA Insertion, ACT, high-gain controller",
+        "docs/aloha.md#insertion",
+        "aloha_insertion/results.json",
+        controller="high_gain",
+    ),
     Benchmark("Meta-World from pixels", "docs/cameras.md", None),
     Benchmark("ALOHA Transfer Cube from pixels", "docs/cameras.md", None),
 )
@@ -79,7 +89,10 @@ def result_rows(path: Path, controller: str = "default") -> dict[str, dict]:
     suffix = "" if controller == "default" else f"_{controller}"
     names = [m for m in result["methods"] if not m.endswith("_high_gain") and m != "expert"]
     points = [FrontierPoint(n, n, (), n) for n in names]  # each family its own method
-    return frontier_rows([result], points, suffix=suffix)
+    rows = frontier_rows([result], points, suffix=suffix)
+    if "constant" in rows:  # named by its ratio, as the frontier's constant points are
+        rows[f"constant_{result['config']['constant']['ratio']:g}"] = rows.pop("constant")
+    return rows
 
 
 def best_peer(rows: dict[str, dict], against: str = "autospeed") -> str | None:

@@ -95,11 +95,22 @@ def test_a_compare_report_becomes_rows_of_each_controller(tmp_path):
             "autospeed": _method(10, 10, 120.0),
             "vanilla_high_gain": _method(5, 10, 180.0),
             "autospeed_high_gain": _method(8, 10, 90.0),
+            "constant": _method(7, 10, 100.0),
+            "constant_high_gain": _method(2, 10, 95.0),
             "expert": _method(10, 10, 80.0),
             "expert_high_gain": _method(10, 10, 72.0),
         },
-        "paired": {"autospeed": {"only_baseline": 0, "only_method": 1, "both": 9}},
-        "high_gain": {"paired": {"autospeed": {"only_baseline": 1, "only_method": 4, "both": 4}}},
+        "paired": {
+            "autospeed": {"only_baseline": 0, "only_method": 1, "both": 9},
+            "constant": {"only_baseline": 2, "only_method": 0, "both": 7},
+        },
+        "high_gain": {
+            "paired": {
+                "autospeed": {"only_baseline": 1, "only_method": 4, "both": 4},
+                "constant": {"only_baseline": 4, "only_method": 1, "both": 1},
+            }
+        },
+        "config": {"constant": {"ratio": 2.0}},
     }
     path = tmp_path / "results.json"
     path.write_text(json.dumps(report))
@@ -107,6 +118,9 @@ def test_a_compare_report_becomes_rows_of_each_controller(tmp_path):
     assert rows["autospeed"]["len_ratio"] == pytest.approx(120.0 / 200.0)
     assert rows["expert"]["len_ratio"] == pytest.approx(80.0 / 200.0)
     assert (rows["autospeed"]["only_vanilla"], rows["autospeed"]["both"]) == (0, 9)
+    assert rows["constant_2"]["family"] == "constant" and "constant" not in rows
+    assert rows["constant_2"]["len_ratio"] == pytest.approx(100.0 / 200.0)
+    assert tables.best_peer(rows) == "constant_2"  # none keeps 1.00: the most successful
     high = tables.result_rows(path, "high_gain")
     assert high["autospeed"]["sr"] == 0.8
     assert high["autospeed"]["len_ratio"] == pytest.approx(90.0 / 180.0)

@@ -22,7 +22,7 @@ The grasps can be raised (``grasp_lift``, m, at most ``MAX_GRASP_LIFT``): ACT's 
 grasp closes the fingers 3 cm below the peg's and the socket's centres, where in the
 joint-space arm the finger links stop about half a millimetre above where they touch the
 table; a policy that reaches a millimetre lower presses them on it, and the table's friction
-keeps them from closing (docs/aloha.md's Insertion section has the measurement). Transfer
+keeps them from closing (docs/aloha.md, "Insertion", has the measurement). Transfer
 cube's grasp closes 1.5 cm below the cube's centre, 0.5 cm above its bottom.
 
 Pace models:
