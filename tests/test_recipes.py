@@ -59,12 +59,6 @@ def test_collect_train_evaluate_compare(tmp_path):
     checkpoint = out / "autospeed" / "checkpoint.pt"
     state = torch.load(checkpoint, weights_only=True)
     assert state["step"] == 20 and state["method"] == "autospeed"
-    stamp = checkpoint.stat().st_mtime_ns
-    run("train.py", out, "method=autospeed")  # complete: resumed at step 20, nothing to do
-    assert torch.load(checkpoint, weights_only=True)["step"] == 20
-    assert checkpoint.stat().st_mtime_ns == stamp
-    run("train.py", out, "method=autospeed", "train.steps=30")  # resumed and continued
-    assert torch.load(checkpoint, weights_only=True)["step"] == 30
     assert list((out / "autospeed" / "logs").rglob("*.csv"))
 
     from autospeed_rl.checkpoint import load_checkpoint
@@ -91,9 +85,9 @@ def test_collect_train_evaluate_compare(tmp_path):
         "train.py", out, "method=autospeed", "train.steps=40", reversed_ratios, returncode=1
     )
     assert "was trained as autospeed with the speed spec" in refused
-    assert torch.load(checkpoint, weights_only=True)["step"] == 30  # left as it was
+    assert torch.load(checkpoint, weights_only=True)["step"] == 20  # left as it was
 
-    printed = run("evaluate.py", out, "method=autospeed", "train.steps=30")
+    printed = run("evaluate.py", out, "method=autospeed")
     assert "SR" in printed
     summary = json.loads((out / "autospeed" / "eval.json").read_text())
     assert summary["episodes"] == 4 and set(summary["per_task"]) == {"reach-v3", "drawer-close-v3"}
@@ -114,23 +108,23 @@ def test_collect_train_evaluate_compare(tmp_path):
         assert list(results) == ["reach-v3", "drawer-close-v3"]
         assert [r.seed for r in results["drawer-close-v3"]] == [2000, 2001, 2002]
 
-    # the recipe itself with 2 evaluation workers; DemoSpeedup's proxy sampled sparsely
+    # the recipe itself (the constant speed-up: the frontier's test); AutoSpeed's run at 20
+    # steps resumes and continues to 30; DemoSpeedup's proxy sampled sparsely
     sparse_proxy = ("demospeedup.samples=2",)
     report = run(
-        "compare.py", out, "train.steps=30", "methods=[vanilla,autospeed,constant,demospeedup]",
-        "eval.workers=2", *sparse_proxy,
+        "compare.py", out, "train.steps=30", "methods=[vanilla,autospeed,demospeedup]",
+        *sparse_proxy,
     )  # fmt: skip
-    for label in ("| constant |", "| AutoSpeed |", "| DemoSpeedup |"):
+    assert torch.load(checkpoint, weights_only=True)["step"] == 30
+    for label in ("| AutoSpeed |", "| DemoSpeedup |"):
         assert label in report
     results = json.loads((out / "results.json").read_text())
-    assert set(results["methods"]) == {"vanilla", "autospeed", "constant", "demospeedup", "expert"}
+    assert set(results["methods"]) == {"vanilla", "autospeed", "demospeedup", "expert"}
     for method in results["methods"].values():
         assert {"sr", "sr_ci", "len", "len_ci", "episodes", "per_task"} <= set(method)
-    others = {"autospeed", "constant", "demospeedup"}
+    others = {"autospeed", "demospeedup"}
     assert set(results["len_ratio"]) == set(results["paired"]) == others
     assert results["config"]["train"]["steps"] == 30
-    constant = torch.load(out / "constant" / "checkpoint.pt", weights_only=True)
-    assert constant["spec"]["ratios"] == [2.0] and constant["ratio_head"] is None
     # DemoSpeedup trained twice: its flow proxy, then the policy on the downsampled data
     proxy = torch.load(out / "demospeedup/proxy/vanilla/checkpoint.pt", weights_only=True)
     assert proxy["config"]["model"]["head"] == "flow" and proxy["step"] == 30
@@ -145,9 +139,11 @@ def test_collect_train_evaluate_compare(tmp_path):
     final = torch.load(out / "demospeedup" / "checkpoint.pt", weights_only=True)
     assert final["method"] == "demospeedup" and final["meta"]["source"] == "demospeedup"
     assert (out / "demospeedup" / "labels.png").stat().st_size > 0
-    labelled = (out / "demospeedup" / "labels.npz").stat().st_mtime_ns
-    run("demospeedup.py", out, "train.steps=30", *sparse_proxy)  # finished: not sampled again
-    assert (out / "demospeedup" / "labels.npz").stat().st_mtime_ns == labelled
+    kept = [out / "demospeedup" / name for name in ("labels.npz", "checkpoint.pt")]
+    stamps = [path.stat().st_mtime_ns for path in kept]
+    # finished: not sampled again, and its train.py run, complete, has nothing to do
+    run("demospeedup.py", out, "train.steps=30", *sparse_proxy)
+    assert [path.stat().st_mtime_ns for path in kept] == stamps
     assert results["methods"]["expert"]["sr"] == 1.0  # the scripted expert at full speed
     speeds = results["stage_speed"]
     assert set(speeds["demonstrations"]["per_task"]) == {"reach-v3", "drawer-close-v3"}
@@ -361,7 +357,8 @@ def test_frontier_trains_each_point_once_and_reuses_runs_and_evaluations(tmp_pat
     specs = {
         name: torch.load(path, weights_only=True)["spec"] for name, path in checkpoints.items()
     }
-    assert specs["constant_2"]["ratios"] == [2.0]
+    constant = torch.load(checkpoints["constant_2"], weights_only=True)
+    assert specs["constant_2"]["ratios"] == [2.0] and constant["ratio_head"] is None
     assert specs["autospeed_r1-2x2"]["ratios"] == [1.0, 2.0]
     assert specs["autospeed"]["ratios"] == list(make_config(CONFIG).autospeed.ratios)
     assert (root / "seed0" / "autospeed_r1-2x2" / "autospeed" / "frontier_episodes.json").exists()
