@@ -64,19 +64,18 @@ def test_a_changed_results_file_reaches_the_table_and_its_markdown(copy_root):
     assert "| 0.44 (" in row
 
 
-def _row(family, sr, len_ratio):
-    return {"family": family, "sr": sr, "len_ratio": len_ratio}
-
-
 def test_best_peer_is_the_fastest_peer_that_keeps_autospeeds_success():
     rows = {
-        "vanilla": _row("vanilla", 0.90, 1.0),
-        "autospeed": _row("autospeed", 0.95, 0.5),
-        "autospeed_w-1": _row("autospeed_w", 1.00, 0.3),  # AutoSpeed's own sweep: no peer
-        "constant_2": _row("constant", 0.94, 0.5),  # within 0.02
-        "constant_3": _row("constant", 0.935, 0.4),  # within 0.02, faster
-        "constant_4": _row("constant", 0.80, 0.3),  # faster, loses success
-        "demospeedup": _row("demospeedup", 0.99, 0.45),
+        name: {"family": family, "sr": sr, "len_ratio": len_ratio}
+        for name, (family, sr, len_ratio) in {
+            "vanilla": ("vanilla", 0.90, 1.0),
+            "autospeed": ("autospeed", 0.95, 0.5),
+            "autospeed_w-1": ("autospeed_w", 1.00, 0.3),  # AutoSpeed's own sweep: no peer
+            "constant_2": ("constant", 0.94, 0.5),  # within 0.02
+            "constant_3": ("constant", 0.935, 0.4),  # within 0.02, faster
+            "constant_4": ("constant", 0.80, 0.3),  # faster, loses success
+            "demospeedup": ("demospeedup", 0.99, 0.45),
+        }.items()
     }
     assert tables.best_peer(rows) == "constant_3"
     losing = {k: v for k, v in rows.items() if k not in ("constant_2", "constant_3", "demospeedup")}
