@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import textwrap
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
@@ -13,7 +14,13 @@ from tensordict import TensorDict
 
 from autospeed_rl.eval import EpisodeResult, compare, summarize
 
-__all__ = ["demonstration_stage_speed", "method_summary", "stage_speed", "write_report"]
+__all__ = [
+    "demonstration_stage_speed",
+    "method_summary",
+    "stage_speed",
+    "wrap_prose",
+    "write_report",
+]
 
 STAGE_NAMES = ((0, "free"), (1, "contact"))
 
@@ -539,3 +546,26 @@ def _plot_bars(path: Path, methods: dict) -> None:
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+def wrap_prose(markdown: str, width: int = 100) -> str:
+    r"""``markdown`` (report.md, frontier.md) for a terminal or a log: each prose line longer
+    than ``width`` wrapped at word boundaries; table rows, headings and code blocks as they
+    are.
+
+    Examples:
+        >>> print(wrap_prose("# Title\n| a | b |\nfour short words here", width=10))
+        # Title
+        | a | b |
+        four short
+        words here
+    """
+    lines, fenced = [], False
+    for line in markdown.splitlines():
+        if line.startswith("```"):
+            fenced = not fenced
+        if fenced or line.startswith(("|", "#", "```")) or len(line) <= width:
+            lines.append(line)
+        else:
+            lines += textwrap.wrap(line, width, break_long_words=False, break_on_hyphens=False)
+    return "\n".join(lines) + ("\n" if markdown.endswith("\n") else "")

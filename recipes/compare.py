@@ -26,7 +26,7 @@ from omegaconf import OmegaConf
 from autospeed_rl.config import load_config
 from autospeed_rl.eval import evaluate_checkpoint, evaluate_expert
 from autospeed_rl.makers import env_class, episode_probes, make_demonstrations, reward_levels
-from autospeed_rl.report import demonstration_stage_speed, write_report
+from autospeed_rl.report import demonstration_stage_speed, wrap_prose, write_report
 
 # ---- config ----------------------------------------------------------------------------
 cfg = load_config(description=__doc__.splitlines()[0])
@@ -64,4 +64,4 @@ config = OmegaConf.to_container(cfg, resolve=True)
 write_report(
     out_dir, config, results, demonstrations=demonstrations, reward_levels=reward_levels(cfg)
 )
-print((out_dir / "report.md").read_text())
+print(wrap_prose((out_dir / "report.md").read_text()))

@@ -39,7 +39,7 @@ from autospeed_rl.config import load_config
 from autospeed_rl.eval import EpisodeResult, evaluate_checkpoint, evaluate_expert
 from autospeed_rl.frontier import frontier_points, write_frontier
 from autospeed_rl.makers import env_class, episode_probes, make_demonstrations, reward_levels
-from autospeed_rl.report import demonstration_stage_speed, write_report
+from autospeed_rl.report import demonstration_stage_speed, wrap_prose, write_report
 
 # ---- config ----------------------------------------------------------------------------
 cfg = load_config(description=__doc__.splitlines()[0])
@@ -133,4 +133,4 @@ for seed in cfg.frontier.seeds:
 
 # ---- over the seeds: the frontier ----------------------------------------------------------
 write_frontier(frontier_dir, summaries, points, controllers=controllers)
-print((frontier_dir / "frontier.md").read_text())
+print(wrap_prose((frontier_dir / "frontier.md").read_text()))

@@ -9,7 +9,7 @@ import torch
 from tensordict import TensorDict
 
 from autospeed_rl.eval import EpisodeResult
-from autospeed_rl.report import demonstration_stage_speed, stage_speed, write_report
+from autospeed_rl.report import demonstration_stage_speed, stage_speed, wrap_prose, write_report
 
 
 def test_stage_speed_is_the_mean_over_each_stage():
@@ -272,3 +272,15 @@ def test_no_claim_without_both_stages(tmp_path):
         "the paper's claim (larger in free motion) cannot be checked"
         in (tmp_path / "report.md").read_text()
     )
+
+
+def test_wrapped_prose_keeps_every_word_and_the_tables_as_they_are():
+    prose = " ".join(f"word{i}" for i in range(200))
+    table = "| method | SR |" + " long cell |" * 30
+    text = f"# A heading that is long enough {'x' * 120}\n{table}\n\n{prose}\n```\n{prose}\n```\n"
+    wrapped = wrap_prose(text, width=60)
+    lines = wrapped.splitlines()
+    assert wrapped.split() == text.split()  # the same words in the same order
+    assert lines[0] == text.splitlines()[0] and table in lines and f"```\n{prose}\n```" in wrapped
+    prose_lines = lines[3 : lines.index("```")]
+    assert len(prose_lines) > 1 and all(len(line) <= 60 for line in prose_lines)
