@@ -291,7 +291,7 @@ def write_frontier(
             "verdict": frontier_verdict(rows),
         }
     (out_dir / "frontier.json").write_text(json.dumps(result, indent=2))
-    (out_dir / "frontier.md").write_text(frontier_markdown(result, len(summaries)))
+    (out_dir / "frontier.md").write_text(frontier_markdown(result))
     _plot(out_dir / "frontier.png", result)
     return result
 
@@ -299,9 +299,10 @@ def write_frontier(
 _CONTROLLER_TITLES = {"default": "default controller", "high_gain": "high-gain controller"}
 
 
-def frontier_markdown(result: dict, seeds: int) -> str:
+def frontier_markdown(result: dict) -> str:
     """frontier.md: per controller of ``result`` (what :func:`write_frontier` returns), the
     table of its rows from the slowest to the fastest and the verdict in words."""
+    seeds = next(iter(result.values()))["rows"]["vanilla"]["seeds"]
     lines = [f"# The speed frontier ({seeds} training seed{'s' if seeds > 1 else ''})", ""]
     for controller, part in result.items():
         rows, verdict = part["rows"], part["verdict"]

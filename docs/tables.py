@@ -186,8 +186,7 @@ def stale_files(root: Path = ROOT) -> dict[Path, str]:
             stale[path] = expected
     for table in sorted((root / RESULTS).rglob("frontier.json")):
         result = json.loads(table.read_text())
-        seeds = next(iter(result.values()))["rows"]["vanilla"]["seeds"]
-        expected = frontier_markdown(result, seeds)
+        expected = frontier_markdown(result)
         markdown = table.with_name("frontier.md")
         if not markdown.exists() or markdown.read_text() != expected:
             stale[markdown] = expected
