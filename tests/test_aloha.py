@@ -5,6 +5,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from launch import run_script
 from torchrl.envs import SerialEnv
 from torchrl.envs.utils import check_env_specs, step_mdp
 
@@ -456,14 +457,8 @@ def test_bad_inputs():
 
 
 def test_expert_success_script_counts_the_seeds_that_succeed():
-    import subprocess
-    import sys
-
     script = ROOT / "recipes" / "aloha_expert_success.py"
-    command = [sys.executable, str(script), "--task", "transfer_cube", "--pace", "none"]
-    result = subprocess.run(
-        [*command, "--seeds", "0", "2"], capture_output=True, text=True, cwd=ROOT, timeout=600
-    )
+    result = run_script(script, "--task", "transfer_cube", "--pace", "none", "--seeds", "0", "2")
     assert result.returncode == 0, result.stderr[-3000:]
     # seeds 0 and 1 succeed (test_scripted_expert_succeeds)
     assert "2 of 2 seeds 0-1 succeeded" in result.stdout and "failed: []" in result.stdout

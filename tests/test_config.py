@@ -1,13 +1,12 @@
 """Typed recipe configs: typos, wrong types, missing keys and impossible combinations fail
 when the config is loaded, naming the key."""
 
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
 import torch
 import yaml
+from launch import run_script
 
 from autospeed_rl.config import RecipeConfig, config_of, make_config
 from autospeed_rl.makers import make_policy
@@ -146,12 +145,10 @@ def test_required_keys_and_bad_overrides(tmp_path):
 
 
 def test_the_command_line_reports_a_typo_and_writes_nothing(tmp_path):
-    command = [sys.executable, str(ROOT / "recipes" / "collect.py"), "--config", str(QUICK)]
-    result = subprocess.run(
-        command + [f"out_dir={tmp_path / 'run'}", "data.num_demo=3"],
-        capture_output=True,
-        text=True,
-    )
+    result = run_script(
+        ROOT / "recipes" / "collect.py", "--config", QUICK, f"out_dir={tmp_path / 'run'}",
+        "data.num_demo=3",
+    )  # fmt: skip
     assert result.returncode == 2
     assert "Key 'num_demo' not in 'DataConfig'" in result.stderr
     assert "(data.num_demo)" in result.stderr

@@ -2,13 +2,12 @@
 
 import json
 import os
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
+from launch import run_script
 
 pa = pytest.importorskip("pyarrow")
 pq = pytest.importorskip("pyarrow.parquet")
@@ -293,10 +292,9 @@ def test_oversampled_import_halves_the_period(tmp_path):
 
 def train_py(data_dir, out_dir, *overrides):
     """recipes/train.py on imported data with the quick config; the finished process."""
-    command = [sys.executable, str(ROOT / "recipes/train.py"), "--config", str(QUICK_CONFIG)]
     settings = [f"data.dir={data_dir}", f"out_dir={out_dir}", "data.source=imported"]
     settings += ["env.name=none", "progress=false", *overrides]
-    return subprocess.run(command + settings, capture_output=True, text=True, cwd=ROOT)
+    return run_script(ROOT / "recipes/train.py", "--config", QUICK_CONFIG, *settings)
 
 
 def test_train_autospeed_on_imported_data(tmp_path):
@@ -620,27 +618,12 @@ def test_declarations_are_checked(tmp_path):
 
 def test_import_recipe(tmp_path):
     src = write_lerobot_v3(tmp_path / "lerobot", make_episodes([40, 40, 40]))
-    command = [
-        sys.executable,
-        str(ROOT / "recipes/import_data.py"),
-        "--format",
-        "lerobot",
-        "--src",
-        str(src),
-        f"out_dir={tmp_path / 'data'}",
-        "oversample=2",
-    ]
-    result = subprocess.run(command, capture_output=True, text=True, cwd=ROOT, timeout=300)
+    command = [ROOT / "recipes/import_data.py", "--format", "lerobot", "--src", src]
+    result = run_script(*command, f"out_dir={tmp_path / 'data'}", "oversample=2")
     assert result.returncode == 0, result.stderr[-3000:]
     assert "assumed: no action kinds declared" in result.stdout
     assert "3 episodes, 240 steps at 60 Hz (oversample 2)" in result.stdout
-    bad = subprocess.run(
-        command[:-2] + [f"out_dir={tmp_path / 'short'}", "min_length=41"],
-        capture_output=True,
-        text=True,
-        cwd=ROOT,
-        timeout=300,
-    )
+    bad = run_script(*command, f"out_dir={tmp_path / 'short'}", "min_length=41")
     assert bad.returncode != 0 and "shorter than the 41 steps" in bad.stderr
 
 

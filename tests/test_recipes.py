@@ -1,13 +1,12 @@
 """The recipes end to end at a tiny budget: collect -> train -> evaluate -> compare."""
 
 import json
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
+from launch import run_script
 
 pytest.importorskip("metaworld")
 
@@ -29,11 +28,9 @@ TINY = [
 
 def run(script, out_dir, *overrides, returncode=0):
     """The script's stdout (its stderr when it is expected to fail)."""
-    command = [sys.executable, str(ROOT / "recipes" / script), "--config", str(CONFIG)]
-    result = subprocess.run(
-        [*command, f"out_dir={out_dir}", *TINY, *overrides],
-        capture_output=True, text=True, cwd=ROOT, timeout=900,
-    )  # fmt: skip
+    result = run_script(
+        ROOT / "recipes" / script, "--config", CONFIG, f"out_dir={out_dir}", *TINY, *overrides
+    )
     assert result.returncode == returncode, result.stderr[-3000:]
     return result.stdout if returncode == 0 else result.stderr
 
@@ -41,10 +38,7 @@ def run(script, out_dir, *overrides, returncode=0):
 def compare_py(config_name, *overrides):
     """recipes/compare.py on a committed config; its stdout."""
     config = ROOT / "recipes" / "configs" / config_name
-    command = [sys.executable, str(ROOT / "recipes" / "compare.py"), "--config", str(config)]
-    result = subprocess.run(
-        [*command, *overrides], capture_output=True, text=True, cwd=ROOT, timeout=900
-    )
+    result = run_script(ROOT / "recipes" / "compare.py", "--config", config, *overrides)
     assert result.returncode == 0, result.stderr[-3000:]
     return result.stdout
 

@@ -4,6 +4,7 @@ import math
 
 import pytest
 import torch
+from launch import run_script
 from tensordict import TensorDict
 
 from autospeed_rl.modules import ChunkPolicy, make_chunk_policy
@@ -124,8 +125,6 @@ def test_bad_cache_input_is_named():
 
 @pytest.mark.slow
 def test_train_py_trains_with_a_score_cache_and_logs_its_agreement(tmp_path):
-    import subprocess
-    import sys
     from pathlib import Path
 
     from test_storage import demonstrations
@@ -136,14 +135,14 @@ def test_train_py_trains_with_a_score_cache_and_logs_its_agreement(tmp_path):
     rows, meta = demonstrations(lengths=(30, 40))
     data = write_demonstrations(rows, meta, tmp_path / "data")
     command = [
-        sys.executable, str(root / "recipes" / "train.py"),
-        "--config", str(root / "recipes" / "configs" / "metaworld_quick.yaml"),
+        root / "recipes" / "train.py",
+        "--config", root / "recipes" / "configs" / "metaworld_quick.yaml",
         f"out_dir={tmp_path / 'out'}", f"data.dir={data}", "data.source=imported",
         "env.name=none", "method=autospeed", "model.head=flow", "train.steps=10",
         "train.batch_size=16", "train.log_every=1", "autospeed.rescore_every=3",
         "progress=false",
     ]  # fmt: skip
-    result = subprocess.run(command, capture_output=True, text=True, cwd=root, timeout=600)
+    result = run_script(*command)
     assert result.returncode == 0, result.stderr[-2000:]
     logs = tmp_path / "out" / "autospeed" / "logs"
     compared = [float(line.split(",")[1]) for f in logs.rglob("stale_compared.csv")

@@ -8,6 +8,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from launch import run_script
 from tensordict import TensorDict
 
 from autospeed_rl.data.storage import (
@@ -228,16 +229,16 @@ def test_train_py_refuses_a_busy_run_folder_and_stops_on_a_non_finite_loss(tmp_p
     data = write_demonstrations(rows, meta, tmp_path / "data")
     out = tmp_path / "out"
     command = [
-        sys.executable, str(ROOT / "recipes" / "train.py"),
-        "--config", str(ROOT / "recipes" / "configs" / "metaworld_quick.yaml"),
+        ROOT / "recipes" / "train.py",
+        "--config", ROOT / "recipes" / "configs" / "metaworld_quick.yaml",
         f"out_dir={out}", f"data.dir={data}", "data.source=imported", "env.name=none",
         "method=vanilla", "train.steps=5", "train.batch_size=8", "progress=false",
     ]  # fmt: skip
     lock = acquire_folder_lock(out / "vanilla", "a test")
-    busy = subprocess.run(command, capture_output=True, text=True, cwd=ROOT, timeout=300)
+    busy = run_script(*command)
     lock.close()
     assert busy.returncode == 1 and "vanilla is in use by a test" in busy.stderr
-    result = subprocess.run(command, capture_output=True, text=True, cwd=ROOT, timeout=300)
+    result = run_script(*command)
     assert result.returncode == 1
     assert "step 0: the loss terms {'loss_policy': inf} are not finite" in result.stderr
     assert not (out / "vanilla" / "checkpoint.pt").exists()
@@ -257,10 +258,7 @@ def test_train_py_resumes_only_the_same_run_and_evaluation_refuses_an_unfinished
     ]  # fmt: skip
 
     def train(*overrides):
-        command = [sys.executable, str(ROOT / "recipes" / "train.py"), "--config", str(config)]
-        return subprocess.run(
-            command + base + list(overrides), capture_output=True, text=True, cwd=ROOT, timeout=300
-        )
+        return run_script(ROOT / "recipes" / "train.py", "--config", config, *base, *overrides)
 
     assert train().returncode == 0
     checkpoint = tmp_path / "out" / "vanilla" / "checkpoint.pt"
