@@ -39,8 +39,8 @@ from autospeed_rl.makers import (
 )
 from autospeed_rl.modules import observation_stats
 from autospeed_rl.objectives.selection import composite_cost
+from autospeed_rl.report import STAGE_NAMES
 
-STAGE_NAMES = {0: "free", 1: "contact"}
 HELD_OUT_EVERY = 5  # episodes whose index is a multiple of this are held out
 
 # ---- config ----------------------------------------------------------------------------
@@ -110,7 +110,7 @@ results = {"ratios": list(spec.ratios), "w": spec.w, "held_out_rows": len(test_r
 # null where the held-out rows have none of the stage
 results["feasible_fraction"] = {
     name: feasible[stage == code].float().mean(dim=0).tolist() if (stage == code).any() else None
-    for code, name in STAGE_NAMES.items()
+    for code, name in STAGE_NAMES
 }
 with torch.no_grad():
     for error_space in ERROR_SPACES:
@@ -118,7 +118,7 @@ with torch.no_grad():
         cost = composite_cost(error, ratios, spec.horizon, spec.w).masked_fill(~feasible, torch.inf)
         picked = ratios[cost.argmin(dim=-1)]
         results[error_space] = {}
-        for code, name in STAGE_NAMES.items():
+        for code, name in STAGE_NAMES:
             in_stage = stage == code
             rows_all_feasible = in_stage & feasible.all(dim=-1)
             relative = error[rows_all_feasible] / error[rows_all_feasible][:, reference, None]

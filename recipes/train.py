@@ -55,6 +55,7 @@ from autospeed_rl.makers import (
     speed_spec,
 )
 from autospeed_rl.modules import load_backbone_weights, observation_stats
+from autospeed_rl.report import STAGE_NAMES
 
 # ---- config ----------------------------------------------------------------------------
 cfg = load_config(description=__doc__.splitlines()[0])
@@ -186,7 +187,16 @@ for step in bar:
     last = step == cfg.train.steps - 1
     if step % cfg.train.log_every == 0 or last:
         scalars = {k: float(v.detach()) for k, v in losses.items() if v.numel() == 1}
+        if "stage" in batch.keys():  # scripted data: does the selection tell the stages apart?
+            selected, stages = losses["selected_ratio"].reshape(-1), batch["stage"].reshape(-1)
+            for stage, name in STAGE_NAMES:  # sums and counts: the ranks' shares add up
+                scalars[f"selected_ratio_{name}"] = float(selected[stages == stage].sum())
+                scalars[f"rows_{name}"] = float((stages == stage).sum())
         metrics = mean_over_ranks(scalars)  # the whole batch's means, not rank 0's share's
+        for _, name in STAGE_NAMES:  # the mean selected ratio over the batch's rows of a stage
+            total = metrics.pop(f"selected_ratio_{name}", 0.0)
+            if rows := metrics.pop(f"rows_{name}", 0.0):
+                metrics[f"selected_ratio_{name}"] = total / rows
         if writer:
             for name, value in metrics.items():
                 logger.log_scalar(name, value, step=step)

@@ -53,7 +53,18 @@ def test_collect_train_evaluate_compare(tmp_path):
     checkpoint = out / "autospeed" / "checkpoint.pt"
     state = torch.load(checkpoint, weights_only=True)
     assert state["step"] == 20 and state["method"] == "autospeed"
-    assert list((out / "autospeed" / "logs").rglob("*.csv"))
+    logs = out / "autospeed" / "logs"
+
+    def logged(name):  # the values a CSV log holds, step by step
+        (path,) = logs.rglob(f"{name}.csv")
+        return [float(line.split(",")[1]) for line in path.read_text().split()]
+
+    # the mean over the batch is the mean over each stage's rows weighted by their counts:
+    # between the two stages' means
+    free, contact, mean = (logged(f"selected_ratio_{n}") for n in ("free", "contact", "mean"))
+    assert len(free) == len(contact) == len(mean) == 2  # step 0 and the last (log_every 100)
+    for f, c, m in zip(free, contact, mean, strict=True):
+        assert min(f, c) - 1e-6 <= m <= max(f, c) + 1e-6 and 0.8 <= min(f, c) <= max(f, c) <= 2.2
 
     from autospeed_rl.checkpoint import load_checkpoint
     from autospeed_rl.config import make_config
