@@ -50,6 +50,8 @@ __all__ = [
 #: every comparison), AutoSpeed, the constant speed-up (``constant.ratio`` everywhere) and
 #: DemoSpeedup (``recipes/demospeedup.py``: demonstrations downsampled by a proxy's entropy).
 METHODS = ("vanilla", "autospeed", "constant", "demospeedup")
+#: whose candidate errors the selection reads (``autospeed.scorer``)
+SCORERS = ("policy", "oracle")
 DATA_SOURCES = ("metaworld", "aloha", "imported")
 ENVS = ("metaworld", "aloha", "none")
 #: ``model.head``: a :func:`~autospeed_rl.modules.make_chunk_policy` head, or ACT.
@@ -171,6 +173,12 @@ class AutoSpeedConfig:
     # score a row's candidates again only once its stored errors are this many steps old
     # (objectives.ScoreCache); null: every sampled row every step, the paper's
     rescore_every: int | None = None
+    # whose errors the selection reads: policy (the policy's own, the paper's) | oracle (a
+    # model that fits every candidate, cross-fitted over oracle_folds folds of the
+    # demonstrations, objectives.CandidateOracle, makers.oracle_errors): the policy fits best
+    # what it selected, and its errors then keep the selection where it began
+    scorer: str = "policy"
+    oracle_folds: int = 5
 
 
 @dataclass
@@ -344,6 +352,26 @@ def check_config(cfg: DictConfig) -> None:
     every = cfg.autospeed.rescore_every
     if every is not None and every < 1:
         raise ValueError(f"autospeed.rescore_every must be >= 1 or null, got {every}.")
+    if cfg.autospeed.scorer not in SCORERS:
+        raise ValueError(
+            f"autospeed.scorer must be one of {SCORERS}, got {cfg.autospeed.scorer!r}."
+        )
+    if cfg.autospeed.scorer == "oracle":
+        if cfg.autospeed.oracle_folds < 2:
+            raise ValueError(
+                "autospeed.oracle_folds must be >= 2 (each fold's errors come from an oracle "
+                f"trained on the others), got {cfg.autospeed.oracle_folds}."
+            )
+        if every is not None:
+            raise ValueError(
+                "autospeed.scorer=oracle selects from errors computed once, before training: "
+                f"autospeed.rescore_every={every} would rescore them with the policy; set null."
+            )
+        if cfg.model.head in ("diffusion", "flow") and cfg.autospeed.average > 0:
+            raise ValueError(
+                "autospeed.scorer=oracle: the average stage trains on the policy's own errors "
+                f"of every candidate; set autospeed.average=0 (got {cfg.autospeed.average})."
+            )
     if not (math.isfinite(cfg.constant.ratio) and cfg.constant.ratio > 0):
         raise ValueError(f"constant.ratio must be finite and > 0, got {cfg.constant.ratio}.")
     if cfg.demospeedup.samples < 2 or cfg.demospeedup.min_cluster_size < 2:

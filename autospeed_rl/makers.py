@@ -33,8 +33,16 @@ from autospeed_rl.modules import (
     RatioHead,
     image_stats,
     make_chunk_policy,
+    observation_stats,
 )
-from autospeed_rl.objectives import AutoSpeedLoss, AutoSpeedSchedule, ScoreCache
+from autospeed_rl.objectives import (
+    AutoSpeedLoss,
+    AutoSpeedSchedule,
+    CandidateOracle,
+    ScoreCache,
+    fit_oracle,
+    oracle_candidate_errors,
+)
 from autospeed_rl.spec import SpeedSpec
 from autospeed_rl.transforms import NonlinearTemporalAggregation, SpeedCandidates, TemporalEnsemble
 
@@ -53,6 +61,7 @@ __all__ = [
     "make_schedule",
     "make_training_buffer",
     "observation_dims",
+    "oracle_errors",
     "policy_cameras",
     "reward_levels",
     "speed_spec",
@@ -213,14 +222,26 @@ def make_loss(
     spec: SpeedSpec,
     *,
     num_rows: int | None = None,
+    oracle_errors: torch.Tensor | None = None,
 ) -> AutoSpeedLoss:
     """AutoSpeed's loss of the spec with ``autospeed.ratio_coef``, ``ratio_detach`` and
-    ``error_space``, and with ``autospeed.rescore_every`` a
+    ``error_space``; with ``autospeed.rescore_every`` a
     :class:`~autospeed_rl.objectives.ScoreCache` over the ``num_rows`` rows of the
-    training buffer (a single ratio has nothing to score)."""
+    training buffer, and with ``autospeed.scorer=oracle`` one holding ``oracle_errors``
+    ``[num_rows, M]`` (:func:`oracle_errors`) for good, so that the selection reads them
+    and never the policy's (a single ratio has nothing to score)."""
     every = cfg.autospeed.rescore_every
     cache = None
-    if every is not None and len(spec.ratios) > 1:
+    if len(spec.ratios) > 1 and cfg.autospeed.scorer == "oracle":
+        if oracle_errors is None or oracle_errors.shape != (num_rows, len(spec.ratios)):
+            shape = None if oracle_errors is None else tuple(oracle_errors.shape)
+            raise ValueError(
+                f"autospeed.scorer=oracle needs the oracle's errors of the {num_rows} rows and "
+                f"{len(spec.ratios)} candidates, got {shape}."
+            )
+        cache = ScoreCache(num_rows, len(spec.ratios), every=None)
+        cache.store(torch.arange(num_rows), oracle_errors)
+    elif every is not None and len(spec.ratios) > 1:
         if num_rows is None:
             raise ValueError("autospeed.rescore_every needs the training buffer's num_rows.")
         cache = ScoreCache(num_rows, len(spec.ratios), every=every)
@@ -233,6 +254,45 @@ def make_loss(
         error_space=cfg.autospeed.error_space,
         score_cache=cache,
     )
+
+
+def oracle_errors(cfg: DictConfig, rows: TensorDict, meta: dict, spec: SpeedSpec) -> torch.Tensor:
+    """Each demonstration step's candidate errors ``[N, M]``, by an oracle that never saw its
+    episode (``autospeed.scorer=oracle``), in the order of :func:`make_training_buffer`'s rows.
+
+    The episodes are dealt into ``autospeed.oracle_folds`` folds (``episode % folds``); for
+    each fold a :class:`~autospeed_rl.objectives.CandidateOracle` (``model.trunk_cells``,
+    the state observation and the task) is trained on the other folds' candidates for
+    ``train.steps`` steps at ``train.batch_size`` and ``train.lr``, on their errors in
+    ``autospeed.error_space``, and scores the fold's. A run resumed computes them again, the
+    same way (the global torch seed, set before, decides them).
+
+    Raises:
+        ValueError: fewer episodes than folds (a fold would be empty).
+    """
+    folds = cfg.autospeed.oracle_folds
+    episode = rows["episode"].reshape(-1)
+    if episode.unique().numel() < folds:
+        raise ValueError(
+            f"autospeed.oracle_folds={folds} needs at least as many episodes, got "
+            f"{episode.unique().numel()}."
+        )
+    loc, scale = observation_stats(rows["observation"])
+    settings = {"ratios": spec.ratios, "delta_dims": spec.delta_dims}
+    settings["error_space"] = cfg.autospeed.error_space
+    errors = torch.empty(len(rows), len(spec.ratios))
+    for fold in range(folds):
+        held = episode % folds == fold
+        oracle = CandidateOracle(
+            loc, scale, len(meta["tasks"]), len(spec.ratios), spec.horizon, spec.action_dim,
+            cfg.model.trunk_cells,
+        )  # fmt: skip
+        others = make_training_buffer(rows[~held], spec, cfg.train.batch_size)
+        fit_oracle(oracle, others.sample, steps=cfg.train.steps, lr=cfg.train.lr, **settings)
+        scored = make_training_buffer(rows[held], spec, int(held.sum()))[:]
+        with torch.no_grad():
+            errors[held] = oracle_candidate_errors(oracle, scored, **settings)
+    return errors
 
 
 def candidate_bounds(cfg: DictConfig, method: str) -> str:

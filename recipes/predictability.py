@@ -25,12 +25,10 @@ import json
 from pathlib import Path
 
 import torch
-import torch.nn.functional as F
-from torch import nn
 
 from autospeed_rl.config import load_config
-from autospeed_rl.errors import ERROR_SPACES, chunk_errors
-from autospeed_rl.keys import CANDIDATES_IS_PAD_KEY, CANDIDATES_KEY, FEASIBLE_KEY
+from autospeed_rl.errors import ERROR_SPACES
+from autospeed_rl.keys import FEASIBLE_KEY
 from autospeed_rl.makers import (
     candidate_bounds,
     make_demonstrations,
@@ -38,7 +36,12 @@ from autospeed_rl.makers import (
     speed_spec,
 )
 from autospeed_rl.modules import observation_stats
-from autospeed_rl.objectives.selection import composite_cost
+from autospeed_rl.objectives import (
+    CandidateOracle,
+    composite_cost,
+    fit_oracle,
+    oracle_candidate_errors,
+)
 from autospeed_rl.report import STAGE_NAMES
 
 HELD_OUT_EVERY = 5  # episodes whose index is a multiple of this are held out
@@ -62,44 +65,26 @@ train_rows, test_rows = rows[~held_out], rows[held_out]
 loc, scale = observation_stats(train_rows["observation"])
 num_tasks = len(meta["tasks"])
 
-
-def inputs(batch):
-    """The normalised observation and the task's one-hot."""
-    task = F.one_hot(batch["task"].reshape(-1), num_tasks).float()
-    return torch.cat([(batch["observation"] - loc) / scale, task], dim=-1)
-
-
 # ---- the oracle: one output chunk per candidate ------------------------------------------
-M, H, D = len(spec.ratios), spec.horizon, spec.action_dim
-layers, width = [], rows["observation"].shape[-1] + num_tasks
-for cells in cfg.model.trunk_cells:
-    layers += [nn.Linear(width, cells), nn.GELU()]
-    width = cells
-oracle = nn.Sequential(*layers, nn.Linear(width, M * H * D))
-optimizer = torch.optim.AdamW(oracle.parameters(), lr=cfg.train.lr)
+oracle = CandidateOracle(
+    loc, scale, num_tasks, len(spec.ratios), spec.horizon, spec.action_dim, cfg.model.trunk_cells
+)
 
 
 def errors(batch, error_space):
     """``[B, M]``: each candidate against the oracle's own chunk for it."""
-    prediction = oracle(inputs(batch)).view(-1, M, H, D)
-    return chunk_errors(
-        prediction,
-        batch[CANDIDATES_KEY],
-        batch[CANDIDATES_IS_PAD_KEY],
-        ratios=ratios,
-        delta_dims=spec.delta_dims,
-        error_space=error_space,
+    return oracle_candidate_errors(
+        oracle, batch, ratios=ratios, delta_dims=spec.delta_dims, error_space=error_space
     )
 
 
 buffer = make_training_buffer(train_rows, spec, cfg.train.batch_size)
-for step in range(cfg.train.steps):
-    loss = errors(buffer.sample(), cfg.autospeed.error_space).mean()
-    optimizer.zero_grad()
-    loss.backward()
-    optimizer.step()
-    if step % cfg.train.log_every == 0 or step == cfg.train.steps - 1:
-        print(f"step {step}: oracle loss {loss.item():.3e}")
+fit_oracle(
+    oracle, buffer.sample, steps=cfg.train.steps, lr=cfg.train.lr, ratios=ratios,
+    delta_dims=spec.delta_dims, error_space=cfg.autospeed.error_space,
+    log=lambda step, loss: print(f"step {step}: oracle loss {loss:.3e}"),
+    log_every=cfg.train.log_every,
+)  # fmt: skip
 
 # ---- per stage: how the error grows with the ratio, and what the cost picks ---------------
 # every held-out row, once; feasible as the config's training makes them

@@ -51,6 +51,7 @@ from autospeed_rl.makers import (
     make_policy,
     make_schedule,
     make_training_buffer,
+    oracle_errors,
     policy_cameras,
     speed_spec,
 )
@@ -98,7 +99,14 @@ policy, ratio_head = make_policy(cfg, meta, spec, loc, scale, image_statistics(c
 policy.to(device)
 if ratio_head is not None:
     ratio_head.to(device)
-loss_fn = make_loss(cfg, policy, ratio_head, spec, num_rows=len(buffer)).to(device)
+scores = None  # autospeed.scorer=oracle: the selection reads an oracle's errors, not the policy's
+if method == "autospeed" and cfg.autospeed.scorer == "oracle":
+    try:
+        scores = oracle_errors(cfg, rows, meta, spec)
+    except ValueError as error:
+        raise SystemExit(str(error)) from None
+loss_fn = make_loss(cfg, policy, ratio_head, spec, num_rows=len(buffer), oracle_errors=scores)
+loss_fn = loss_fn.to(device)
 optimizer = make_optimizer(cfg, loss_fn)  # of the parameters where they train
 schedule = make_schedule(cfg, policy, spec)
 # the ranks start alike (the same seed) and DDP averages their gradients

@@ -33,7 +33,8 @@ class ScoreCache(nn.Module):
         num_rows: ``N``, the rows of the replay buffer (its sample's ``"index"`` entry
             names them).
         num_candidates: ``M``.
-        every: a row's errors are scored again once they are this many steps old.
+        every: a row's errors are scored again once they are this many steps old; None:
+            never (errors stored once and kept: an oracle's, ``autospeed.scorer=oracle``).
 
     The state (the errors, when they were scored, the step, the agreement counts) is
     run-time state in non-persistent buffers: it follows ``.to(device)``, and a resumed run
@@ -49,14 +50,14 @@ class ScoreCache(nn.Module):
         (tensor([False, False]), tensor([3., 4.]))
     """
 
-    def __init__(self, num_rows: int, num_candidates: int, *, every: int) -> None:
+    def __init__(self, num_rows: int, num_candidates: int, *, every: int | None) -> None:
         super().__init__()
         for name, value in (("num_rows", num_rows), ("num_candidates", num_candidates)):
             if isinstance(value, bool) or int(value) != value or value < 1:
                 raise ValueError(f"ScoreCache: {name} must be an integer >= 1, got {value!r}.")
-        if isinstance(every, bool) or int(every) != every or every < 1:
-            raise ValueError(f"ScoreCache: every must be an integer >= 1, got {every!r}.")
-        self.every = int(every)
+        if every is not None and (isinstance(every, bool) or int(every) != every or every < 1):
+            raise ValueError(f"ScoreCache: every must be an integer >= 1 or None, got {every!r}.")
+        self.every = None if every is None else int(every)
         buffers = {
             "errors": torch.zeros(int(num_rows), int(num_candidates)),
             # the step each row was scored at; -1: never
@@ -91,6 +92,8 @@ class ScoreCache(nn.Module):
     def stale(self, rows: torch.Tensor) -> torch.Tensor:
         """``[B]`` bool: the rows never scored, or scored ``every`` or more steps ago."""
         scored_at = self.scored_at[rows]
+        if self.every is None:
+            return scored_at < 0
         return (scored_at < 0) | (self.step - scored_at >= self.every)
 
     def scored(self, rows: torch.Tensor) -> torch.Tensor:

@@ -1,0 +1,130 @@
+r"""CandidateOracle: each candidate's predictability, measured by a model that fits them all.
+
+AutoSpeed selects, per sample, the candidate of lowest ``J_m = E_m / (w + log(H r_m))``
+(:func:`~autospeed_rl.objectives.composite_cost`), the errors ``E_m`` being the policy's own.
+A policy that predicts one chunk fits best the candidate it selected, so its errors favour
+whatever it selected before: the selection can settle where it began rather than where the
+future is predictable. An oracle has no such pull: one output chunk per candidate, each trained
+on its own candidate (the mean of their errors, every candidate alike),
+
+.. math::
+
+    \min_\theta \; \frac{1}{M} \sum_m E\big(f_\theta(o)_m, c_m\big),
+
+so its error on candidate ``m``, on demonstrations it was not trained on, is how predictable
+that speed of the future is from the observation. ``recipes/predictability.py`` reads it by
+stage; ``autospeed.scorer=oracle`` selects from it (cross-fitted over the demonstrations, see
+:func:`~autospeed_rl.makers.oracle_errors`) instead of from the policy's errors.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+
+import torch
+import torch.nn.functional as F
+from tensordict import TensorDictBase
+from torch import nn
+
+from autospeed_rl.errors import chunk_errors
+from autospeed_rl.keys import CANDIDATES_IS_PAD_KEY, CANDIDATES_KEY
+
+__all__ = ["CandidateOracle", "fit_oracle", "oracle_candidate_errors"]
+
+
+class CandidateOracle(nn.Module):
+    """An MLP from the normalised observation and the task's one-hot to ``M`` chunks.
+
+    Args:
+        loc, scale: ``[obs_dim]``, the observation's normalisation.
+        num_tasks: the one-hot's width.
+        num_candidates, horizon, action_dim: ``M``, ``H``, ``D`` of the output
+            ``[B, M, H, D]``.
+        hidden: the hidden layers' widths (GELU between).
+
+    Examples:
+        >>> import torch
+        >>> oracle = CandidateOracle(torch.zeros(5), torch.ones(5), 2, 3, 4, 2, [16])
+        >>> oracle(torch.zeros(7, 5), torch.zeros(7, dtype=torch.long)).shape
+        torch.Size([7, 3, 4, 2])
+    """
+
+    def __init__(
+        self,
+        loc: torch.Tensor,
+        scale: torch.Tensor,
+        num_tasks: int,
+        num_candidates: int,
+        horizon: int,
+        action_dim: int,
+        hidden: Sequence[int],
+    ) -> None:
+        super().__init__()
+        self.register_buffer("loc", loc.detach().clone().float())
+        self.register_buffer("scale", scale.detach().clone().float())
+        self.num_tasks = int(num_tasks)
+        self.shape = (int(num_candidates), int(horizon), int(action_dim))
+        layers, width = [], loc.shape[-1] + self.num_tasks
+        for cells in hidden:
+            layers += [nn.Linear(width, cells), nn.GELU()]
+            width = cells
+        self.net = nn.Sequential(*layers, nn.Linear(width, num_candidates * horizon * action_dim))
+
+    def forward(self, observation: torch.Tensor, task: torch.Tensor) -> torch.Tensor:
+        one_hot = F.one_hot(task.reshape(-1), self.num_tasks).to(observation.dtype)
+        features = torch.cat([(observation - self.loc) / self.scale, one_hot], dim=-1)
+        return self.net(features).view(-1, *self.shape)
+
+
+def oracle_candidate_errors(
+    oracle: CandidateOracle,
+    batch: TensorDictBase,
+    *,
+    ratios: Sequence[float] | torch.Tensor,
+    delta_dims: Sequence[int],
+    error_space: str,
+) -> torch.Tensor:
+    """``[B, M]``: each candidate of ``batch`` against the oracle's own chunk for it
+    (:func:`~autospeed_rl.errors.chunk_errors` in ``error_space``)."""
+    return chunk_errors(
+        oracle(batch["observation"], batch["task"]),
+        batch[CANDIDATES_KEY],
+        batch.get(CANDIDATES_IS_PAD_KEY, None),
+        ratios=ratios,
+        delta_dims=delta_dims,
+        error_space=error_space,
+    )
+
+
+def fit_oracle(
+    oracle: CandidateOracle,
+    sample: Callable[[], TensorDictBase],
+    *,
+    steps: int,
+    lr: float,
+    ratios: Sequence[float] | torch.Tensor,
+    delta_dims: Sequence[int],
+    error_space: str,
+    log: Callable[[int, float], None] | None = None,
+    log_every: int = 100,
+) -> None:
+    """Trains ``oracle`` for ``steps`` AdamW steps at ``lr`` on batches drawn by ``sample()``
+    (a replay buffer's, candidates included), on the mean of its candidates' errors;
+    ``log(step, loss)`` is called every ``log_every`` steps and at the last.
+
+    Raises:
+        ValueError: the loss is not finite (nothing is logged past it).
+    """
+    optimizer = torch.optim.AdamW(oracle.parameters(), lr=lr)
+    for step in range(steps):
+        errors = oracle_candidate_errors(
+            oracle, sample(), ratios=ratios, delta_dims=delta_dims, error_space=error_space
+        )
+        loss = errors.mean()
+        if not torch.isfinite(loss):
+            raise ValueError(f"the oracle's loss is not finite at step {step}: {loss.item()}.")
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+        if log is not None and (step % log_every == 0 or step == steps - 1):
+            log(step, loss.item())
