@@ -179,6 +179,9 @@ class AutoSpeedConfig:
     # what it selected, and its errors then keep the selection where it began
     scorer: str = "policy"
     oracle_folds: int = 5
+    # the oracle's errors averaged over this many steps either side within each episode
+    # (objectives.episode_moving_average): selections that change with the stage, not the noise
+    oracle_smoothing: int = 0
 
 
 @dataclass
@@ -355,6 +358,15 @@ def check_config(cfg: DictConfig) -> None:
     if cfg.autospeed.scorer not in SCORERS:
         raise ValueError(
             f"autospeed.scorer must be one of {SCORERS}, got {cfg.autospeed.scorer!r}."
+        )
+    if cfg.autospeed.oracle_smoothing < 0:
+        raise ValueError(
+            f"autospeed.oracle_smoothing must be >= 0, got {cfg.autospeed.oracle_smoothing}."
+        )
+    if cfg.autospeed.oracle_smoothing and cfg.autospeed.scorer != "oracle":
+        raise ValueError(
+            "autospeed.oracle_smoothing smooths the oracle's errors: it needs "
+            f"autospeed.scorer=oracle (got {cfg.autospeed.scorer!r})."
         )
     if cfg.autospeed.scorer == "oracle":
         if cfg.autospeed.oracle_folds < 2:

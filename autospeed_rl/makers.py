@@ -40,6 +40,7 @@ from autospeed_rl.objectives import (
     AutoSpeedSchedule,
     CandidateOracle,
     ScoreCache,
+    episode_moving_average,
     fit_oracle,
     oracle_candidate_errors,
 )
@@ -264,8 +265,10 @@ def oracle_errors(cfg: DictConfig, rows: TensorDict, meta: dict, spec: SpeedSpec
     each fold a :class:`~autospeed_rl.objectives.CandidateOracle` (``model.trunk_cells``,
     the state observation and the task) is trained on the other folds' candidates for
     ``train.steps`` steps at ``train.batch_size`` and ``train.lr``, on their errors in
-    ``autospeed.error_space``, and scores the fold's. A run resumed computes them again, the
-    same way (the global torch seed, set before, decides them).
+    ``autospeed.error_space``, and scores the fold's; with ``autospeed.oracle_smoothing``
+    the errors are then averaged over that many steps either side within each episode
+    (:func:`~autospeed_rl.objectives.episode_moving_average`). A run resumed computes them
+    again, the same way (the global torch seed, set before, decides them).
 
     Raises:
         ValueError: fewer episodes than folds (a fold would be empty).
@@ -292,7 +295,7 @@ def oracle_errors(cfg: DictConfig, rows: TensorDict, meta: dict, spec: SpeedSpec
         scored = make_training_buffer(rows[held], spec, int(held.sum()))[:]
         with torch.no_grad():
             errors[held] = oracle_candidate_errors(oracle, scored, **settings)
-    return errors
+    return episode_moving_average(errors, episode, cfg.autospeed.oracle_smoothing)
 
 
 def candidate_bounds(cfg: DictConfig, method: str) -> str:

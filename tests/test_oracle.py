@@ -1,6 +1,7 @@
 """The candidate oracle and ``autospeed.scorer=oracle``: selection from errors that are not the
 policy's own."""
 
+import json
 from pathlib import Path
 
 import pytest
@@ -15,6 +16,7 @@ from autospeed_rl.modules import ChunkPolicy, observation_stats
 from autospeed_rl.objectives import (
     CandidateOracle,
     ScoreCache,
+    episode_moving_average,
     fit_oracle,
     oracle_candidate_errors,
 )
@@ -130,6 +132,23 @@ def test_each_episodes_errors_come_from_an_oracle_that_never_saw_it():
         oracle_errors(make_config(QUICK, ["autospeed.oracle_folds=7"]), rows, meta, spec)
 
 
+def test_the_moving_average_is_each_rows_mean_over_its_episodes_window():
+    gen = torch.Generator().manual_seed(0)
+    episode = torch.tensor([0] * 7 + [1] * 2 + [2] * 5)
+    values = torch.randn(len(episode), 3, generator=gen)
+    for k in (0, 1, 3, 10):
+        expected = torch.empty_like(values)
+        for i in range(len(episode)):  # the naive loop: the window's rows of the same episode
+            window = [j for j in range(i - k, i + k + 1) if 0 <= j < len(episode)]
+            window = [j for j in window if episode[j] == episode[i]]
+            expected[i] = values[window].mean(0)
+        torch.testing.assert_close(episode_moving_average(values, episode, k), expected)
+    with pytest.raises(ValueError, match="rows must be contiguous"):
+        episode_moving_average(values[:3], torch.tensor([0, 1, 0]), 1)
+    with pytest.raises(ValueError, match="half_window must be an integer >= 0, got -1"):
+        episode_moving_average(values, episode, -1)
+
+
 @pytest.mark.parametrize(
     "overrides, match",
     [
@@ -137,6 +156,8 @@ def test_each_episodes_errors_come_from_an_oracle_that_never_saw_it():
         (["autospeed.scorer=oracle", "autospeed.oracle_folds=1"], "oracle_folds must be >= 2"),
         (["autospeed.scorer=oracle", "autospeed.rescore_every=3"], "rescore_every=3 would"),
         (["autospeed.scorer=oracle", "model.head=flow"], "set autospeed.average=0"),
+        (["autospeed.oracle_smoothing=4"], "oracle_smoothing smooths the oracle's errors: it"),
+        (["autospeed.scorer=oracle", "autospeed.oracle_smoothing=-1"], "must be >= 0, got -1"),
     ],
 )
 def test_bad_scorer_settings_are_refused_naming_the_key(overrides, match):
@@ -152,7 +173,8 @@ def test_train_py_selects_from_the_oracles_errors(tmp_path):
     result = run_script(
         ROOT / "recipes" / "train.py", "--config", QUICK, f"out_dir={tmp_path / 'out'}",
         f"data.dir={data}", "data.source=imported", "env.name=none", "method=autospeed",
-        "autospeed.scorer=oracle", "autospeed.oracle_folds=3", "train.steps=6",
+        "autospeed.scorer=oracle", "autospeed.oracle_folds=3", "autospeed.oracle_smoothing=2",
+        "train.steps=6",
         "train.batch_size=16", "train.log_every=1", "progress=false",
     )  # fmt: skip
     assert result.returncode == 0, result.stderr[-2000:]
@@ -160,3 +182,5 @@ def test_train_py_selects_from_the_oracles_errors(tmp_path):
     assert state["config"]["autospeed"]["scorer"] == "oracle" and state["step"] == 6
     (scored,) = (tmp_path / "out" / "autospeed" / "logs").rglob("scored_fraction.csv")
     assert {line.split(",")[1] for line in scored.read_text().split()} == {"0.0"}  # never
+    timing = json.loads((tmp_path / "out" / "autospeed" / "train_time.json").read_text())
+    assert timing["oracle_seconds"] > 0 and timing["steps"] == 6

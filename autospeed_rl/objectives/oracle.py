@@ -29,7 +29,7 @@ from torch import nn
 from autospeed_rl.errors import chunk_errors
 from autospeed_rl.keys import CANDIDATES_IS_PAD_KEY, CANDIDATES_KEY
 
-__all__ = ["CandidateOracle", "fit_oracle", "oracle_candidate_errors"]
+__all__ = ["CandidateOracle", "episode_moving_average", "fit_oracle", "oracle_candidate_errors"]
 
 
 class CandidateOracle(nn.Module):
@@ -128,3 +128,52 @@ def fit_oracle(
         optimizer.step()
         if log is not None and (step % log_every == 0 or step == steps - 1):
             log(step, loss.item())
+
+
+def episode_moving_average(
+    values: torch.Tensor, episode: torch.Tensor, half_window: int
+) -> torch.Tensor:
+    r"""Each row's mean over the rows of its own episode within ``half_window`` steps of it:
+    ``y_t = \frac{1}{|W_t|} \sum_{s \in W_t} x_s`` with ``W_t = [t - k, t + k]`` cut at the
+    episode's ends (``k = half_window``).
+
+    Per-row selections from an oracle's errors change speed from one step to the next as
+    often as the errors' noise says; averaged over a window, they change where the stage
+    does.
+
+    Args:
+        values: ``[N, ...]``, the rows in step order within each episode.
+        episode: ``[N]``, each row's episode; an episode's rows must be contiguous.
+        half_window: ``k >= 0``; 0 returns ``values`` unchanged.
+
+    Raises:
+        ValueError: ``k < 0``, or an episode's rows are not contiguous.
+
+    Examples:
+        >>> import torch
+        >>> values, episode = torch.tensor([1.0, 3.0, 5.0, 10.0]), torch.tensor([0, 0, 0, 1])
+        >>> episode_moving_average(values, episode, 1)
+        tensor([ 2.,  3.,  4., 10.])
+    """
+    if isinstance(half_window, bool) or int(half_window) != half_window or half_window < 0:
+        raise ValueError(f"half_window must be an integer >= 0, got {half_window!r}.")
+    episode = episode.reshape(-1)
+    if episode.shape[0] != values.shape[0]:
+        raise ValueError(
+            f"episode {tuple(episode.shape)} must name each of the {values.shape[0]} rows."
+        )
+    if half_window == 0:
+        return values
+    starts = torch.cat([torch.tensor([True]), episode[1:] != episode[:-1]])
+    if starts.sum() != episode.unique().numel():
+        raise ValueError("each episode's rows must be contiguous (as demonstrations are stored).")
+    out = torch.empty_like(values)
+    bounds = [*starts.nonzero().reshape(-1).tolist(), len(episode)]
+    for first, end in zip(bounds[:-1], bounds[1:], strict=False):
+        x = values[first:end]
+        total = torch.cat([torch.zeros_like(x[:1]), x.cumsum(0)])
+        t = torch.arange(end - first)
+        lo, hi = (t - half_window).clamp(min=0), (t + half_window + 1).clamp(max=end - first)
+        count = (hi - lo).to(x.dtype).reshape(-1, *([1] * (x.dim() - 1)))
+        out[first:end] = (total[hi] - total[lo]) / count
+    return out
