@@ -8,6 +8,7 @@ what the piece documents: NTA and TemporalEnsemble execute chunks in envs only,
 SpeedCandidates makes training targets in buffers and models and leaves an env alone.
 """
 
+import numpy as np
 import pytest
 import torch
 from tensordict import TensorDict
@@ -233,6 +234,45 @@ class TestAutoSpeedLoss:
         out = loss_fn(batch)
         assert set(out.keys()) == set(loss_fn.out_keys) >= {"scored_fraction", "stale_agreed"}
         assert loss_fn.score_cache.scored(torch.arange(5)).all()
+
+    @pytest.mark.parametrize(
+        "cast", [torch.half, torch.bfloat16, torch.double], ids=["half", "bfloat16", "double"]
+    )
+    def test_ratios_stay_exact_under_a_cast(self, cast):
+        # the spec's values as float32 (numpy's rounding of the Python floats), not the
+        # values the loss held before the cast
+        exact = np.asarray(RATIOS, dtype=np.float32).tolist()
+        loss_fn = self.loss().to(cast)
+        assert loss_fn.ratios.dtype == torch.float32 and loss_fn.ratios.tolist() == exact
+        in_params = loss_fn.ratio_head_params.get(("module", "ratios"))
+        assert in_params.dtype == torch.float32 and in_params.tolist() == exact
+        assert "ratio_head_params.module.ratios" in dict(loss_fn.named_buffers())
+        head = RatioHead(16, RATIOS).to(cast)
+        features = torch.randn(7, 16, dtype=cast)
+        ratio = head(TensorDict({"features": features}, [7]))["autospeed", "ratio"]
+        assert ratio.dtype == torch.float32 and set(ratio.flatten().tolist()) <= set(exact)
+
+    def test_the_loss_runs_in_double_with_its_ratios_exact(self):
+        out = self.loss().double()(self.batch().double())
+        assert out["loss_policy"].dtype == torch.float64
+        exact = np.asarray(RATIOS, dtype=np.float32)
+        np.testing.assert_array_equal(
+            out["selected_ratio"].numpy(), exact[out["selected_index"].numpy()]
+        )
+
+    def test_tensordict_free_call(self):
+        # torchrl's losses take their inputs as keyword tensors too (tensordict's dispatch:
+        # a nested key's parts joined with "_"), and return the out_keys as a tuple
+        batch = self.batch()
+        by_keys = self.loss()(
+            observation=batch["observation"],
+            autospeed_candidates=batch["autospeed", "candidates"],
+            autospeed_feasible=batch["autospeed", "feasible"],
+        )
+        reference = self.loss()(batch)
+        assert isinstance(by_keys, tuple) and len(by_keys) == len(self.loss().out_keys)
+        for key, value in zip(self.loss().out_keys, by_keys, strict=True):
+            torch.testing.assert_close(value, reference[key], msg=key)
 
     def test_a_policy_writing_another_chunk_key_is_named(self):
         from tensordict.nn import TensorDictModule

@@ -55,6 +55,12 @@ def ratio_from_logits(
     raise ValueError(f"rule must be one of {RATIO_RULES}, got {rule!r}.")
 
 
+def exact_ratios(values: Sequence[float], device: torch.device | None = None) -> torch.Tensor:
+    """The ratios ``values`` as the float32 tensor that every piece computes with, whatever
+    the dtype of the module holding them (a cast of a module leaves its ratios alone)."""
+    return torch.tensor(values, dtype=torch.float32, device=device)
+
+
 class RatioClassifier(nn.Module):
     """An MLP from features ``[*B, F]`` to logits ``[*B, M]`` and a ratio ``[*B, 1]``.
 
@@ -79,8 +85,16 @@ class RatioClassifier(nn.Module):
             num_cells=list(num_cells),
             activation_class=nn.ReLU,
         )
-        self.register_buffer("ratios", torch.tensor(ratios))
+        self.ratio_values = tuple(ratios)
+        self.register_buffer("ratios", exact_ratios(ratios))
         self.set_rule(rule, quantile)
+
+    def _apply(self, fn, recurse=True):
+        # a ratio is a value of the speed spec, not a weight: a cast (``.half()``,
+        # ``.to(torch.bfloat16)``) would turn 0.8 into 0.7998; a move keeps the device
+        super()._apply(fn, recurse)
+        self.ratios = exact_ratios(self.ratio_values, self.ratios.device)
+        return self
 
     def set_rule(self, rule: str, quantile: float = 0.5) -> None:
         """Chooses how the executed ratio is read off the logits (checked here)."""
@@ -93,7 +107,7 @@ class RatioClassifier(nn.Module):
     def forward(self, features: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         logits = self.mlp(features)
         ratio = ratio_from_logits(logits, self.ratios, self.rule, self.quantile)
-        return logits, ratio.to(features.dtype)
+        return logits, ratio
 
 
 class RatioHead(TensorDictModule):
@@ -107,7 +121,7 @@ class RatioHead(TensorDictModule):
     (``rule``, see :func:`ratio_from_logits`; :meth:`set_rule` changes it after training).
 
     Reads ``in_key`` ``[*B, F]``; writes ``logits_key`` ``[*B, M]`` and ``ratio_key``
-    ``[*B, 1]`` (in the features' dtype).
+    ``[*B, 1]`` (float32, a value of the ratio set, whatever the features' dtype).
 
     Args:
         in_features: the feature size ``F``.

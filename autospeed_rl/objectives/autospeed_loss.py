@@ -10,7 +10,7 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 from tensordict import TensorDict, TensorDictBase, TensorDictParams
-from tensordict.nn import TensorDictModuleBase
+from tensordict.nn import TensorDictModuleBase, dispatch
 from tensordict.utils import NestedKey
 from torchrl.data.vla import ACTION_CHUNK_KEY
 from torchrl.objectives.common import LossModule
@@ -24,6 +24,7 @@ from autospeed_rl.keys import (
     FEASIBLE_KEY,
     RATIO_LOGITS_KEY,
 )
+from autospeed_rl.modules.ratio_head import RatioClassifier, exact_ratios
 from autospeed_rl.objectives.score_cache import ScoreCache
 from autospeed_rl.objectives.selection import composite_cost, select_candidates
 from autospeed_rl.retiming import check_finite, check_ratios
@@ -103,7 +104,13 @@ class AutoSpeedLoss(LossModule):
     ``selection_histogram`` ``[M]`` (the fraction of samples that selected each ratio),
     ``no_feasible_fraction`` scalar (the samples with no feasible candidate, trained on the
     ratio closest to 1) and, with a ratio head, ``ratio_accuracy`` (how often its arg-max
-    is ``m*``).
+    is ``m*``). As torchrl's losses, it also takes its inputs as keyword tensors, a nested
+    key's parts joined by ``_`` (``loss(observation=o, autospeed_candidates=c)``), and then
+    returns the ``out_keys``' values as a tuple.
+
+    The ratios are values of the speed spec, not weights: they stay float32 and exact
+    (``selected_ratio`` too) whatever ``.to()``, ``.half()`` or ``.double()`` does to the
+    loss's parameters.
 
     Args:
         policy: a TensorDictModule writing the predicted chunk ``[*B, H, D]`` at
@@ -233,7 +240,7 @@ class AutoSpeedLoss(LossModule):
             raise ValueError(f"reduction must be one of {_REDUCTIONS}, got {reduction!r}.")
         self._averages = bool(getattr(policy, "averages_candidates", True))
         self._ratio_values = ratio_values
-        self.register_buffer("ratios", torch.tensor(ratio_values))
+        self.register_buffer("ratios", exact_ratios(ratio_values))
         self.horizon = int(horizon)
         self.w = float(w)
         self.ratio_coef = float(ratio_coef)
@@ -347,6 +354,20 @@ class AutoSpeedLoss(LossModule):
             )
         self._stage = value
 
+    def _apply(self, fn):
+        # the ratios are values of the speed spec, not weights: a cast of the loss leaves
+        # them exact (see RatioClassifier), here and in the ratio head's parameters
+        super()._apply(fn)
+        self.ratios = exact_ratios(self._ratio_values, self.ratios.device)
+        if self.ratio_head is not None:
+            for name, module in self.ratio_head.named_modules():
+                if isinstance(module, RatioClassifier):
+                    key = (*name.split("."), "ratios") if name else ("ratios",)
+                    device = self.ratio_head_params.get(key).device
+                    self.ratio_head_params.set(key, exact_ratios(module.ratio_values, device))
+        return self
+
+    @dispatch
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
         candidates, pad, feasible = self._candidates(tensordict)
         if pad is not None:
