@@ -99,14 +99,14 @@ policy, ratio_head = make_policy(cfg, meta, spec, loc, scale, image_statistics(c
 policy.to(device)
 if ratio_head is not None:
     ratio_head.to(device)
-scores = None  # autospeed.scorer=oracle: the selection reads an oracle's errors, not the policy's
-oracle_began = time.perf_counter()
+scores = oracle_seconds = None  # autospeed.scorer=oracle: the selection reads an oracle's errors
 if method == "autospeed" and cfg.autospeed.scorer == "oracle":
+    oracle_began = time.perf_counter()
     try:
         scores = oracle_errors(cfg, rows, meta, spec)
     except ValueError as error:
         raise SystemExit(str(error)) from None
-oracle_seconds = time.perf_counter() - oracle_began
+    oracle_seconds = time.perf_counter() - oracle_began
 loss_fn = make_loss(cfg, policy, ratio_head, spec, num_rows=len(buffer), oracle_errors=scores)
 loss_fn = loss_fn.to(device)
 optimizer = make_optimizer(cfg, loss_fn)  # of the parameters where they train
@@ -235,7 +235,7 @@ if writer and start < cfg.train.steps:  # a complete run keeps the time of the r
         json.dumps(
             {
                 "seconds": seconds,
-                "oracle_seconds": oracle_seconds,  # before the loop, with autospeed.scorer=oracle
+                "oracle_seconds": oracle_seconds,  # null unless autospeed.scorer=oracle
                 "steps": cfg.train.steps - start,
                 "device": str(device),
                 "processes": world_size,
