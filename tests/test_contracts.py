@@ -222,8 +222,11 @@ class TestAutoSpeedLoss:
         for key in ("loss_policy", "loss_ratio", "selected_index"):
             torch.testing.assert_close(single[key], batched[key][0])
 
-    def test_out_keys_are_what_forward_writes(self):
-        loss_fn = self.loss()
+    @pytest.mark.parametrize("stage", ["select", "follow"])
+    def test_out_keys_are_what_forward_writes(self, stage):
+        loss_fn = self.loss(stage=stage)
+        assert set(loss_fn(self.batch()).keys()) == set(loss_fn.out_keys)
+        loss_fn.stage = "select" if stage == "follow" else "follow"  # and after a change
         assert set(loss_fn(self.batch()).keys()) == set(loss_fn.out_keys)
 
     def test_a_score_cache_adds_its_key_and_outputs(self):
@@ -260,19 +263,48 @@ class TestAutoSpeedLoss:
             out["selected_ratio"].numpy(), exact[out["selected_index"].numpy()]
         )
 
-    def test_tensordict_free_call(self):
+    @pytest.mark.parametrize("stage", ["select", "follow"])
+    def test_tensordict_free_call(self, stage):
         # torchrl's losses take their inputs as keyword tensors too (tensordict's dispatch:
-        # a nested key's parts joined with "_"), and return the out_keys as a tuple
+        # a nested key's parts joined with "_"), and return the out_keys as a tuple; an
+        # observation as wide as the ratio set must not be read as a batch dim
+        def loss():
+            torch.manual_seed(0)
+            policy = make_chunk_policy(len(RATIOS), D, H)
+            head = RatioHead(policy.feature_dim, RATIOS)
+            return AutoSpeedLoss(policy, head, ratios=RATIOS, horizon=H, stage=stage)
+
         batch = self.batch()
-        by_keys = self.loss()(
+        batch["observation"] = batch["observation"][:, : len(RATIOS)]
+        by_keys = loss()(
             observation=batch["observation"],
             autospeed_candidates=batch["autospeed", "candidates"],
             autospeed_feasible=batch["autospeed", "feasible"],
         )
-        reference = self.loss()(batch)
-        assert isinstance(by_keys, tuple) and len(by_keys) == len(self.loss().out_keys)
-        for key, value in zip(self.loss().out_keys, by_keys, strict=True):
+        reference = loss()(batch)
+        assert set(reference.keys()) == set(loss().out_keys)
+        assert isinstance(by_keys, tuple) and len(by_keys) == len(loss().out_keys)
+        for key, value in zip(loss().out_keys, by_keys, strict=True):
             torch.testing.assert_close(value, reference[key], msg=key)
+
+    def test_a_state_of_other_ratios_is_refused(self):
+        other = [0.5, 1.0, 2.0]
+        head = RatioHead(16, RATIOS)
+        with pytest.raises(RuntimeError, match=r"holds the ratios \[0\.5, 1\.0, 2\.0\]"):
+            head.load_state_dict(RatioHead(16, other).state_dict())
+        with pytest.raises(RuntimeError, match="the module was built with"):
+            policy = make_chunk_policy(OBS, D, H)
+            head = RatioHead(policy.feature_dim, other)
+            self.loss().load_state_dict(
+                AutoSpeedLoss(policy, head, ratios=other, horizon=H).state_dict()
+            )
+        RatioHead(16, RATIOS).load_state_dict(RatioHead(16, RATIOS).state_dict())  # its own load
+
+    def test_a_move_keeps_the_ratios_tensor(self):
+        head = RatioHead(16, RATIOS).share_memory()
+        assert head.ratios.is_shared()
+        loss_fn = self.loss().to_empty(device="cpu")  # every tensor made anew but the ratios
+        assert loss_fn.ratios.tolist() == np.asarray(RATIOS, dtype=np.float32).tolist()
 
     def test_a_policy_writing_another_chunk_key_is_named(self):
         from tensordict.nn import TensorDictModule

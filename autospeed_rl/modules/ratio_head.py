@@ -61,6 +61,28 @@ def exact_ratios(values: Sequence[float], device: torch.device | None = None) ->
     return torch.tensor(values, dtype=torch.float32, device=device)
 
 
+def restore_ratios(ratios: torch.Tensor, values: Sequence[float]) -> torch.Tensor:
+    """``ratios`` as a module's ``_apply`` left it, made anew from ``values`` where it no
+    longer holds them (a cast, ``to_empty``); a move or ``share_memory`` keeps the tensor."""
+    if ratios.dtype == torch.float32 and (
+        ratios.is_meta or ratios.tolist() == exact_ratios(values).tolist()
+    ):
+        return ratios
+    return exact_ratios(values, ratios.device)
+
+
+def loaded_ratios_error(state_dict, key: str, values: Sequence[float]) -> str | None:
+    """What is wrong with the ratios a state_dict holds at ``key``, against the module's
+    own ``values`` (None: nothing, or none held)."""
+    loaded = state_dict.get(key)
+    if loaded is None or loaded.tolist() == exact_ratios(values).tolist():
+        return None
+    return (
+        f"{key}: the state holds the ratios {loaded.tolist()} but the module was built with "
+        f"{list(values)}: build it from the ratio set it was trained on (values and order)."
+    )
+
+
 class RatioClassifier(nn.Module):
     """An MLP from features ``[*B, F]`` to logits ``[*B, M]`` and a ratio ``[*B, 1]``.
 
@@ -91,10 +113,18 @@ class RatioClassifier(nn.Module):
 
     def _apply(self, fn, recurse=True):
         # a ratio is a value of the speed spec, not a weight: a cast (``.half()``,
-        # ``.to(torch.bfloat16)``) would turn 0.8 into 0.7998; a move keeps the device
+        # ``.to(torch.bfloat16)``) would turn 0.8 into 0.7998
         super()._apply(fn, recurse)
-        self.ratios = exact_ratios(self.ratio_values, self.ratios.device)
+        self.ratios = restore_ratios(self.ratios, self.ratio_values)
         return self
+
+    def _load_from_state_dict(self, state_dict, prefix, *args) -> None:
+        # the ratios are the module's own (its classes): a state of other ratios is refused,
+        # not loaded over them
+        error = loaded_ratios_error(state_dict, prefix + "ratios", self.ratio_values)
+        if error is not None:
+            args[-1].append(error)  # error_msgs: load_state_dict raises them together
+        super()._load_from_state_dict(state_dict, prefix, *args)
 
     def set_rule(self, rule: str, quantile: float = 0.5) -> None:
         """Chooses how the executed ratio is read off the logits (checked here)."""
@@ -121,7 +151,7 @@ class RatioHead(TensorDictModule):
     (``rule``, see :func:`ratio_from_logits`; :meth:`set_rule` changes it after training).
 
     Reads ``in_key`` ``[*B, F]``; writes ``logits_key`` ``[*B, M]`` and ``ratio_key``
-    ``[*B, 1]`` (float32, a value of the ratio set, whatever the features' dtype).
+    ``[*B, 1]`` (float32, whatever the features' dtype).
 
     Args:
         in_features: the feature size ``F``.

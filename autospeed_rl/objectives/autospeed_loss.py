@@ -24,7 +24,12 @@ from autospeed_rl.keys import (
     FEASIBLE_KEY,
     RATIO_LOGITS_KEY,
 )
-from autospeed_rl.modules.ratio_head import RatioClassifier, exact_ratios
+from autospeed_rl.modules.ratio_head import (
+    RatioClassifier,
+    exact_ratios,
+    loaded_ratios_error,
+    restore_ratios,
+)
 from autospeed_rl.objectives.score_cache import ScoreCache
 from autospeed_rl.objectives.selection import composite_cost, select_candidates
 from autospeed_rl.retiming import check_finite, check_ratios
@@ -314,7 +319,10 @@ class AutoSpeedLoss(LossModule):
     @property
     def out_keys(self) -> list[str]:
         if self._out_keys is None:
-            ratio = ["loss_ratio", "ratio_accuracy"] if self.ratio_head is not None else []
+            ratio = []
+            if self.ratio_head is not None:  # the follow stage freezes it: no loss_ratio
+                ratio = ["loss_ratio"] if getattr(self, "_stage", None) != "follow" else []
+                ratio.append("ratio_accuracy")
             cache = ["scored_fraction", "stale_agreed", "stale_compared"]
             ratio += cache if self.score_cache is not None else []
             self._out_keys = [
@@ -353,23 +361,36 @@ class AutoSpeedLoss(LossModule):
                 'stage "follow" trains on the ratio head\'s pick: it needs a ratio head.'
             )
         self._stage = value
+        self._out_keys = None  # what forward writes depends on the stage
 
-    def _apply(self, fn):
+    def _apply(self, fn, recurse=True):
         # the ratios are values of the speed spec, not weights: a cast of the loss leaves
-        # them exact (see RatioClassifier), here and in the ratio head's parameters
+        # them exact (see RatioClassifier), here and in a RatioClassifier's copy in the ratio
+        # head's parameters (a head of another class keeps what its own buffers became; the
+        # loss reads only its logits). LossModule._apply takes no ``recurse``: it always does
         super()._apply(fn)
-        self.ratios = exact_ratios(self._ratio_values, self.ratios.device)
+        self.ratios = restore_ratios(self.ratios, self._ratio_values)
         if self.ratio_head is not None:
             for name, module in self.ratio_head.named_modules():
                 if isinstance(module, RatioClassifier):
                     key = (*name.split("."), "ratios") if name else ("ratios",)
-                    device = self.ratio_head_params.get(key).device
-                    self.ratio_head_params.set(key, exact_ratios(module.ratio_values, device))
+                    held = self.ratio_head_params.get(key)
+                    self.ratio_head_params.set(key, restore_ratios(held, module.ratio_values))
         return self
 
-    @dispatch
+    def _load_from_state_dict(self, state_dict, prefix, *args) -> None:
+        error = loaded_ratios_error(state_dict, prefix + "ratios", self._ratio_values)
+        if error is not None:
+            args[-1].append(error)  # error_msgs: load_state_dict raises them together
+        super()._load_from_state_dict(state_dict, prefix, *args)
+
+    @dispatch(auto_batch_size=False)
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
         candidates, pad, feasible = self._candidates(tensordict)
+        if tensordict.batch_dims == 0 and candidates.dim() > 3:
+            # keyword tensors (or an unbatched tensordict of a batch): the batch is the
+            # candidates' leading dims, not whatever leading shape the inputs happen to share
+            tensordict = tensordict.copy().auto_batch_size_(batch_dims=candidates.dim() - 3)
         if pad is not None:
             feasible = feasible & ~pad.all(dim=-1)
         policy_input = tensordict.select(*self.policy.in_keys, strict=False).copy()
