@@ -6,14 +6,15 @@ One file per run, ``torch.save`` of plain tensors, numbers, strings, lists and d
 - ``policy`` and ``ratio_head`` (None for vanilla): the modules' ``state_dict``;
 - ``spec``: the :class:`~autospeed_rl.spec.SpeedSpec` (``to_dict``) both were trained with;
 - ``config`` (the resolved recipe config), ``meta`` (the dataset's meta.json), ``method``;
-- ``step`` and, to resume, ``optimizer``, ``schedule``, the torch ``rng`` state and, for a
-  run on CUDA, its GPU's ``cuda_rng`` state (None otherwise).
+- ``step`` and, to resume, ``optimizer``, ``schedule``, the torch ``rng`` state, for a run
+  on CUDA its GPU's ``cuda_rng`` state, and with ``autospeed.scorer=oracle`` the
+  ``oracle_errors`` ``[N, M]`` its selection reads (each None otherwise).
 
 Every tensor is stored on the CPU, whatever device trained the run: the file loads on any
 machine, and ``load_state_dict`` puts the values back on the modules' devices.
 
-The loss is not stored: it holds no state of its own beyond what the policy, the ratio head
-and the spec already say.
+The loss is not stored: it holds no state of its own beyond what the policy, the ratio head,
+the spec and the oracle's errors already say.
 """
 
 from __future__ import annotations
@@ -68,10 +69,13 @@ def save_checkpoint(
     optimizer: torch.optim.Optimizer,
     schedule,
     device: torch.device,
+    oracle_errors: torch.Tensor | None = None,
 ) -> None:
     """Writes the checkpoint atomically: a temporary file renamed over the old one.
 
-    ``device`` is the one the run trains on (its CUDA generator's state is kept to resume)."""
+    ``device`` is the one the run trains on (its CUDA generator's state is kept to resume);
+    ``oracle_errors`` ``[N, M]`` (``autospeed.scorer=oracle``) are what a resumed run selects
+    from, so that it goes on with the errors it began with."""
     path = Path(path)
     state = {
         "policy": policy.state_dict(),
@@ -85,6 +89,7 @@ def save_checkpoint(
         "schedule": schedule.state_dict(),
         "rng": torch.get_rng_state(),
         "cuda_rng": torch.cuda.get_rng_state(device) if device.type == "cuda" else None,
+        "oracle_errors": oracle_errors,
     }
     partial = path.with_suffix(".tmp")
     torch.save(_on_cpu(state), partial)

@@ -25,7 +25,7 @@ from autospeed_rl.config import DATA_SOURCES, ENVS, METHODS
 from autospeed_rl.data import load_demonstrations
 from autospeed_rl.distributed import ShardSampler
 from autospeed_rl.envs.cameras import render_options
-from autospeed_rl.keys import PIXELS_KEY, RATIO_KEY
+from autospeed_rl.keys import CANDIDATES_IS_PAD_KEY, PIXELS_KEY, RATIO_KEY
 from autospeed_rl.modules import (
     IMAGENET_STATS,
     ACTChunkPolicy,
@@ -267,8 +267,10 @@ def oracle_errors(cfg: DictConfig, rows: TensorDict, meta: dict, spec: SpeedSpec
     ``train.steps`` steps at ``train.batch_size`` and ``train.lr``, on their errors in
     ``autospeed.error_space``, and scores the fold's; with ``autospeed.oracle_smoothing``
     the errors are then averaged over that many steps either side within each episode
-    (:func:`~autospeed_rl.objectives.episode_moving_average`). A run resumed computes them
-    again, the same way (the global torch seed, set before, decides them).
+    (:func:`~autospeed_rl.objectives.episode_moving_average`), a candidate with no valid step
+    (its error a placeholder) left out of its neighbours' means. The global torch seed, set
+    before, decides them; train.py keeps them in the checkpoint, and a resumed run reads them
+    from there.
 
     Raises:
         ValueError: fewer episodes than folds (a fold would be empty).
@@ -283,19 +285,26 @@ def oracle_errors(cfg: DictConfig, rows: TensorDict, meta: dict, spec: SpeedSpec
     loc, scale = observation_stats(rows["observation"])
     settings = {"ratios": spec.ratios, "delta_dims": spec.delta_dims}
     settings["error_space"] = cfg.autospeed.error_space
+    state_rows = rows.exclude(PIXELS_KEY)  # the oracle reads the state: no frame is copied
     errors = torch.empty(len(rows), len(spec.ratios))
+    has_valid_step = torch.ones(len(rows), len(spec.ratios), dtype=torch.bool)
     for fold in range(folds):
         held = episode % folds == fold
         oracle = CandidateOracle(
             loc, scale, len(meta["tasks"]), len(spec.ratios), spec.horizon, spec.action_dim,
             cfg.model.trunk_cells,
         )  # fmt: skip
-        others = make_training_buffer(rows[~held], spec, cfg.train.batch_size)
+        others = make_training_buffer(state_rows[~held], spec, cfg.train.batch_size)
         fit_oracle(oracle, others.sample, steps=cfg.train.steps, lr=cfg.train.lr, **settings)
-        scored = make_training_buffer(rows[held], spec, int(held.sum()))[:]
+        scored = make_training_buffer(state_rows[held], spec, int(held.sum()))[:]
         with torch.no_grad():
             errors[held] = oracle_candidate_errors(oracle, scored, **settings)
-    return episode_moving_average(errors, episode, cfg.autospeed.oracle_smoothing)
+        pad = scored.get(CANDIDATES_IS_PAD_KEY, None)
+        if pad is not None:  # a candidate with no valid step holds a placeholder error
+            has_valid_step[held] = ~pad.all(-1)
+    return episode_moving_average(
+        errors, episode, cfg.autospeed.oracle_smoothing, weights=has_valid_step
+    )
 
 
 def candidate_bounds(cfg: DictConfig, method: str) -> str:

@@ -89,33 +89,8 @@ try:
 except ValueError as error:
     raise SystemExit(str(error)) from None
 
-# ---- policy, ratio head, loss, optimiser, schedule -----------------------------------------
-torch.manual_seed(cfg.seed)
-loc, scale = observation_stats(rows["observation"])
-policy, ratio_head = make_policy(cfg, meta, spec, loc, scale, image_statistics(cfg, rows, meta))
-# on the device before the loss is built: the loss keeps its own references to the policy's
-# buffers, and moving it afterwards would leave the policy's (what checkpoints save, what
-# loading fills) apart from the loss's (what training updates: batch-norm statistics)
-policy.to(device)
-if ratio_head is not None:
-    ratio_head.to(device)
-scores = oracle_seconds = None  # autospeed.scorer=oracle: the selection reads an oracle's errors
-if method == "autospeed" and cfg.autospeed.scorer == "oracle":
-    oracle_began = time.perf_counter()
-    try:
-        scores = oracle_errors(cfg, rows, meta, spec)
-    except ValueError as error:
-        raise SystemExit(str(error)) from None
-    oracle_seconds = time.perf_counter() - oracle_began
-loss_fn = make_loss(cfg, policy, ratio_head, spec, num_rows=len(buffer), oracle_errors=scores)
-loss_fn = loss_fn.to(device)
-optimizer = make_optimizer(cfg, loss_fn)  # of the parameters where they train
-schedule = make_schedule(cfg, policy, spec)
-# the ranks start alike (the same seed) and DDP averages their gradients
-model = data_parallel(loss_fn, device) if world_size > 1 else loss_fn
-
-# ---- resume this run, or start from another run's policy ----------------------------------
-start = 0
+# ---- the run's own checkpoint, to resume (checked before anything is built from it) -------
+state = None
 if checkpoint_path.exists():
     try:
         state = read_checkpoint(checkpoint_path)
@@ -136,6 +111,37 @@ if checkpoint_path.exists():
             f"with the run's own settings (only {', '.join(RESUME_MAY_CHANGE)} may change), "
             "or use another out_dir."
         )
+
+# ---- policy, ratio head, loss, optimiser, schedule -----------------------------------------
+torch.manual_seed(cfg.seed)
+loc, scale = observation_stats(rows["observation"])
+policy, ratio_head = make_policy(cfg, meta, spec, loc, scale, image_statistics(cfg, rows, meta))
+# on the device before the loss is built: the loss keeps its own references to the policy's
+# buffers, and moving it afterwards would leave the policy's (what checkpoints save, what
+# loading fills) apart from the loss's (what training updates: batch-norm statistics)
+policy.to(device)
+if ratio_head is not None:
+    ratio_head.to(device)
+scores = oracle_seconds = None  # autospeed.scorer=oracle: the selection reads an oracle's errors
+if method == "autospeed" and cfg.autospeed.scorer == "oracle":
+    scores = None if state is None else state.get("oracle_errors")
+    if scores is None:  # not resumed (or its checkpoint predates keeping them): fit the oracle
+        oracle_began = time.perf_counter()
+        try:
+            scores = oracle_errors(cfg, rows, meta, spec)
+        except ValueError as error:
+            raise SystemExit(str(error)) from None
+        oracle_seconds = time.perf_counter() - oracle_began
+loss_fn = make_loss(cfg, policy, ratio_head, spec, num_rows=len(buffer), oracle_errors=scores)
+loss_fn = loss_fn.to(device)
+optimizer = make_optimizer(cfg, loss_fn)  # of the parameters where they train
+schedule = make_schedule(cfg, policy, spec)
+# the ranks start alike (the same seed) and DDP averages their gradients
+model = data_parallel(loss_fn, device) if world_size > 1 else loss_fn
+
+# ---- resume this run, or start from another run's policy ----------------------------------
+start = 0
+if state is not None:
     start = state["step"]
     if start < cfg.train.steps:  # to go on (a complete run is left as it is)
         policy.load_state_dict(state["policy"])
@@ -228,6 +234,7 @@ for step in bar:
             optimizer=optimizer,
             schedule=schedule,
             device=device,
+            oracle_errors=scores,
         )
 if writer and start < cfg.train.steps:  # a complete run keeps the time of the run that made it
     seconds = time.perf_counter() - began

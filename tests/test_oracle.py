@@ -143,6 +143,18 @@ def test_the_moving_average_is_each_rows_mean_over_its_episodes_window():
             window = [j for j in window if episode[j] == episode[i]]
             expected[i] = values[window].mean(0)
         torch.testing.assert_close(episode_moving_average(values, episode, k), expected)
+    weights = torch.rand(len(episode), 3, generator=gen) > 0.3
+    weights[7:9, 0] = False  # a window whose weights are all 0 keeps the row's own value
+    for k in (1, 3):
+        expected = values.clone()
+        for i in range(len(episode)):
+            window = [j for j in range(i - k, i + k + 1) if 0 <= j < len(episode)]
+            for m in range(3):
+                kept = [j for j in window if episode[j] == episode[i] and weights[j, m]]
+                if kept:
+                    expected[i, m] = values[kept, m].mean()
+        got = episode_moving_average(values, episode, k, weights=weights)
+        torch.testing.assert_close(got, expected)
     with pytest.raises(ValueError, match="rows must be contiguous"):
         episode_moving_average(values[:3], torch.tensor([0, 1, 0]), 1)
     with pytest.raises(ValueError, match="half_window must be an integer >= 0, got -1"):
@@ -170,17 +182,31 @@ def test_train_py_selects_from_the_oracles_errors(tmp_path):
     from test_storage import demonstrations, write_demonstrations
 
     data = write_demonstrations(*demonstrations(lengths=(30, 40, 30)), tmp_path / "data")
-    result = run_script(
-        ROOT / "recipes" / "train.py", "--config", QUICK, f"out_dir={tmp_path / 'out'}",
-        f"data.dir={data}", "data.source=imported", "env.name=none", "method=autospeed",
-        "autospeed.scorer=oracle", "autospeed.oracle_folds=3", "autospeed.oracle_smoothing=2",
-        "train.steps=6",
-        "train.batch_size=16", "train.log_every=1", "progress=false",
-    )  # fmt: skip
+
+    def train(steps):
+        return run_script(
+            ROOT / "recipes" / "train.py", "--config", QUICK, f"out_dir={tmp_path / 'out'}",
+            f"data.dir={data}", "data.source=imported", "env.name=none", "method=autospeed",
+            "autospeed.scorer=oracle", "autospeed.oracle_folds=3",
+            "autospeed.oracle_smoothing=2", f"train.steps={steps}",
+            "train.batch_size=16", "train.log_every=1", "progress=false",
+        )  # fmt: skip
+
+    run_dir = tmp_path / "out" / "autospeed"
+    result = train(6)
     assert result.returncode == 0, result.stderr[-2000:]
-    state = torch.load(tmp_path / "out" / "autospeed" / "checkpoint.pt", weights_only=True)
+    state = torch.load(run_dir / "checkpoint.pt", weights_only=True)
     assert state["config"]["autospeed"]["scorer"] == "oracle" and state["step"] == 6
-    (scored,) = (tmp_path / "out" / "autospeed" / "logs").rglob("scored_fraction.csv")
+    assert state["oracle_errors"].shape == (100, len(state["spec"]["ratios"]))
+    (scored,) = (run_dir / "logs").rglob("scored_fraction.csv")
     assert {line.split(",")[1] for line in scored.read_text().split()} == {"0.0"}  # never
-    timing = json.loads((tmp_path / "out" / "autospeed" / "train_time.json").read_text())
+    timing = json.loads((run_dir / "train_time.json").read_text())
     assert timing["oracle_seconds"] > 0 and timing["steps"] == 6
+    # resumed with more steps (an oracle fitted for 9 steps would score otherwise): the
+    # run goes on selecting from the errors it began with
+    result = train(9)
+    assert result.returncode == 0, result.stderr[-2000:]
+    resumed = torch.load(run_dir / "checkpoint.pt", weights_only=True)
+    assert resumed["step"] == 9
+    assert torch.equal(resumed["oracle_errors"], state["oracle_errors"])
+    assert json.loads((run_dir / "train_time.json").read_text())["oracle_seconds"] is None

@@ -131,11 +131,15 @@ def fit_oracle(
 
 
 def episode_moving_average(
-    values: torch.Tensor, episode: torch.Tensor, half_window: int
+    values: torch.Tensor,
+    episode: torch.Tensor,
+    half_window: int,
+    weights: torch.Tensor | None = None,
 ) -> torch.Tensor:
     r"""Each row's mean over the rows of its own episode within ``half_window`` steps of it:
-    ``y_t = \frac{1}{|W_t|} \sum_{s \in W_t} x_s`` with ``W_t = [t - k, t + k]`` cut at the
-    episode's ends (``k = half_window``).
+    ``y_t = \sum_{s \in W_t} w_s x_s / \sum_{s \in W_t} w_s`` with ``W_t = [t - k, t + k]``
+    cut at the episode's ends (``k = half_window``; ``w = 1`` without ``weights``), and
+    ``y_t = x_t`` where a window's weights sum to 0.
 
     Per-row selections from an oracle's errors change speed from one step to the next as
     often as the errors' noise says; averaged over a window, they change where the stage
@@ -145,6 +149,9 @@ def episode_moving_average(
         values: ``[N, ...]``, the rows in step order within each episode.
         episode: ``[N]``, each row's episode; an episode's rows must be contiguous.
         half_window: ``k >= 0``; 0 returns ``values`` unchanged.
+        weights: ``values``' shape, ``>= 0`` (bool is read as 0 / 1): e.g. whether a
+            candidate has any valid step, so that a placeholder error does not enter its
+            neighbours' means. None: all 1.
 
     Raises:
         ValueError: ``k < 0``, or an episode's rows are not contiguous.
@@ -164,16 +171,30 @@ def episode_moving_average(
         )
     if half_window == 0:
         return values
-    starts = torch.cat([torch.tensor([True]), episode[1:] != episode[:-1]])
+    starts = torch.cat([torch.tensor([True], device=episode.device), episode[1:] != episode[:-1]])
     if starts.sum() != episode.unique().numel():
         raise ValueError("each episode's rows must be contiguous (as demonstrations are stored).")
+    if weights is None:
+        weights = torch.ones_like(values)
+    if weights.shape != values.shape:
+        raise ValueError(
+            f"weights {tuple(weights.shape)} must be shaped as values {tuple(values.shape)}."
+        )
+    weights = weights.to(values.dtype)
+    if (weights < 0).any():
+        raise ValueError(f"weights must be >= 0, got a minimum of {weights.min().item()}.")
     out = torch.empty_like(values)
     bounds = [*starts.nonzero().reshape(-1).tolist(), len(episode)]
     for first, end in zip(bounds[:-1], bounds[1:], strict=False):
-        x = values[first:end]
-        total = torch.cat([torch.zeros_like(x[:1]), x.cumsum(0)])
-        t = torch.arange(end - first)
+        x, w = values[first:end], weights[first:end]
+        t = torch.arange(end - first, device=values.device)
         lo, hi = (t - half_window).clamp(min=0), (t + half_window + 1).clamp(max=end - first)
-        count = (hi - lo).to(x.dtype).reshape(-1, *([1] * (x.dim() - 1)))
-        out[first:end] = (total[hi] - total[lo]) / count
+        mass, weighted = _window_sum(w, lo, hi), _window_sum(w * x, lo, hi)
+        out[first:end] = torch.where(mass > 0, weighted / mass.clamp(min=1e-12), x)
     return out
+
+
+def _window_sum(values: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor) -> torch.Tensor:
+    """Row ``t``'s sum of ``values[lo[t]:hi[t]]``, by differences of a running sum."""
+    total = torch.cat([torch.zeros_like(values[:1]), values.cumsum(0)])
+    return total[hi] - total[lo]
