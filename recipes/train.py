@@ -124,8 +124,14 @@ if ratio_head is not None:
     ratio_head.to(device)
 scores = oracle_seconds = None  # autospeed.scorer=oracle: the selection reads an oracle's errors
 if method == "autospeed" and cfg.autospeed.scorer == "oracle":
-    scores = None if state is None else state.get("oracle_errors")
-    if scores is None:  # not resumed (or its checkpoint predates keeping them): fit the oracle
+    if state is not None:  # a resumed run selects from the errors it began with
+        scores = state.get("oracle_errors")
+        if scores is None:
+            raise SystemExit(
+                f"{checkpoint_path} predates checkpoints keeping the oracle's errors: its "
+                "run cannot go on with the errors it began with. Retrain it (another out_dir)."
+            )
+    else:
         oracle_began = time.perf_counter()
         try:
             scores = oracle_errors(cfg, rows, meta, spec)

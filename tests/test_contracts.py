@@ -229,6 +229,17 @@ class TestAutoSpeedLoss:
         loss_fn.stage = "select" if stage == "follow" else "follow"  # and after a change
         assert set(loss_fn(self.batch()).keys()) == set(loss_fn.out_keys)
 
+    def test_a_selection_of_out_keys_outlives_a_stage_change(self):
+        loss_fn = self.loss().select_out_keys("loss_policy", "selected_ratio")
+        loss_fn.stage = "follow"  # as the schedule sets it, every step
+        batch = self.batch()
+        assert set(loss_fn(batch).keys()) == {"loss_policy", "selected_ratio"}
+        by_keys = loss_fn(
+            observation=batch["observation"],
+            autospeed_candidates=batch["autospeed", "candidates"],
+        )
+        assert len(by_keys) == 2
+
     def test_a_score_cache_adds_its_key_and_outputs(self):
         loss_fn = self.loss(score_cache=ScoreCache(10, len(RATIOS), every=2))
         batch = self.batch().set("sample_row", torch.arange(5))

@@ -75,7 +75,7 @@ def loaded_ratios_error(state_dict, key: str, values: Sequence[float]) -> str | 
     """What is wrong with the ratios a state_dict holds at ``key``, against the module's
     own ``values`` (None: nothing, or none held)."""
     loaded = state_dict.get(key)
-    if loaded is None or loaded.tolist() == exact_ratios(values).tolist():
+    if loaded is None or loaded.is_meta or loaded.tolist() == exact_ratios(values).tolist():
         return None
     return (
         f"{key}: the state holds the ratios {loaded.tolist()} but the module was built with "

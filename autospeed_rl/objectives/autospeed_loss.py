@@ -319,24 +319,28 @@ class AutoSpeedLoss(LossModule):
     @property
     def out_keys(self) -> list[str]:
         if self._out_keys is None:
-            ratio = []
-            if self.ratio_head is not None:  # the follow stage freezes it: no loss_ratio
-                ratio = ["loss_ratio"] if getattr(self, "_stage", None) != "follow" else []
-                ratio.append("ratio_accuracy")
-            cache = ["scored_fraction", "stale_agreed", "stale_compared"]
-            ratio += cache if self.score_cache is not None else []
-            self._out_keys = [
-                "loss_policy",
-                *ratio,
-                "selected_index",
-                "selected_ratio",
-                "candidate_errors",
-                "cost",
-                "selected_ratio_mean",
-                "no_feasible_fraction",
-                "selection_histogram",
-            ]
+            self._out_keys = self._stage_out_keys(getattr(self, "_stage", None))
         return self._out_keys
+
+    def _stage_out_keys(self, stage: str | None) -> list[str]:
+        """What forward writes in ``stage`` (the follow stage freezes the ratio head: no
+        ``loss_ratio``)."""
+        ratio = []
+        if self.ratio_head is not None:
+            ratio = ["ratio_accuracy"] if stage == "follow" else ["loss_ratio", "ratio_accuracy"]
+        if self.score_cache is not None:
+            ratio += ["scored_fraction", "stale_agreed", "stale_compared"]
+        return [
+            "loss_policy",
+            *ratio,
+            "selected_index",
+            "selected_ratio",
+            "candidate_errors",
+            "cost",
+            "selected_ratio_mean",
+            "no_feasible_fraction",
+            "selection_histogram",
+        ]
 
     @out_keys.setter
     def out_keys(self, value) -> None:
@@ -360,8 +364,10 @@ class AutoSpeedLoss(LossModule):
             raise ValueError(
                 'stage "follow" trains on the ratio head\'s pick: it needs a ratio head.'
             )
+        previous = getattr(self, "_stage", None)
         self._stage = value
-        self._out_keys = None  # what forward writes depends on the stage
+        if value != previous and self._out_keys == self._stage_out_keys(previous):
+            self._out_keys = None  # what forward writes follows the stage (not a selection)
 
     def _apply(self, fn, recurse=True):
         # the ratios are values of the speed spec, not weights: a cast of the loss leaves

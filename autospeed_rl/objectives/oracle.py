@@ -180,16 +180,17 @@ def episode_moving_average(
         raise ValueError(
             f"weights {tuple(weights.shape)} must be shaped as values {tuple(values.shape)}."
         )
-    weights = weights.to(values.dtype)
-    if (weights < 0).any():
-        raise ValueError(f"weights must be >= 0, got a minimum of {weights.min().item()}.")
+    weights = weights.to(device=values.device, dtype=values.dtype)
+    if not ((weights >= 0) & weights.isfinite()).all():
+        raise ValueError("weights must be finite and >= 0.")
     out = torch.empty_like(values)
     bounds = [*starts.nonzero().reshape(-1).tolist(), len(episode)]
     for first, end in zip(bounds[:-1], bounds[1:], strict=False):
         x, w = values[first:end], weights[first:end]
         t = torch.arange(end - first, device=values.device)
         lo, hi = (t - half_window).clamp(min=0), (t + half_window + 1).clamp(max=end - first)
-        mass, weighted = _window_sum(w, lo, hi), _window_sum(w * x, lo, hi)
+        kept = torch.where(w > 0, x, torch.zeros_like(x))  # a weight of 0 drops inf or NaN too
+        mass, weighted = _window_sum(w, lo, hi), _window_sum(w * kept, lo, hi)
         out[first:end] = torch.where(mass > 0, weighted / mass.clamp(min=1e-12), x)
     return out
 
