@@ -64,7 +64,17 @@ HEADLINE = (
         "docs/frontier.md#door-lock-where-speed-costs-success",
         "frontier/door_lock/frontier.json",
     ),
-    Benchmark("ALOHA Transfer Cube, ACT", "docs/aloha.md#transfer-cube", None),
+    Benchmark(
+        "ALOHA Transfer Cube, ACT",
+        "docs/aloha.md#transfer-cube",
+        None,
+    ),
+    Benchmark(
+        "ALOHA Transfer Cube, ACT, high-gain controller",
+        "docs/aloha.md#transfer-cube",
+        None,
+        controller="high_gain",
+    ),
     Benchmark("ALOHA Insertion, ACT", "docs/aloha.md#insertion", "aloha_insertion/results.json"),
     Benchmark(
         "ALOHA Insertion, ACT, high-gain controller",
@@ -72,8 +82,11 @@ HEADLINE = (
         "aloha_insertion/results.json",
         controller="high_gain",
     ),
-    Benchmark("Meta-World from pixels", "docs/cameras.md", None),
-    Benchmark("ALOHA Transfer Cube from pixels", "docs/cameras.md", None),
+    Benchmark(
+        "make demo's 4 Meta-World tasks from pixels, MLP head",
+        "docs/cameras.md",
+        "metaworld_pixels/results.json",
+    ),
 )
 
 
