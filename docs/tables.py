@@ -67,12 +67,12 @@ HEADLINE = (
     Benchmark(
         "ALOHA Transfer Cube, ACT",
         "docs/aloha.md#transfer-cube",
-        None,
+        "aloha_transfer_cube/results.json",
     ),
     Benchmark(
         "ALOHA Transfer Cube, ACT, high-gain controller",
         "docs/aloha.md#transfer-cube",
-        None,
+        "aloha_transfer_cube/results.json",
         controller="high_gain",
     ),
     Benchmark("ALOHA Insertion, ACT", "docs/aloha.md#insertion", "aloha_insertion/results.json"),
