@@ -71,13 +71,14 @@ def restore_ratios(ratios: torch.Tensor, values: Sequence[float]) -> torch.Tenso
     return exact_ratios(values, ratios.device)
 
 
-def loaded_ratios_error(state_dict, key: str, values: Sequence[float]) -> str | None:
-    """What is wrong with the ratios a state_dict holds at ``key``, against the module's
-    own ``values`` (None: nothing, or none held)."""
+def refuse_other_ratios(state_dict, key: str, values: Sequence[float], error_msgs: list) -> None:
+    """For a module's ``_load_from_state_dict``: a state whose ratios at ``key`` are not the
+    module's own ``values`` adds an error to ``error_msgs`` (``load_state_dict`` raises them
+    together), rather than being loaded over them."""
     loaded = state_dict.get(key)
     if loaded is None or loaded.is_meta or loaded.tolist() == exact_ratios(values).tolist():
-        return None
-    return (
+        return
+    error_msgs.append(
         f"{key}: the state holds the ratios {loaded.tolist()} but the module was built with "
         f"{list(values)}: build it from the ratio set it was trained on (values and order)."
     )
@@ -119,11 +120,8 @@ class RatioClassifier(nn.Module):
         return self
 
     def _load_from_state_dict(self, state_dict, prefix, *args) -> None:
-        # the ratios are the module's own (its classes): a state of other ratios is refused,
-        # not loaded over them
-        error = loaded_ratios_error(state_dict, prefix + "ratios", self.ratio_values)
-        if error is not None:
-            args[-1].append(error)  # error_msgs: load_state_dict raises them together
+        # the ratios are the module's own (its classes); args[-1] is torch's error_msgs
+        refuse_other_ratios(state_dict, prefix + "ratios", self.ratio_values, args[-1])
         super()._load_from_state_dict(state_dict, prefix, *args)
 
     def set_rule(self, rule: str, quantile: float = 0.5) -> None:

@@ -27,7 +27,7 @@ from autospeed_rl.keys import (
 from autospeed_rl.modules.ratio_head import (
     RatioClassifier,
     exact_ratios,
-    loaded_ratios_error,
+    refuse_other_ratios,
     restore_ratios,
 )
 from autospeed_rl.objectives.score_cache import ScoreCache
@@ -385,9 +385,7 @@ class AutoSpeedLoss(LossModule):
         return self
 
     def _load_from_state_dict(self, state_dict, prefix, *args) -> None:
-        error = loaded_ratios_error(state_dict, prefix + "ratios", self._ratio_values)
-        if error is not None:
-            args[-1].append(error)  # error_msgs: load_state_dict raises them together
+        refuse_other_ratios(state_dict, prefix + "ratios", self._ratio_values, args[-1])
         super()._load_from_state_dict(state_dict, prefix, *args)
 
     @dispatch(auto_batch_size=False)
