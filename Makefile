@@ -28,8 +28,9 @@ lint: $(STAMP)
 	$(BIN)/ruff check autospeed_rl tests benchmarks recipes docs
 	$(BIN)/ruff format --check autospeed_rl tests benchmarks recipes docs
 
+# A worker per core (pytest-xdist); an idle worker takes tests queued for a busy one.
 test: lint
-	MPLBACKEND=Agg $(BIN)/python -m pytest
+	MPLBACKEND=Agg $(BIN)/python -m pytest -n auto --dist worksteal
 
 clean:
 	rm -rf $(VENV) out .pytest_cache .ruff_cache

@@ -11,6 +11,12 @@ import pytest
 if sys.platform.startswith("linux") and "DISPLAY" not in os.environ:
     os.environ.setdefault("MUJOCO_GL", "egl")
 
+# Under pytest-xdist (`make test` runs a worker per core) each worker is one core's process:
+# torch's and OpenMP's thread pools, theirs and those of the recipes they launch, would
+# otherwise each take every core and the workers contend for them.
+if "PYTEST_XDIST_WORKER" in os.environ:
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+
 
 @pytest.fixture(autouse=True)
 def _scheduling_kept():
@@ -27,3 +33,9 @@ def _scheduling_kept():
     if after != before:
         os.sched_setscheduler(0, *before)
         pytest.fail(f"the test left the process at scheduling {after}, not {before}.")
+
+
+def pytest_collection_modifyitems(items):
+    """The slow end-to-end tests first (in their order, then the rest in theirs): under
+    pytest-xdist a long test dealt out last would run alone while the other workers idle."""
+    items.sort(key=lambda item: item.get_closest_marker("slow") is None)

@@ -11,11 +11,9 @@ expert on a recipe config's tasks and seeds.
 from __future__ import annotations
 
 import atexit
-import contextlib
 import functools
 import math
 import multiprocessing
-import sys
 import warnings
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -34,6 +32,7 @@ from torchrl.envs import EnvBase, InitTracker, TransformedEnv
 from autospeed_rl import _progress
 from autospeed_rl.checkpoint import load_checkpoint, read_checkpoint
 from autospeed_rl.keys import PROGRESS_KEY, RATIO_KEY
+from autospeed_rl.launch import main_script_hidden
 from autospeed_rl.makers import make_eval_env, make_execution
 
 __all__ = [
@@ -447,7 +446,7 @@ def _process_jobs(cfg: DictConfig, jobs: list[tuple]) -> Iterator[tuple[int, lis
     they finish."""
     pool = _process_pool(cfg.eval.workers)
     try:
-        with _main_script_hidden():  # the workers start as the jobs are submitted
+        with main_script_hidden():  # the workers start as the jobs are submitted
             futures = {pool.submit(_play_block, *job): job[3] for job in jobs}
         for future in as_completed(futures):
             yield futures[future], future.result()
@@ -553,20 +552,3 @@ def _play_block(
     policy_for, execution = _make_player(cfg, meta, player)
     return _play(cfg, meta, policy_for, execution, task_id, seeds,
                  cameras=_sees_cameras(player), progress_bar=False)  # fmt: skip
-
-
-@contextlib.contextmanager
-def _main_script_hidden():
-    """Hides the main script's path from the processes spawned meanwhile.
-
-    A spawned process runs the parent's main script again before its task unless the script
-    guards its body with ``if __name__ == "__main__"``; the recipes are scripts without one
-    (read top to bottom), and a worker needs only this module.
-    """
-    main = sys.modules["__main__"]
-    path = main.__dict__.pop("__file__", None)
-    try:
-        yield
-    finally:
-        if path is not None:
-            main.__file__ = path

@@ -17,7 +17,6 @@ episodes.json, report.md, ratio_traces.png, hand_speed.png and sr_len.png. Print
 controller (``env.high_gain``) and reports that too.
 """
 
-import subprocess
 import sys
 from pathlib import Path
 
@@ -25,6 +24,7 @@ from omegaconf import OmegaConf
 
 from autospeed_rl.config import load_config
 from autospeed_rl.eval import evaluate_checkpoint, evaluate_expert
+from autospeed_rl.launch import run_script
 from autospeed_rl.makers import env_class, episode_probes, make_demonstrations, reward_levels
 from autospeed_rl.report import demonstration_stage_speed, wrap_prose, write_report
 
@@ -44,7 +44,7 @@ high_gain = OmegaConf.merge(cfg, {"env": {"high_gain": True}})
 results = {}
 for method in cfg.methods:
     script = demospeedup_py if method == "demospeedup" else train_py  # it trains twice
-    subprocess.run([sys.executable, str(script), *sys.argv[1:], f"method={method}"], check=True)
+    run_script(script, *sys.argv[1:], f"method={method}", check=True)
     checkpoint = out_dir / method / "checkpoint.pt"
     results[method] = evaluate_checkpoint(cfg, checkpoint, progress=cfg.progress)
     if cfg.eval.high_gain:  # ALOHA: a stiffer controller

@@ -34,7 +34,6 @@ finished run is left as it is, its labels and dataset kept: nothing is sampled a
 
 import hashlib
 import json
-import subprocess
 import sys
 from pathlib import Path
 
@@ -48,6 +47,7 @@ from autospeed_rl.config import load_config
 from autospeed_rl.data.downsample import downsample, segment_frames
 from autospeed_rl.data.storage import write_demonstrations
 from autospeed_rl.demospeedup import precise_stretches, step_entropy, step_samples, stretch_factors
+from autospeed_rl.launch import run_script
 from autospeed_rl.locks import acquire_folder_lock
 from autospeed_rl.makers import make_demonstrations
 
@@ -75,11 +75,8 @@ except RuntimeError as error:
 
 def retrain():
     """``train.py`` on the downsampled demonstrations (a finished run is left as it is)."""
-    subprocess.run(
-        [sys.executable, str(train_py), *overrides, f"out_dir={cfg.out_dir}",
-         "method=demospeedup", "data.source=imported", f"data.dir={run_dir / 'data'}"],
-        check=True,
-    )  # fmt: skip
+    run_script(train_py, *overrides, f"out_dir={cfg.out_dir}", "method=demospeedup",
+               "data.source=imported", f"data.dir={run_dir / 'data'}", check=True)  # fmt: skip
 
 
 def source_digest() -> str | None:
@@ -104,11 +101,8 @@ if (
 # ---- 1. the proxy: a sampling policy trained on the demonstrations as they are -------------
 rows, meta = make_demonstrations(cfg)
 proxy_dir = run_dir / "proxy"
-subprocess.run(
-    [sys.executable, str(train_py), *overrides, f"out_dir={proxy_dir}", "method=vanilla",
-     f"data.dir={cfg.data.dir}", f"model.head={settings.proxy_head}"],
-    check=True,
-)  # fmt: skip
+run_script(train_py, *overrides, f"out_dir={proxy_dir}", "method=vanilla",
+           f"data.dir={cfg.data.dir}", f"model.head={settings.proxy_head}", check=True)  # fmt: skip
 proxy = load_checkpoint(proxy_dir / "vanilla" / "checkpoint.pt")
 
 # ---- 2. the entropy of the proxy's actions at every demonstration step ---------------------

@@ -29,7 +29,6 @@ Len ratio). Prints frontier.md.
 
 import hashlib
 import json
-import subprocess
 import sys
 from pathlib import Path
 
@@ -38,6 +37,7 @@ from omegaconf import OmegaConf
 from autospeed_rl.config import load_config
 from autospeed_rl.eval import EpisodeResult, evaluate_checkpoint, evaluate_expert
 from autospeed_rl.frontier import frontier_points, write_frontier
+from autospeed_rl.launch import run_script
 from autospeed_rl.makers import env_class, episode_probes, make_demonstrations, reward_levels
 from autospeed_rl.report import demonstration_stage_speed, wrap_prose, write_report
 
@@ -96,10 +96,9 @@ for seed in cfg.frontier.seeds:
     results = {}
     for point in points:
         run_dir = seed_dir / point.name
-        command = [sys.executable, str(scripts.get(point.method, train_py)), *sys.argv[1:],
-                   f"seed={seed}", f"data.dir={data_dir}", f"out_dir={run_dir}",
-                   f"method={point.method}", *point.overrides]  # fmt: skip
-        subprocess.run(command, check=True)
+        run_script(scripts.get(point.method, train_py), *sys.argv[1:], f"seed={seed}",
+                   f"data.dir={data_dir}", f"out_dir={run_dir}", f"method={point.method}",
+                   *point.overrides, check=True)  # fmt: skip
         checkpoint = run_dir / point.method / "checkpoint.pt"
         digest = hashlib.sha256(checkpoint.read_bytes()).hexdigest()
         for suffix in controllers:
