@@ -37,6 +37,50 @@ def test_env_specs_seeds_and_task_id():
     assert env.reset()["observation"].dtype == torch.float32
 
 
+def test_the_simulation_is_the_one_gymnasium_make_gives():
+    """The env wraps what ``gymnasium.make("Meta-World/MT1", ...)`` makes, wrapper for
+    wrapper, and it plays the same episodes: the goals, the resets, the steps, the limit."""
+    import gymnasium
+    from gymnasium.utils import seeding
+    from metaworld.wrappers import RandomTaskSelectWrapper
+
+    ours = MetaWorldEnv("push-v3", max_steps=30, benchmark_seed=3)._env
+    made = gymnasium.make(
+        "Meta-World/MT1", env_name="push-v3", seed=3, max_episode_steps=30,
+        terminate_on_success=False, disable_env_checker=True,
+    )  # fmt: skip
+
+    def layers(wrapper):
+        here = [(type(wrapper).__name__, getattr(wrapper, "_max_episode_steps", None))]
+        return here + (layers(wrapper.env) if hasattr(wrapper, "env") else [])
+
+    def seeded(env, seed):  # what MetaWorldEnv.set_seed does
+        wrapper = env
+        while hasattr(wrapper, "env"):
+            if isinstance(wrapper, RandomTaskSelectWrapper):
+                wrapper.np_random, _ = seeding.np_random(seed)
+            wrapper = wrapper.env
+        env.unwrapped.seed(seed)
+
+    assert layers(ours) == layers(made)
+    actions = np.random.default_rng(0).uniform(-1, 1, size=(30, 4))
+    for seed in (0, 1):  # each reset draws one of the benchmark's goals
+        seeded(ours, seed)
+        seeded(made, seed)
+        np.testing.assert_array_equal(ours.reset()[0], made.reset()[0])
+        for action in actions:
+            (obs, reward, terminated, truncated, info), expected = (
+                ours.step(action),
+                made.step(action),
+            )
+            np.testing.assert_array_equal(obs, expected[0])
+            assert (reward, terminated, truncated) == expected[1:4]
+            assert info["success"] == expected[4]["success"]
+        assert truncated  # the limit, 30 steps
+    with pytest.raises(ValueError, match=r"task: 'push-v9' is not a Meta-World v3 task"):
+        MetaWorldEnv("push-v9")
+
+
 @pytest.mark.parametrize("end_on_success", [True, False])
 def test_success_ends_the_episode_when_asked(end_on_success):
     from metaworld.policies import ENV_POLICY_MAP

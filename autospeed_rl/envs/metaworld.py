@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Sequence
 
 import numpy as np
@@ -44,6 +45,21 @@ _HAND, _OBJECT, _OBJECT_Z, _GOAL = slice(0, 3), slice(4, 7), 6, slice(36, 39)
 LIFT_HEIGHT = 0.01
 #: Near contact: the hand within this distance of the goal or of an object it does not carry.
 FREE_RADIUS = 0.10
+
+
+@functools.cache
+def _mt1_goals(task: str, seed: int) -> tuple[type, tuple]:
+    """Meta-World's MT1 benchmark of ``task`` at ``seed``: the task's env class and its 50
+    goals (immutable ``Task`` records), the same for every env made in this process."""
+    import metaworld
+
+    if task not in metaworld.ALL_V3_ENVIRONMENTS:
+        raise ValueError(
+            f"task: {task!r} is not a Meta-World v3 task; they are "
+            f"{sorted(metaworld.ALL_V3_ENVIRONMENTS)}."
+        )
+    benchmark = metaworld.MT1(task, seed=seed)
+    return benchmark.train_classes[task], tuple(benchmark.train_tasks)
 
 
 class MetaWorldEnv(CameraObservations, EnvBase):
@@ -125,18 +141,20 @@ class MetaWorldEnv(CameraObservations, EnvBase):
         render_quality: str = "full",
     ) -> None:
         import gymnasium
-        import metaworld  # noqa: F401  (registers the Meta-World/* ids)
+        import metaworld
 
         super().__init__(batch_size=torch.Size([]))
         self.task, self.task_id = task, int(task_id)
         self.end_on_success, self.max_steps = bool(end_on_success), int(max_steps)
-        self._env = gymnasium.make(
-            "Meta-World/MT1",
-            env_name=task,
-            seed=benchmark_seed,
-            max_episode_steps=max_steps,
-            terminate_on_success=False,
-            disable_env_checker=True,
+        # gymnasium.make("Meta-World/MT1", env_name=task, seed=benchmark_seed,
+        # max_episode_steps=max_steps, terminate_on_success=False, disable_env_checker=True),
+        # wrapper for wrapper (test_metaworld checks it against make's), from the benchmark's
+        # goals sampled once per process: sampling them resets a fresh simulation 50 times,
+        # most of what making one env costs
+        env_class, goals = _mt1_goals(task, int(benchmark_seed))
+        inner = metaworld._init_each_env(env_cls=env_class, tasks=list(goals), seed=benchmark_seed)
+        self._env = gymnasium.wrappers.TimeLimit(
+            gymnasium.wrappers.OrderEnforcing(inner), max_episode_steps=self.max_steps
         )
         self._seed = benchmark_seed
         self.action_spec = Bounded(-1.0, 1.0, shape=(4,))
