@@ -13,7 +13,6 @@ from __future__ import annotations
 import atexit
 import functools
 import math
-import multiprocessing
 import warnings
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -32,7 +31,7 @@ from torchrl.envs import EnvBase, InitTracker, TransformedEnv
 from autospeed_rl import _progress
 from autospeed_rl.checkpoint import load_checkpoint, read_checkpoint
 from autospeed_rl.keys import PROGRESS_KEY, RATIO_KEY
-from autospeed_rl.launch import main_script_hidden
+from autospeed_rl.launch import forkserver, main_script_hidden
 from autospeed_rl.makers import make_eval_env, make_execution
 
 __all__ = [
@@ -405,8 +404,9 @@ def _evaluate_tasks(
     With several workers, each task's seeds are dealt out in ``eval.workers`` blocks, and a
     block runs in a worker exactly as the serial loop runs it (its own env, policy and
     execution transform, each episode from its own seed), with one torch thread; the
-    episodes come back in the serial order. The workers are spawned processes
-    (``eval.engine=processes``) or Ray tasks (``eval.engine=ray``).
+    episodes come back in the serial order. The workers are processes forked from
+    :func:`~autospeed_rl.launch.forkserver`'s server (``eval.engine=processes``) or Ray
+    tasks (``eval.engine=ray``).
     """
     tasks, workers = meta["tasks"], cfg.eval.workers
     if workers == 1:
@@ -442,8 +442,8 @@ def _evaluate_tasks(
 
 
 def _process_jobs(cfg: DictConfig, jobs: list[tuple]) -> Iterator[tuple[int, list]]:
-    """``(task id, episodes)`` of each job, run in ``eval.workers`` spawned processes, as
-    they finish."""
+    """``(task id, episodes)`` of each job, run in ``eval.workers`` processes, as they
+    finish."""
     pool = _process_pool(cfg.eval.workers)
     try:
         with main_script_hidden():  # the workers start as the jobs are submitted
@@ -463,8 +463,8 @@ def _process_pool(workers: int) -> ProcessPoolExecutor:
     several): a worker's start (importing torch and the simulators) costs seconds."""
     if workers not in _POOL:
         _close_process_pool()
-        context = multiprocessing.get_context("spawn")  # no forked MuJoCo/GL or torch threads
-        _POOL[workers] = ProcessPoolExecutor(workers, mp_context=context)
+        # forked from a server that never ran MuJoCo/GL or a torch thread, its imports done
+        _POOL[workers] = ProcessPoolExecutor(workers, mp_context=forkserver())
     return _POOL[workers]
 
 

@@ -29,7 +29,7 @@ import sys
 from multiprocessing import reduction
 from pathlib import Path
 
-__all__ = ["PRELOAD", "main_script_hidden", "run_script"]
+__all__ = ["PRELOAD", "forkserver", "main_script_hidden", "run_script"]
 
 #: What the server imports, of what the caller has imported: the slow imports of every recipe.
 PRELOAD = (
@@ -48,7 +48,15 @@ PRELOAD = (
     "autospeed_rl.envs.metaworld",
     "autospeed_rl.envs.aloha",
 )
-_context = multiprocessing.get_context("forkserver")
+
+
+def forkserver() -> multiprocessing.context.BaseContext:
+    """multiprocessing's ``forkserver`` context, its server to import those of
+    :data:`PRELOAD` that this process has imported (read when the server starts: at the
+    first process started from it, here or by a pool of this context)."""
+    context = multiprocessing.get_context("forkserver")
+    context.set_forkserver_preload([name for name in PRELOAD if name in sys.modules])
+    return context
 
 
 class _PassedFd:
@@ -123,9 +131,7 @@ def run_script(
     command = [sys.executable, str(script), *map(str, args)]
     sys.stdout.flush()  # what this process printed comes before what the script prints
     sys.stderr.flush()
-    # read when the server starts, at the first launch only
-    _context.set_forkserver_preload([name for name in PRELOAD if name in sys.modules])
-    process = _context.Process(
+    process = forkserver().Process(
         target=_run,
         args=(
             str(script), command[2:], str(Path.cwd() if cwd is None else cwd),

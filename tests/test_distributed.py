@@ -8,6 +8,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from launch import run_script
 from test_storage import demonstrations
 
 from autospeed_rl.data.storage import write_demonstrations
@@ -28,15 +29,16 @@ ON_CPU = ("train.device=cpu",)
 
 def train(data, out, ranks, *overrides):
     """train.py on ``ranks`` processes (torchrun when more than one)."""
-    launcher = [sys.executable]
-    if ranks > 1:
-        launcher += ["-m", "torch.distributed.run", "--standalone", f"--nproc_per_node={ranks}"]
-    command = [
-        *launcher, str(ROOT / "recipes" / "train.py"), "--config", str(CONFIG),
-        f"out_dir={out}", f"data.dir={data}", "data.source=imported", "env.name=none",
-        "method=autospeed", "train.batch_size=8", "train.log_every=1",
+    script = ROOT / "recipes" / "train.py"
+    args = [
+        "--config", str(CONFIG), f"out_dir={out}", f"data.dir={data}", "data.source=imported",
+        "env.name=none", "method=autospeed", "train.batch_size=8", "train.log_every=1",
         "train.checkpoint_every=3", "progress=false", *overrides,
     ]  # fmt: skip
+    if ranks == 1:
+        return run_script(script, *args, timeout=600)
+    torchrun = ["-m", "torch.distributed.run", "--standalone", f"--nproc_per_node={ranks}"]
+    command = [sys.executable, *torchrun, str(script), *args]
     return subprocess.run(command, capture_output=True, text=True, cwd=ROOT, timeout=600)
 
 

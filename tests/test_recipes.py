@@ -100,9 +100,11 @@ def test_collect_train_evaluate_compare(tmp_path):
     # episodes dealt out to 2 worker processes are the serial episodes, traces and all
     from autospeed_rl.eval import evaluate_expert
 
-    # 3 episodes a task on 2 workers: one worker plays 2 episodes in one env
+    # 3 episodes a task on 2 workers: one worker plays 2 episodes in one env (40 steps each
+    # are enough to tell the traces apart)
     serial, dealt = (
-        make_config(CONFIG, [*TINY, "eval.episodes=3", f"eval.workers={n}"]) for n in (1, 2)
+        make_config(CONFIG, [*TINY, "eval.episodes=3", "eval.max_steps=40", f"eval.workers={n}"])
+        for n in (1, 2)
     )
     policy = evaluate_checkpoint(serial, checkpoint, progress=False)
     assert all(r.ratio_trace and r.speed_trace for r in policy["reach-v3"])  # NTA's clock
