@@ -66,13 +66,13 @@ HEADLINE = (
     ),
     Benchmark(
         "ALOHA Transfer Cube, ACT",
-        "docs/aloha.md#transfer-cube",
-        "aloha_transfer_cube/results.json",
+        "docs/frontier.md#aloha-transfer-cube-nothing-there-costs-success-up-to-3x-seed-0",
+        "frontier/transfer_cube/frontier.json",
     ),
     Benchmark(
         "ALOHA Transfer Cube, ACT, high-gain controller",
-        "docs/aloha.md#transfer-cube",
-        "aloha_transfer_cube/results.json",
+        "docs/frontier.md#aloha-transfer-cube-nothing-there-costs-success-up-to-3x-seed-0",
+        "frontier/transfer_cube/frontier.json",
         controller="high_gain",
     ),
     Benchmark("ALOHA Insertion, ACT", "docs/aloha.md#insertion", "aloha_insertion/results.json"),
