@@ -53,7 +53,9 @@ PRELOAD = (
 def forkserver() -> multiprocessing.context.BaseContext:
     """multiprocessing's ``forkserver`` context, its server to import those of
     :data:`PRELOAD` that this process has imported (read when the server starts: at the
-    first process started from it, here or by a pool of this context)."""
+    first process started from it, here or by a pool of this context). Its processes start
+    with this process's environment variables as they were then (:func:`run_script` passes
+    the current ones)."""
     context = multiprocessing.get_context("forkserver")
     context.set_forkserver_preload([name for name in PRELOAD if name in sys.modules])
     return context
