@@ -13,8 +13,10 @@ the end. It is still a process of its own: its locks, pools and memory go with i
 
 The server imports those of :data:`PRELOAD` that the caller has imported when it first
 launches (so a Meta-World run's server does not import ALOHA), with the caller's
-environment then: what the imports read once (``MUJOCO_GL``, ``MPLBACKEND``) is the
-caller's at its first launch.
+environment then: what the imports read once (``MUJOCO_GL``, ``MPLBACKEND``,
+``OMP_NUM_THREADS``, ``PYTHONPATH`` into ``sys.path``) is the caller's at its first launch,
+whatever ``env`` a later launch passes. A launch interrupted in the caller (Ctrl-C) kills
+its run, as ``subprocess.run`` does.
 """
 
 from __future__ import annotations
@@ -131,8 +133,9 @@ def run_script(
         subprocess.TimeoutExpired: the run took more than ``timeout`` seconds (it is killed).
     """
     command = [sys.executable, str(script), *map(str, args)]
-    sys.stdout.flush()  # what this process printed comes before what the script prints
-    sys.stderr.flush()
+    for stream in (sys.stdout, sys.stderr):  # what this process printed comes first
+        if stream is not None:
+            stream.flush()
     process = forkserver().Process(
         target=_run,
         args=(
@@ -143,7 +146,12 @@ def run_script(
     )  # fmt: skip
     with main_script_hidden():
         process.start()
-    process.join(timeout)
+    try:
+        process.join(timeout)
+    except BaseException:  # interrupted: the run does not go on without its caller
+        process.kill()
+        process.join()
+        raise
     if process.exitcode is None:
         process.kill()
         process.join()

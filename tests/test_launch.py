@@ -86,3 +86,34 @@ def test_a_run_past_its_timeout_is_killed(tmp_path):
     script.write_text("import time\ntime.sleep(60)\n")
     with pytest.raises(subprocess.TimeoutExpired):
         run_script(script, timeout=1)
+
+
+def test_an_interrupted_caller_takes_the_run_down_with_it(tmp_path):
+    import os
+    import signal
+    import threading
+
+    script = tmp_path / "sleeps.py"
+    pid_file = tmp_path / "pid"
+    script.write_text(
+        f"import os, time\nopen({str(pid_file)!r}, 'w').write(str(os.getpid()))\ntime.sleep(60)\n"
+    )
+
+    class Interrupted(Exception):
+        pass
+
+    def interrupt(signum, frame):
+        raise Interrupted
+
+    previous = signal.signal(signal.SIGUSR1, interrupt)
+    timer = threading.Timer(3.0, os.kill, (os.getpid(), signal.SIGUSR1))
+    timer.start()
+    try:
+        with pytest.raises(Interrupted):
+            run_script(script, timeout=60)
+    finally:
+        timer.cancel()
+        signal.signal(signal.SIGUSR1, previous)
+    pid = int(pid_file.read_text())
+    with pytest.raises(ProcessLookupError):  # killed and reaped, as subprocess.run does
+        os.kill(pid, 0)
