@@ -460,7 +460,7 @@ _POOL: dict[int, ProcessPoolExecutor] = {}  # the one kept pool, by its number o
 
 def _process_pool(workers: int) -> ProcessPoolExecutor:
     """The pool of ``workers`` processes, kept for the next evaluation (``compare.py`` runs
-    several): a worker's start (importing torch and the simulators) costs seconds."""
+    several): a worker's start (importing torch and this library) costs seconds."""
     if workers not in _POOL:
         _close_process_pool()
         # forked from a server that never ran MuJoCo/GL or a torch thread, its imports done

@@ -1,6 +1,6 @@
 """A recipe run as its own process, as from a shell, without paying for its imports each time.
 
-``python recipes/train.py ...`` spends seconds importing torch, torchrl and the simulators
+``python recipes/train.py ...`` spends seconds importing torch, torchrl and this library
 before it does anything, and ``compare.py`` and ``frontier.py`` launch it once per method and
 sweep point (a finished run, reused, is then nearly all imports). :func:`run_script` forks
 each run from a server process that imported those once (multiprocessing's ``forkserver``:
@@ -148,13 +148,12 @@ def run_script(
         process.start()
     try:
         process.join(timeout)
-    except BaseException:  # interrupted: the run does not go on without its caller
-        process.kill()
-        process.join()
-        raise
-    if process.exitcode is None:
-        process.kill()
-        process.join()
+        timed_out = process.exitcode is None
+    finally:  # past its timeout, or its caller interrupted: the run goes with it
+        if process.exitcode is None:
+            process.kill()
+            process.join()
+    if timed_out:
         raise subprocess.TimeoutExpired(command, timeout)
     returncode = process.exitcode  # -N: killed by signal N, as subprocess says it
     if check and returncode != 0:

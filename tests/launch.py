@@ -2,15 +2,13 @@
 its output captured, as ``subprocess.run(..., capture_output=True, text=True)`` gives it.
 
 The server that the runs fork from imports, at the first run, every module of
-:data:`~autospeed_rl.launch.PRELOAD` that is installed (imported here first), so that no
-test's run pays for them; what those imports read once (``MUJOCO_GL``) is the test
-process's at the first run.
+:data:`~autospeed_rl.launch.PRELOAD` (imported here first), so that no test's run pays for
+them; what those imports read once is the test process's at the first run.
 """
 
 from __future__ import annotations
 
 import importlib
-import importlib.util
 import subprocess
 import tempfile
 from pathlib import Path
@@ -20,7 +18,6 @@ from autospeed_rl import launch
 __all__ = ["run_script"]
 
 ROOT = Path(__file__).resolve().parents[1]
-_SIMULATORS = {"autospeed_rl.envs.metaworld": "metaworld", "autospeed_rl.envs.aloha": "gym_aloha"}
 
 
 def run_script(
@@ -32,9 +29,8 @@ def run_script(
     Raises:
         subprocess.TimeoutExpired: the run took more than ``timeout`` seconds (it is killed).
     """
-    for name in launch.PRELOAD:  # a simulator's module where the simulator is installed
-        if importlib.util.find_spec(_SIMULATORS.get(name, name).split(".")[0]) is not None:
-            importlib.import_module(name)
+    for name in launch.PRELOAD:  # none imports a simulator: the envs import theirs when made
+        importlib.import_module(name)
     with tempfile.TemporaryDirectory() as folder:
         out, err = Path(folder, "stdout"), Path(folder, "stderr")
         with out.open("w") as stdout, err.open("w") as stderr:
