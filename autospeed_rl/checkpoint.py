@@ -8,7 +8,8 @@ One file per run, ``torch.save`` of plain tensors, numbers, strings, lists and d
 - ``config`` (the resolved recipe config), ``meta`` (the dataset's meta.json), ``method``;
 - ``step`` and, to resume, ``optimizer``, ``schedule``, the torch ``rng`` state, for a run
   on CUDA its GPU's ``cuda_rng`` state, and with ``autospeed.scorer=oracle`` the
-  ``oracle_errors`` ``[N, M]`` its selection reads (each None otherwise).
+  ``oracle_errors`` ``[N, M]`` its selection reads (each None otherwise), and the
+  ``grad_scaler``'s state (``{}`` unless ``train.precision=fp16`` scales the loss).
 
 Every tensor is stored on the CPU, whatever device trained the run: the file loads on any
 machine, and ``load_state_dict`` puts the values back on the modules' devices.
@@ -70,12 +71,14 @@ def save_checkpoint(
     schedule,
     device: torch.device,
     oracle_errors: torch.Tensor | None = None,
+    grad_scaler: torch.amp.GradScaler | None = None,
 ) -> None:
     """Writes the checkpoint atomically: a temporary file renamed over the old one.
 
     ``device`` is the one the run trains on (its CUDA generator's state is kept to resume);
     ``oracle_errors`` ``[N, M]`` (``autospeed.scorer=oracle``) are what a resumed run selects
-    from, so that it goes on with the errors it began with."""
+    from, so that it goes on with the errors it began with; ``grad_scaler``'s state (``{}``
+    unless it scales: ``train.precision=fp16``) lets a resumed run go on at its scale."""
     path = Path(path)
     state = {
         "policy": policy.state_dict(),
@@ -90,6 +93,7 @@ def save_checkpoint(
         "rng": torch.get_rng_state(),
         "cuda_rng": torch.cuda.get_rng_state(device) if device.type == "cuda" else None,
         "oracle_errors": oracle_errors,
+        "grad_scaler": None if grad_scaler is None else grad_scaler.state_dict(),
     }
     partial = path.with_suffix(".tmp")
     torch.save(_on_cpu(state), partial)

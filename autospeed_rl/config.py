@@ -229,6 +229,9 @@ class TrainConfig:
     checkpoint_every: int = 1000
     init_from: str | None = None  # a checkpoint whose policy weights start the run
     device: str = "auto"  # where the policy trains: auto (a GPU if torch sees one) | cpu | cuda
+    # torch.compile the policy's tensor modules (autospeed_rl.acceleration; docs/benchmarks.md)
+    compile: bool = False
+    precision: str = "fp32"  # the loss's forward: fp32 | bf16 (autocast) | fp16 (a GPU's)
 
 
 @dataclass
@@ -539,7 +542,8 @@ def load_config(argv: Sequence[str] | None = None, *, description: str = "") -> 
 #: by a new run; ``data.dir`` may move, the dataset's meta.json being compared on its own;
 #: ``methods`` is compare.py's choice of runs, ``constant.ratio`` part of the speed spec and
 #: ``demospeedup`` of the dataset it makes (a change of either is refused on its own);
-#: ``frontier`` is frontier.py's choice of runs.
+#: ``frontier`` is frontier.py's choice of runs; ``train.device``, ``compile`` and
+#: ``precision`` decide how its steps are computed, not what they compute.
 RESUME_MAY_CHANGE = (
     "progress",
     "out_dir",
@@ -552,6 +556,8 @@ RESUME_MAY_CHANGE = (
     "train.checkpoint_every",
     "train.init_from",
     "train.device",
+    "train.compile",
+    "train.precision",
     "data.dir",
     "env",
     "eval",

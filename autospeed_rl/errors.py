@@ -64,7 +64,9 @@ def chunk_errors(
         error_space: one of :data:`ERROR_SPACES`.
 
     Returns:
-        ``[*B, M]`` in the dtype of ``prediction``, differentiable in ``prediction``.
+        ``[*B, M]`` in the promoted dtype of ``prediction`` and ``candidates``,
+        differentiable in ``prediction``. Under :func:`torch.autocast` too: a bf16 or fp16
+        prediction is compared with fp32 candidates in fp32, the selection's precision.
     """
     if error_space not in ERROR_SPACES:
         raise ValueError(f"error_space must be one of {ERROR_SPACES}, got {error_space!r}.")
@@ -81,10 +83,17 @@ def chunk_errors(
         )
     if prediction.shape == one_for_all:
         prediction = prediction.unsqueeze(-3)
+    with torch.autocast(prediction.device.type, enabled=False):  # its products stay in fp32
+        return _masked_errors(prediction, candidates, pad, ratios, delta_dims, error_space)
+
+
+def _masked_errors(prediction, candidates, pad, ratios, delta_dims, error_space):
+    """:func:`chunk_errors` of a prediction ``[*B, 1 or M, H, D]``, its shapes checked."""
     # One broadcast subtraction makes every candidate's error [*B, M, H, D], and each error
     # space is a linear map of it. Out of autograd (selection) it is squared in place: one
     # buffer of this size per call, not one per operation.
-    error = prediction - candidates.to(prediction.dtype)
+    dtype = torch.promote_types(prediction.dtype, candidates.dtype)
+    error = prediction.to(dtype) - candidates.to(dtype)
     is_delta = None
     if error_space != "action" and delta_dims:
         is_delta = dims_mask(delta_dims, error.shape[-1], device=error.device)

@@ -17,7 +17,9 @@ processes: ``torchrun --nproc_per_node=N recipes/train.py ...`` (gloo on CPU, NC
 GPUs, one GPU per process; see :mod:`autospeed_rl.distributed`). Each rank trains on its
 share of every ``train.batch_size`` batch and rank 0 writes the logs and checkpoints; with a
 deterministic loss the run is the one process's run at the same batch, up to float rounding
-(a sampling head's draws differ), and it resumes the same way.
+(a sampling head's draws differ), and it resumes the same way. ``train.compile`` and
+``train.precision`` (:mod:`autospeed_rl.acceleration`) compile the policy's tensor modules
+and run the loss under autocast.
 """
 
 import json
@@ -30,6 +32,7 @@ from omegaconf import OmegaConf
 from torchrl.record.loggers import CSVLogger
 
 from autospeed_rl._progress import progress_bar
+from autospeed_rl.acceleration import autocast, compile_policy, grad_scaler
 from autospeed_rl.checkpoint import read_checkpoint, save_checkpoint
 from autospeed_rl.config import RESUME_MAY_CHANGE, load_config, resume_changes
 from autospeed_rl.distributed import (
@@ -61,8 +64,10 @@ from autospeed_rl.report import STAGE_NAMES
 # ---- config ----------------------------------------------------------------------------
 cfg = load_config(description=__doc__.splitlines()[0])
 method = cfg.method
-try:
+try:  # where and how the steps are computed
     device = training_device(cfg.train.device)
+    mixed_precision = autocast(cfg.train.precision, device)
+    scaler = grad_scaler(cfg.train.precision, device)
 except ValueError as error:
     raise SystemExit(str(error)) from None
 rank, world_size = init_distributed(device)  # (0, 1) unless torchrun started this process
@@ -138,6 +143,8 @@ if method == "autospeed" and cfg.autospeed.scorer == "oracle":
         except ValueError as error:
             raise SystemExit(str(error)) from None
         oracle_seconds = time.perf_counter() - oracle_began
+if cfg.train.compile:  # in place: the parameters keep their names (and checkpoints theirs)
+    compile_policy(policy)
 loss_fn = make_loss(cfg, policy, ratio_head, spec, num_rows=len(buffer), oracle_errors=scores)
 loss_fn = loss_fn.to(device)
 optimizer = make_optimizer(cfg, loss_fn)  # of the parameters where they train
@@ -160,6 +167,8 @@ if state is not None:
             raise SystemExit(
                 f"{checkpoint_path}: {error} Retrain it, or use another out_dir."
             ) from None
+        if state.get("grad_scaler") and scaler.is_enabled():  # fp16 goes on at its scale
+            scaler.load_state_dict(state["grad_scaler"])
         torch.set_rng_state(state["rng"])
         if device.type == "cuda" and state.get("cuda_rng") is not None:  # None: a CPU run's
             torch.cuda.set_rng_state(state["cuda_rng"], device)
@@ -193,7 +202,7 @@ began = time.perf_counter()
 for step in bar:
     schedule.step(loss_fn)  # the loss's stage: average, select or follow
     batch = buffer.sample().to(device)  # the global generator: every rank draws the same indices
-    with rank_random_stream(device):  # ... and its own noise for its share
+    with rank_random_stream(device), mixed_precision:  # ... and its own noise for its share
         losses = model(batch)
     terms = {k: v for k, v in losses.items() if k.startswith("loss_")}
     bad = {k: float(v) for k, v in terms.items() if not torch.isfinite(v).all()}
@@ -202,8 +211,9 @@ for step in bar:
         raise SystemExit(f"step {step}: {where} are not finite; training stopped.")
     total = sum(terms.values())
     optimizer.zero_grad()
-    total.backward()
-    optimizer.step()
+    scaler.scale(total).backward()  # outside autocast, as torch.amp asks
+    scaler.step(optimizer)
+    scaler.update()
 
     # ---- logging and checkpoints ----------------------------------------------------------
     last = step == cfg.train.steps - 1
@@ -241,6 +251,7 @@ for step in bar:
             schedule=schedule,
             device=device,
             oracle_errors=scores,
+            grad_scaler=scaler,
         )
 if writer and start < cfg.train.steps:  # a complete run keeps the time of the run that made it
     seconds = time.perf_counter() - began

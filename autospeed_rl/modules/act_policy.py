@@ -144,6 +144,23 @@ class ACTChunkPolicy(TensorDictModuleBase):
         self.in_keys = [observation_key] + ([task_key] if self.task_count else []) + cameras
         self.out_keys = [chunk_key, features_key]
 
+    @property
+    def compile_targets(self) -> list[str]:
+        """The submodules that compute on plain tensors, for
+        :func:`~autospeed_rl.acceleration.compile_policy`: ACT's transformer layers, one by
+        one (the decoder as a whole carries the hook that reads its tokens, and a compiled
+        module recompiles for each new hook), and a camera encoder's backbone."""
+        model = self.model
+        layers = [
+            f"model.{stack}.layers.{i}"
+            for stack, module in (
+                ("cvae_encoder", model.cvae_encoder),
+                ("transformer_decoder", model.transformer_decoder),
+            )
+            for i in range(len(module.layers))
+        ]
+        return layers + ([] if self.camera_encoder is None else ["camera_encoder.backbone"])
+
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         return self._prior(tensordict, self._model_input(tensordict))
 

@@ -328,6 +328,15 @@ class ChunkPolicy(TensorDictModuleBase):
         """Whether the head samples (and scores candidates on its denoising error)."""
         return hasattr(self.head, "candidate_errors")
 
+    @property
+    def compile_targets(self) -> list[str]:
+        """The submodules that compute on plain tensors, for
+        :func:`~autospeed_rl.acceleration.compile_policy`: the encoders, the trunk, and the
+        regression head or a generative head's denoiser (its sampler loops in Python)."""
+        cameras = [] if self.camera_encoder is None else ["camera_encoder.backbone"]
+        head = "head.denoiser" if self.is_generative else "head"
+        return ["encoder", *cameras, "trunk", head]
+
     def candidate_scorer(
         self,
         tensordict: TensorDictBase,
