@@ -19,6 +19,7 @@ from pathlib import Path
 from omegaconf import MISSING, DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
+from autospeed_rl.acceleration import PRECISIONS
 from autospeed_rl.data.aloha_demos import AlohaDemoSettings
 from autospeed_rl.data.metaworld_demos import DemoSettings
 from autospeed_rl.distributed import DEVICE_CHOICES
@@ -292,6 +293,7 @@ _CHOICES = {
     "demospeedup.proxy_head": ("flow", "diffusion"),
     "eval.engine": ("processes", "ray"),
     "train.device": DEVICE_CHOICES,
+    "train.precision": PRECISIONS,
 }
 _AT_LEAST_ONE = (
     "data.num_demos",

@@ -19,7 +19,10 @@ machine noise hits all alike. Printed per head: the median step time of each var
 ratio to eager, the compile time (the first compiled step less an eager one), how often
 bf16 selects another candidate than fp32 on the same batches, weights and draws, and the
 policy's forward at batch 1 (what an evaluation step asks of the model), eager and
-compiled. ``--profile`` adds the eager step's top operators by self time.
+compiled. ``--profile`` adds the eager step's top operators by self time. ``--weights`` starts
+every variant from a trained AutoSpeed checkpoint of the one head given (its config's
+sizes): untrained weights predict nearly the same chunk for every row, and bf16's
+agreement with fp32 says more on a trained policy's errors.
 """
 
 import argparse
@@ -33,6 +36,7 @@ import torch
 from timing import interleaved_medians
 
 from autospeed_rl.acceleration import autocast, compile_policy
+from autospeed_rl.checkpoint import read_checkpoint
 from autospeed_rl.config import make_config
 from autospeed_rl.makers import (
     candidate_bounds,
@@ -63,9 +67,13 @@ parser.add_argument("--variants", nargs="+", choices=VARIANTS, default=list(VARI
 parser.add_argument("--steps", type=int, default=6, help="timed steps per variant")
 parser.add_argument("--device", default="cpu")
 parser.add_argument("--profile", action="store_true")
+parser.add_argument("--weights", help="a trained AutoSpeed checkpoint of the one head given")
 parser.add_argument("--set", nargs="*", default=[], dest="overrides", metavar="KEY=VALUE")
 args = parser.parse_args()
+if args.weights and len(args.heads) != 1:
+    parser.error(f"--weights are one head's: give that head alone, got --heads {args.heads}.")
 device = torch.device(args.device)
+trained = read_checkpoint(args.weights) if args.weights else None
 
 
 def build(cfg, rows, meta, spec, buffer, *, compiled):
@@ -73,6 +81,9 @@ def build(cfg, rows, meta, spec, buffer, *, compiled):
     torch.manual_seed(cfg.seed)
     loc, scale = observation_stats(rows["observation"])
     policy, ratio_head = make_policy(cfg, meta, spec, loc, scale, image_statistics(cfg, rows, meta))
+    if trained is not None:
+        policy.load_state_dict(trained["policy"])
+        ratio_head.load_state_dict(trained["ratio_head"])
     policy.to(device)  # before the loss, as train.py does
     if ratio_head is not None:
         ratio_head.to(device)

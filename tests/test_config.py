@@ -56,6 +56,7 @@ def test_every_committed_config_loads_and_keeps_its_values(path):
         ("data.source=teleop", "data.source must be one of"),
         ("execution.ratio_rule=mode", "execution.ratio_rule must be one of"),
         ("train.device=tpu", r"train.device must be one of \('auto', 'cpu', 'cuda'\), got 'tpu'"),
+        ("train.precision=fp8", r"train.precision must be one of .*, got .fp8."),
         ("autospeed.error_space=joint", "autospeed.error_space must be one of"),
         ("method=fast", "method must be one of"),
         ("train.batch_size=0", "train.batch_size must be >= 1, got 0"),
