@@ -5,15 +5,15 @@ tensors (its ``compile_targets``): the state encoder, trunk and regression head 
 :class:`~autospeed_rl.modules.ChunkPolicy`, a generative head's denoiser (the candidate
 scoring runs it on ``B x M`` chunks), a camera encoder's backbone, and ACT's transformer
 layers. What reads or writes a tensordict, selects or retimes stays eager: it is cheap, and
-its Python would break the graphs. Each target's ``forward`` is replaced by its compiled
-self (not the module by an ``OptimizedModule``), so the parameters keep their names and
-checkpoints are the same either way.
+its Python would break the graphs. Each target's ``forward`` is replaced by a compiled
+version of itself (the module is not wrapped in an ``OptimizedModule``), so the parameters
+keep their names and checkpoints are the same either way.
 
 ``train.precision`` runs the loss's forward under :func:`torch.autocast`: ``bf16`` on a CPU
 or GPU, ``fp16`` on a GPU with a gradient scaler. The weights, the optimiser, the retimed
-candidates and the composite cost stay in fp32: autocast lowers the matrix products only, and
-the candidate errors are differences of an fp32 target and the prediction, so they are
-computed in fp32 (type promotion) from the lower-precision prediction.
+candidates and the composite cost stay in fp32: autocast lowers the matrix products, and
+:func:`~autospeed_rl.errors.chunk_errors` computes the candidate errors in fp32 from the
+lower-precision prediction (autocast off for its own products).
 ``benchmarks/train_step.py`` measures what each option gains and how often bf16 changes
 the selection.
 """
