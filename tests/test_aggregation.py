@@ -12,6 +12,7 @@ from torchrl.envs import ParallelEnv, SerialEnv, TransformedEnv
 from torchrl.envs.utils import check_env_specs
 
 from autospeed_rl.envs import PointMassEnv
+from autospeed_rl.launch import forkserver
 from autospeed_rl.transforms import NonlinearTemporalAggregation, TemporalEnsemble, aggregate_step
 
 H, D = 8, 3
@@ -300,11 +301,16 @@ def test_inside_and_outside_serial_env():
 @pytest.mark.slow
 @pytest.mark.parametrize("where", ["inside", "outside"])
 def test_parallel_env(where):
+    # forkserver: the workers unpickle what they run, as under spawn, from a server that
+    # imported torch once (autospeed_rl.launch.forkserver)
+    forkserver()
     if where == "inside":
-        env = ParallelEnv(2, transformed_point_mass, mp_start_method="spawn")
+        env = ParallelEnv(2, transformed_point_mass, mp_start_method="forkserver")
     else:
         base = ParallelEnv(
-            2, functools.partial(PointMassEnv, D, end_on_success=False), mp_start_method="spawn"
+            2,
+            functools.partial(PointMassEnv, D, end_on_success=False),
+            mp_start_method="forkserver",
         )
         env = TransformedEnv(base, NonlinearTemporalAggregation(H))
     try:

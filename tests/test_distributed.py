@@ -115,12 +115,13 @@ def test_two_gloo_ranks_train_and_resume_as_one_process(tmp_path):
     assert trained(tmp_path / "one")[0] == 6
 
 
-def test_a_batch_that_does_not_split_into_equal_shares_is_refused(tmp_path):
+def test_a_batch_that_does_not_split_into_equal_shares_is_refused():
+    # the check train.py's ranks meet first, before any rank trains (train.py turns the
+    # ValueError into its exit message, as for every buffer option)
     rows, meta = demonstrations(lengths=(30, 30))
-    data = write_demonstrations(rows, meta, tmp_path / "data")
-    refused = train(data, tmp_path / "out", 2, "train.steps=2", "train.batch_size=7", *ON_CPU)
-    assert refused.returncode != 0
-    assert "train.batch_size=7 must divide into 2 equal shares" in refused.stderr
+    spec = SpeedSpec(ratios=(1.0, 2.0), horizon=4, action_dim=2)
+    with pytest.raises(ValueError, match="train.batch_size=7 must divide into 2 equal shares"):
+        make_training_buffer(rows, spec, 7, rank=1, world_size=2)
 
 
 @pytest.mark.slow

@@ -1,6 +1,7 @@
 """Meta-World: the env, human-paced demonstrations on disk, the training buffer."""
 
 import dataclasses
+import functools
 import json
 from pathlib import Path
 
@@ -17,6 +18,7 @@ from autospeed_rl.data import DemoSettings, HumanPace, collect_metaworld, load_d
 from autospeed_rl.data.metaworld_demos import PaceStep  # noqa: E402
 from autospeed_rl.data.storage import reuse_collection  # noqa: E402
 from autospeed_rl.envs.metaworld import MetaWorldEnv, contact_stage, lifted  # noqa: E402
+from autospeed_rl.launch import forkserver  # noqa: E402
 from autospeed_rl.makers import make_eval_env, make_training_buffer  # noqa: E402
 from autospeed_rl.spec import SpeedSpec  # noqa: E402
 
@@ -106,7 +108,10 @@ def test_success_ends_the_episode_when_asked(end_on_success):
 
 @pytest.mark.slow
 def test_parallel_env():
-    env = ParallelEnv(2, lambda: MetaWorldEnv("reach-v3"), mp_start_method="spawn")
+    # forkserver: each worker unpickles its env's factory as under spawn, from a server that
+    # imported torch once (the project's own, autospeed_rl.launch.forkserver)
+    forkserver()
+    env = ParallelEnv(2, functools.partial(MetaWorldEnv, "reach-v3"), mp_start_method="forkserver")
     try:
         check_env_specs(env)
         assert env.rollout(5)["next", "observation"].shape == (2, 5, 39)
