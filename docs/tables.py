@@ -66,12 +66,12 @@ HEADLINE = (
     ),
     Benchmark(
         "ALOHA Transfer Cube, ACT",
-        "docs/frontier.md#aloha-transfer-cube-nothing-there-costs-success-up-to-3x-seed-0",
+        "docs/frontier.md#aloha-transfer-cube-nothing-there-costs-success-up-to-4x-seed-0",
         "frontier/transfer_cube/frontier.json",
     ),
     Benchmark(
         "ALOHA Transfer Cube, ACT, high-gain controller",
-        "docs/frontier.md#aloha-transfer-cube-nothing-there-costs-success-up-to-3x-seed-0",
+        "docs/frontier.md#aloha-transfer-cube-nothing-there-costs-success-up-to-4x-seed-0",
         "frontier/transfer_cube/frontier.json",
         controller="high_gain",
     ),
