@@ -26,15 +26,8 @@ POLICIES = {
     ),
     # no dropout: a compiled graph draws its masks from its own generator
     "act": lambda: ACTChunkPolicy(
-        OBS,
-        D,
-        H,
-        hidden_dim=16,
-        nheads=2,
-        num_encoder_layers=1,
-        num_decoder_layers=1,
-        dropout=0.0,
-    ),  # fmt: skip
+        OBS, D, H, hidden_dim=16, nheads=2, num_encoder_layers=1, num_decoder_layers=1, dropout=0.0
+    ),
 }
 
 
