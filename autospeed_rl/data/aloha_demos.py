@@ -12,17 +12,17 @@ the observations. Only episodes whose replay succeeds (reward 4) are kept.
 Insertion is closed loop where ACT's expert is open loop: the position servos of the
 joint-space arm sag and lag the end-effector model's joints by millimetres, which is the
 peg's clearance in the socket (8 mm a side), so ACT's expert, aiming where the socket
-should be, can push the peg against the socket's rim (docs/aloha.md has how often). From the
-"insert" segment on, each step moves the right (peg) arm's target by ``-align_gain`` times
-the peg's offset from the socket's axis in the joint-space simulation, by at most
-``ALIGN_LIMIT`` per axis in all: an integral controller on the error that matters
-(``align_gain=0``: ACT's expert).
+should be, can push the peg against the socket's rim (docs/aloha.md, "The scripted
+experts"). From the "insert" segment on, each step moves the right (peg) arm's target by
+``-align_gain`` times the peg's offset from the socket's axis in the joint-space
+simulation, by at most ``ALIGN_LIMIT`` per axis in all: an integral controller on the error
+that matters (``align_gain=0``: ACT's expert).
 
 The grasps can be raised (``grasp_lift``, m, at most ``MAX_GRASP_LIFT``): ACT's insertion
 grasp closes the fingers 3 cm below the peg's and the socket's centres, where in the
 joint-space arm the finger links stop about half a millimetre above where they touch the
 table; a policy that reaches a millimetre lower presses them on it, and the table's friction
-keeps them from closing (docs/aloha.md, "Insertion", has the measurement). Transfer
+keeps them from closing (docs/aloha.md, "Why Insertion fails: the grasp height"). Transfer
 cube's grasp closes 1.5 cm below the cube's centre, 0.5 cm above its bottom.
 
 Pace models:

@@ -21,8 +21,8 @@ __all__ = [
 ]
 
 #: Attempts allowed per demonstration asked for: peg-insert-side's expert at the human pace
-#: fails in most of its attempts (docs/metaworld.md has the rate), and a limit close to that rate
-#: would make a collection succeed or stop by luck.
+#: fails in most of its attempts (docs/metaworld.md, "MT10 at the human pace"), and a limit
+#: close to that rate would make a collection succeed or stop by luck.
 MAX_ATTEMPTS_PER_DEMO = 5
 #: The settings of the recorded cameras, left out of a collection's without cameras.
 CAMERA_SETTINGS = ("cameras", "image_size", "render_quality")

@@ -1,7 +1,7 @@
 # ALOHA Insertion (state observations): ACT trained on 50 human-paced scripted
 # demonstrations, vanilla (ACT's temporal ensembling) against AutoSpeed (NTA), both evaluated
 # again under the high-gain controller, 50 episodes each (the paper's protocol). The small ACT
-# below trains on 2 CPU cores in 30 to 45 minutes for both methods; the paper's size is
+# below trains on a CPU core; the paper's size is
 #   model.horizon=100 model.act.hidden_dim=256 model.act.nheads=8
 #   model.act.num_encoder_layers=4 model.act.num_decoder_layers=7
 seed: 0
@@ -22,7 +22,7 @@ data:
   contact_pace_max: 0.6
   free_pace_min: 0.7     # free motion at a pace in [free_pace_min, 1]
   # the grasps 1 cm above ACT's: at ACT's the fingers close less than a millimetre above the
-  # table, and a policy a millimetre lower jams them on it (docs/aloha.md, "Why Insertion fails")
+  # table, and a policy a millimetre lower jams them on it (docs/aloha.md, "Why Insertion fails: the grasp height")
   grasp_lift: 0.01
   max_steps: 400
   oversample: 1
@@ -46,7 +46,7 @@ model:
 
 autospeed:
   # [1x, 3x]: at the paper's [1x, 4x] AutoSpeed sped through the insertion and lost it at
-  # the default gains (docs/aloha.md, the Insertion three-seed tables)
+  # the default gains (docs/aloha.md, "Insertion on three seeds")
   ratios: [1.0, 1.5, 2.0, 2.5, 3.0]
   w: 0.0
   ratio_coef: 0.01       # the ratio loss reaches the decoder: at 1.0 it swamps ACT's L1 (see the note)

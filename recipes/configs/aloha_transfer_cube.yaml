@@ -1,7 +1,7 @@
 # ALOHA Transfer Cube (state observations): ACT trained on 50 human-paced scripted
 # demonstrations, vanilla (ACT's temporal ensembling) against AutoSpeed (NTA), both evaluated
-# again under the high-gain controller. The small ACT below trains on one CPU core in about
-# 40 minutes (vanilla) and an hour (AutoSpeed); the paper's size is
+# again under the high-gain controller. The small ACT below trains on a CPU core; the
+# paper's size is
 #   model.horizon=100 model.act.hidden_dim=256 model.act.nheads=8
 #   model.act.num_encoder_layers=4 model.act.num_decoder_layers=7
 seed: 0
@@ -43,11 +43,11 @@ model:
 
 autospeed:
   # [1x, 3x]: with the paper's [1x, 4x] ablation range the 6000-step policies of two of three
-  # training seeds stalled after the lift at the set's top (docs/aloha.md, Transfer Cube)
+  # training seeds stalled after the lift at the set's top (docs/aloha.md, its earlier measurements)
   ratios: [1.0, 1.5, 2.0, 2.5, 3.0]
   # the cost's style constant: below 0 leans to faster candidates (the paper's w). -2 ran
   # faster than 0 on every training seed measured, at about the same success under these
-  # gains and less under high gain (docs/aloha.md: the held-out seed)
+  # gains and less under high gain (docs/aloha.md, its earlier measurements)
   w: -2.0
   ratio_coef: 0.01       # the ratio loss reaches the decoder: at 1.0 it swamps ACT's L1 (see the note)
   error_space: action    # every ALOHA dim is an absolute joint target
@@ -56,8 +56,8 @@ autospeed:
 
 train:
   # 3000 steps left AutoSpeed short of vanilla's success at the default gains, and vanilla
-  # faster than its demonstrations; at 6000 both methods' ACT fits them closer (docs/aloha.md,
-  # Transfer Cube: the table of both lengths)
+  # faster than its demonstrations; at 6000 both methods' ACT fits them closer
+  # (docs/aloha.md, its earlier measurements)
   steps: 6000
   batch_size: 64
   lr: 3.0e-4

@@ -1,7 +1,6 @@
 # aloha_transfer_cube_pixels.yaml sized for 2 CPU cores: the top camera at 96 x 128, rendered
-# at the fast quality, through the small convnet, with the joint positions. Runtime on 2 CPU
-# cores: about 65 minutes (4 to collect, 28 to train each method, 3 to evaluate each); the
-# docs/cameras.md has its results.
+# at the fast quality, through the small convnet, with the joint positions. No run of it has
+# kept a results file yet (docs/cameras.md).
 seed: 0
 out_dir: out/aloha_transfer_cube_pixels_cpu
 progress: true

@@ -2,9 +2,8 @@
 # sees the corner2 camera at 84 x 84 (through the small convnet) and the hand, gripper and
 # goal of the state, not the objects: where the button, drawer or window is comes from the
 # image. Rendered at the fast quality (no shadows, reflections, multisampling: several
-# times the frame rate of a software OpenGL). Runtime on 2 CPU cores: 39 minutes (7 to
-# collect, 9 and 10 to train vanilla and AutoSpeed, the rest evaluating); the results are in
-# docs/cameras.md. metaworld_pixels.yaml is the ResNet-18 variant for a GPU.
+# times the frame rate of a software OpenGL). The results are in docs/cameras.md.
+# metaworld_pixels.yaml is the ResNet-18 variant for a GPU.
 seed: 0
 out_dir: out/metaworld_pixels_cpu
 progress: true
