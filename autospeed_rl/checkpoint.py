@@ -25,6 +25,7 @@ from pathlib import Path
 
 import torch
 from omegaconf import DictConfig
+from tensordict.nn import TensorDictSequential
 from torch import nn
 
 from autospeed_rl.config import config_of
@@ -55,6 +56,15 @@ class Checkpoint:
     config: DictConfig
     meta: dict
     state: dict
+
+    def actor(self, execution: DictConfig | None = None) -> nn.Module:
+        """What plays: the policy, followed by its ratio head (read by ``execution``'s
+        ``ratio_rule`` and ``ratio_quantile``; None: the run's own), in eval mode."""
+        if self.ratio_head is None:
+            return self.policy
+        execution = self.config.execution if execution is None else execution
+        self.ratio_head.set_rule(execution.ratio_rule, execution.ratio_quantile)
+        return TensorDictSequential(self.policy, self.ratio_head).eval()
 
 
 def save_checkpoint(

@@ -222,6 +222,16 @@ class FrontierConfig:
 
 
 @dataclass
+class DeployConfig:
+    """``recipes/deploy_sim.py``: each run driven by a
+    :class:`~autospeed_rl.deploy.ChunkRunner` whose chunks take these many control periods
+    to predict while the simulator goes on, in each mode."""
+
+    latencies: list[float] = field(default_factory=lambda: [0.0, 1.0, 2.5, 5.0])
+    modes: list[str] = field(default_factory=lambda: ["async", "sync"])  # async | sync
+
+
+@dataclass
 class TrainConfig:
     steps: int = MISSING
     batch_size: int = 256
@@ -275,6 +285,7 @@ class RecipeConfig:
     constant: ConstantConfig = field(default_factory=ConstantConfig)
     demospeedup: DemoSpeedupConfig = field(default_factory=DemoSpeedupConfig)
     frontier: FrontierConfig = field(default_factory=FrontierConfig)
+    deploy: DeployConfig = field(default_factory=DeployConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
     execution: ExecutionConfig = field(default_factory=ExecutionConfig)
     eval: EvalConfig = field(default_factory=EvalConfig)
@@ -399,6 +410,7 @@ def check_config(cfg: DictConfig) -> None:
     if not (math.isfinite(cfg.demospeedup.bandwidth) and cfg.demospeedup.bandwidth > 0):
         raise ValueError(f"demospeedup.bandwidth must be > 0, got {cfg.demospeedup.bandwidth}.")
     _check_frontier(cfg)
+    _check_deploy(cfg)
     methods = list(cfg.methods)
     unknown = [m for m in methods if m not in METHODS]
     if unknown or len(set(methods)) != len(methods) or "vanilla" not in methods:
@@ -428,6 +440,20 @@ def check_config(cfg: DictConfig) -> None:
             settings.from_config(cfg)
         except ValueError as error:
             raise ValueError(f"data ({what}): {error}") from None
+
+
+def _check_deploy(cfg: DictConfig) -> None:
+    """deploy_sim.py's latencies (finite, >= 0, distinct) and modes (async, sync)."""
+    latencies = [float(v) for v in cfg.deploy.latencies]
+    bad = [v for v in latencies if not (math.isfinite(v) and v >= 0)]
+    if not latencies or bad or len(set(latencies)) != len(latencies):
+        raise ValueError(
+            "deploy.latencies must be distinct, finite and >= 0 control periods, and at least "
+            f"one, got {latencies}."
+        )
+    modes = list(cfg.deploy.modes)
+    if not modes or len(set(modes)) != len(modes) or not set(modes) <= {"async", "sync"}:
+        raise ValueError(f"deploy.modes must be distinct, of async and sync, got {modes}.")
 
 
 def _check_frontier(cfg: DictConfig) -> None:
@@ -553,6 +579,7 @@ RESUME_MAY_CHANGE = (
     "constant",
     "demospeedup",
     "frontier",
+    "deploy",
     "train.steps",
     "train.log_every",
     "train.checkpoint_every",

@@ -24,12 +24,12 @@ import numpy as np
 import torch
 from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDictBase
-from tensordict.nn import TensorDictSequential
 from tensordict.utils import NestedKey
 from torchrl.envs import EnvBase, InitTracker, TransformedEnv
 
 from autospeed_rl import _progress
 from autospeed_rl.checkpoint import load_checkpoint, read_checkpoint
+from autospeed_rl.deploy import ChunkRunner, runner_policy
 from autospeed_rl.keys import PROGRESS_KEY, RATIO_KEY
 from autospeed_rl.launch import forkserver, main_script_hidden
 from autospeed_rl.makers import make_eval_env, make_execution
@@ -371,6 +371,36 @@ def evaluate_checkpoint(
     return _evaluate_tasks(cfg, state["meta"], player, state["method"], progress=progress)
 
 
+def evaluate_runner(
+    cfg: DictConfig,
+    checkpoint: str | Path,
+    *,
+    latency: float,
+    asynchronous: bool,
+    progress: bool = True,
+) -> dict[str, list[EpisodeResult]]:
+    """``{task: episodes}`` of a trained run driven by a
+    :class:`~autospeed_rl.deploy.ChunkRunner`, whose chunks take ``latency`` control periods
+    to predict while the simulator goes on (the robot's case); the same seeds, envs and
+    execution rule as :func:`evaluate_checkpoint`, which is the runner at ``latency=0``.
+    Serial (``eval.workers`` is not read)."""
+    state = read_checkpoint(checkpoint)
+    runner = ChunkRunner.from_checkpoint(
+        checkpoint, latency=latency, asynchronous=asynchronous, execution=cfg.execution
+    )
+    meta, mode = state["meta"], "async" if asynchronous else "sync"
+    episodes = {}
+    for task_id, task in enumerate(meta["tasks"]):
+        env, probes = make_eval_env(cfg, meta, task_id)
+        env = TransformedEnv(env, InitTracker())
+        episodes[task] = evaluate(
+            env, runner_policy(runner), eval_seeds(cfg, task_id),
+            max_steps=cfg.eval.max_steps, progress_bar=progress,
+            description=f"eval {state['method']} {task} latency {latency:g} {mode}", **probes,
+        )  # fmt: skip
+    return episodes
+
+
 def evaluate_expert(
     cfg: DictConfig, meta: dict, *, progress: bool = True
 ) -> dict[str, list[EpisodeResult]] | None:
@@ -515,10 +545,7 @@ def _make_player(
 
         return ScriptedExpert, None
     run = load_checkpoint(player[1])
-    actor = run.policy
-    if run.ratio_head is not None:
-        run.ratio_head.set_rule(cfg.execution.ratio_rule, cfg.execution.ratio_quantile)
-        actor = TensorDictSequential(run.policy, run.ratio_head).eval()
+    actor = run.actor(cfg.execution)
     return (lambda task: actor), (lambda: make_execution(cfg, run.method, run.spec))
 
 

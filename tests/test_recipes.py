@@ -111,6 +111,15 @@ def test_collect_train_evaluate_compare(tmp_path):
     assert policy == evaluate_checkpoint(dealt, checkpoint, progress=False)
     expert = evaluate_expert(serial, loaded.meta, progress=False)
     assert expert == evaluate_expert(dealt, loaded.meta, progress=False)
+    # the robot runtime, from the checkpoint alone: at latency 0 it plays the same episodes
+    from autospeed_rl.eval import evaluate_runner
+
+    driven = evaluate_runner(serial, checkpoint, latency=0.0, asynchronous=True, progress=False)
+    for task, episodes in policy.items():
+        for a, b in zip(episodes, driven[task], strict=True):
+            assert (a.seed, a.success, a.steps, a.speed_trace) == (
+                b.seed, b.success, b.steps, b.speed_trace
+            )  # fmt: skip
     for results in (policy, expert):
         assert list(results) == ["reach-v3", "drawer-close-v3"]
         assert [r.seed for r in results["drawer-close-v3"]] == [2000, 2001, 2002]
@@ -158,6 +167,20 @@ def test_collect_train_evaluate_compare(tmp_path):
     assert "## Hand speed by stage" in report and "| expert |" in report
     for name in ("report.md", "ratio_traces.png", "sr_len.png", "hand_speed.png", "episodes.json"):
         assert (out / name).stat().st_size > 0
+
+    # both trained runs under a latency of 2 control periods, each mode, beside latency 0
+    printed = run(
+        "deploy_sim.py", out, "train.steps=30", "methods=[vanilla,autospeed]",
+        "deploy.latencies=[2.0]", "eval.episodes=1", "eval.max_steps=40",
+    )  # fmt: skip
+    rows = json.loads((out / "deploy.json").read_text())["rows"]
+    assert [(r["method"], r["latency"], r["mode"]) for r in rows] == [
+        (m, latency, mode) for m in ("vanilla", "autospeed")
+        for latency, mode in ((0.0, "-"), (2.0, "async"), (2.0, "sync"))
+    ]  # fmt: skip
+    for row in rows:  # each paired with its method's latency 0 on the same seeds
+        assert row["paired"]["episodes"] == row["episodes"] == 2
+    assert "| autospeed | 2 | sync |" in printed
 
 
 @pytest.mark.slow

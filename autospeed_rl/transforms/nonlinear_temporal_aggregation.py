@@ -247,6 +247,115 @@ class NonlinearTemporalAggregation(Transform):
         else:
             chunk = chunk.reshape(-1, self.horizon, chunk.shape[-1])
             fresh = history.fresh(chunk_id)
+        tensordict.set(self.action_key, self._execute(history, chunk, ratio, chunk_id, fresh))
+        return tensordict
+
+    def execute(
+        self,
+        chunk: torch.Tensor | None,
+        ratio: torch.Tensor | None = None,
+        *,
+        issued_at: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        r"""One control step outside an env: stores ``chunk`` (if any) and returns the action.
+
+        What a robot's loop calls (:class:`~autospeed_rl.deploy.ChunkRunner`), with the rule
+        the env transform executes. ``issued_at`` is the progress clock of the observation
+        the chunk was predicted from (:attr:`progress` when that observation was taken; None:
+        now). A chunk that arrives ``d`` control steps after its observation is stored with
+        that clock, so its first ``k_c = (\tau_s - \tau_c) / r_c`` steps, the ones the
+        robot executed while it was predicted, are skipped, and it covers nothing once
+        ``k_c > H - 1``: a step that no stored chunk covers holds, as in the env, and never
+        extrapolates past a chunk's end.
+
+        Args:
+            chunk: ``[*B, H, D]``, or None: no new chunk this step.
+            ratio: ``[*B, 1]`` (or ``[*B]``), the chunk's ratio; required with a chunk unless
+                the transform reads none (``ratio_key=None``, every chunk at ratio 1).
+            issued_at: ``[*B, 1]`` (or ``[*B]``): the clock the chunk starts at, at most the
+                clock now.
+
+        Returns:
+            The action ``[*B, D]`` to execute now (a new tensor).
+
+        Examples:
+            >>> import torch
+            >>> nta = NonlinearTemporalAggregation(horizon=4, decay=0.0)
+            >>> chunk = torch.arange(4.0).view(1, 4, 1)  # one env, actions 0, 1, 2, 3
+            >>> nta.execute(chunk, torch.ones(1, 1)).round(decimals=4).abs()  # its step 0
+            tensor([[0.]])
+            >>> nta.execute(None)  # no new chunk: the stored one's step 1
+            tensor([[1.]])
+            >>> late = 10 + torch.arange(4.0).view(1, 4, 1)  # predicted at the clock 0
+            >>> nta.execute(late, torch.ones(1, 1), issued_at=torch.zeros(1, 1))  # both at k = 2
+            tensor([[7.]])
+        """
+        if chunk is None:
+            if self._history is None:
+                raise KeyError(
+                    f"{type(self).__name__}.execute: no chunk, and nothing is stored to execute "
+                    "(every episode starts with a chunk)."
+                )
+            history = self._history
+            empty = torch.zeros_like(history.has_last)
+            return self._execute(history, None, None, None, empty).reshape(*history.batch_shape, -1)
+        batch_shape = chunk.shape[:-2]
+        if self.ratio_key is None:
+            if ratio is not None:
+                raise ValueError(
+                    f"{type(self).__name__}.execute: this transform reads no ratio "
+                    "(ratio_key=None: every chunk at ratio 1), got one."
+                )
+        else:
+            if ratio is None:
+                raise KeyError(f"{type(self).__name__}.execute: a chunk came without its ratio.")
+            ratio = self._checked_ratio(self._per_env(ratio, batch_shape, "ratio"), "ratio")
+        self._check_chunk(chunk, batch_shape)
+        history = self._history_for(batch_shape, chunk)
+        if history.batch_shape != batch_shape:
+            raise ValueError(
+                f"{type(self).__name__}.execute: the batch shape changed from "
+                f"{tuple(history.batch_shape)} to {tuple(batch_shape)}."
+            )
+        starts = None
+        if issued_at is not None:
+            starts = self._checked_issue(issued_at, history, batch_shape)
+        chunk = chunk.reshape(-1, self.horizon, chunk.shape[-1])
+        action = self._execute(history, chunk, ratio, None, None, starts=starts)
+        return action.reshape(*batch_shape, -1)
+
+    def hold(self) -> torch.Tensor:
+        """``[*B, D]``: the action that holds the robot where it is, without moving the clock:
+        absolute dims repeat the last executed action, delta dims command no motion (what an
+        uncovered step executes)."""
+        if self._history is None or not self._history.all_have_last:
+            raise KeyError(
+                f"{type(self).__name__}.hold: nothing has been executed yet, so there is no "
+                "action to hold."
+            )
+        history = self._history
+        held = torch.where(history.is_delta, 0.0, history.last)
+        return held.to(history.action_dtype).reshape(*history.batch_shape, -1)
+
+    @property
+    def progress(self) -> torch.Tensor | None:
+        """``[*B, 1]`` float64: the progress clock of the step about to be taken (None
+        before the first chunk)."""
+        if self._history is None:
+            return None
+        return self._history.progress.clone().reshape(*self._history.batch_shape, 1)
+
+    def _execute(
+        self,
+        history: _History,
+        chunk: torch.Tensor | None,
+        ratio: torch.Tensor | None,
+        chunk_id: torch.Tensor | None,
+        fresh: torch.Tensor | None,
+        *,
+        starts: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """Stores the step's chunks and executes the step: ``[N, D]`` in the action dtype."""
         # None: every env got a new chunk (the usual case, checked without a tensor op)
         if fresh is not None and bool(fresh.all()):
             fresh = None
@@ -255,7 +364,7 @@ class NonlinearTemporalAggregation(Transform):
                 f"{type(self).__name__}: no new chunk {self.chunk_key!r} came for an env that "
                 "has nothing stored to execute (every episode starts with a chunk)."
             )
-        history.store(chunk, ratio, chunk_id, fresh)
+        history.store(chunk, ratio, chunk_id, fresh, starts=starts)
 
         action, speed, covered = aggregate_step(
             history.chunks,
@@ -267,11 +376,7 @@ class NonlinearTemporalAggregation(Transform):
             speed_limits=history.speed_limits(self.max_speed_change),
         )
         history.advance(action, speed, covered)
-        tensordict.set(
-            self.action_key,
-            history.last.to(history.action_dtype, copy=True).reshape(*batch_shape, -1),
-        )
-        return tensordict
+        return history.last.to(history.action_dtype, copy=True).reshape(*history.batch_shape, -1)
 
     # ---- internals ---------------------------------------------------------------------
     def _read_per_env(
@@ -279,12 +384,16 @@ class NonlinearTemporalAggregation(Transform):
     ) -> torch.Tensor | None:
         """``[N]``: the entry ``key`` (one value per env, ``[*B]`` or ``[*B, 1]``), or None."""
         value = tensordict.get(key, default=None)
-        if value is not None and value.shape not in (batch_shape, (*batch_shape, 1)):
+        return None if value is None else self._per_env(value, batch_shape, repr(key))
+
+    def _per_env(self, value: torch.Tensor, batch_shape: torch.Size, name: str) -> torch.Tensor:
+        """``[N]``: ``value``, one per env (``[*B]`` or ``[*B, 1]``), or an error naming it."""
+        if value.shape not in (batch_shape, (*batch_shape, 1)):
             raise ValueError(
-                f"{type(self).__name__}: {key!r} must be shaped {(*batch_shape, 1)}, got "
+                f"{type(self).__name__}: {name} must be shaped {(*batch_shape, 1)}, got "
                 f"{tuple(value.shape)}."
             )
-        return None if value is None else value.reshape(-1)
+        return value.reshape(-1)
 
     def _read_ratio(
         self, tensordict: TensorDictBase, batch_shape: torch.Size
@@ -296,15 +405,33 @@ class NonlinearTemporalAggregation(Transform):
             raise KeyError(
                 f"{type(self).__name__}: a chunk came without its ratio {self.ratio_key!r}."
             )
+        return self._checked_ratio(ratio, repr(self.ratio_key))
+
+    def _checked_ratio(self, ratio: torch.Tensor, name: str) -> torch.Tensor:
+        """``ratio`` ``[N]``, checked to lie in ``ratio_range``."""
         values = ratio.tolist()  # one copy: the envs are few, and each tensor op costs more
         # float32 rounding of the range's ends is in range (2.2 is 2.2000000477 in float32)
         lowest, highest = self.ratio_range[0] * (1 - 1e-6), self.ratio_range[1] * (1 + 1e-6)
         if not all(lowest <= value <= highest for value in values):  # NaN fails
             raise ValueError(
-                f"{type(self).__name__}: {self.ratio_key!r} must lie in ratio_range "
+                f"{type(self).__name__}: {name} must lie in ratio_range "
                 f"{list(self.ratio_range)}, got {values}."
             )
         return ratio
+
+    def _checked_issue(
+        self, issued_at: torch.Tensor, history: _History, batch_shape: torch.Size
+    ) -> torch.Tensor:
+        """``[N]`` float64: ``issued_at`` checked to be finite and at most the clock now."""
+        issued = self._per_env(issued_at, batch_shape, "issued_at").to(history.progress)
+        # the clock now, in the float32 that :attr:`progress` may have been read back in
+        now = history.progress * (1 + 1e-6) + 1e-6
+        if not bool(torch.isfinite(issued).all()) or bool((issued > now).any()):
+            raise ValueError(
+                f"{type(self).__name__}.execute: issued_at must be finite and at most the "
+                f"clock now {history.progress.tolist()}, got {issued.tolist()}."
+            )
+        return torch.minimum(issued, history.progress)
 
     def _read_chunk_id(
         self, tensordict: TensorDictBase, batch_shape: torch.Size
@@ -462,24 +589,28 @@ class _History:
         ratio: torch.Tensor | None,
         chunk_id: torch.Tensor | None,
         fresh: torch.Tensor | None,
+        *,
+        starts: torch.Tensor | None = None,
     ) -> None:
         """Fills this step's slot: the new chunk ``[N, H, D]`` and ratio ``[N]`` (None: 1) of
-        the ``fresh`` envs (None: all), empty for the others."""
+        the ``fresh`` envs (None: all), empty for the others, starting at the clock
+        ``starts`` ``[N]`` (None: now)."""
         slot = self.cursor
         self.cursor = (slot + 1) % self.window
-        starts = self.starts.select(1, slot)
+        slot_starts = self.starts.select(1, slot)
         if fresh is not None and not fresh.any():
-            starts.fill_(math.inf)
+            slot_starts.fill_(math.inf)
             return
         self.chunks.select(1, slot).copy_(chunk)  # to float64 in the copy
         if ratio is None:
             self.ratios.select(1, slot).fill_(1.0)
         else:
             self.ratios.select(1, slot).copy_(ratio)
+        clock = self.progress if starts is None else starts
         if fresh is None:  # the usual case, without the masking
-            starts.copy_(self.progress)
+            slot_starts.copy_(clock)
         else:
-            starts.copy_(torch.where(fresh, self.progress, math.inf))
+            slot_starts.copy_(torch.where(fresh, clock, math.inf))
         if chunk_id is not None:
             if fresh is None:
                 self.newest_id.copy_(chunk_id)

@@ -1,0 +1,88 @@
+"""What ChunkRunner.act costs a robot's loop apart from the model's forward, p50 and p99.
+
+    python benchmarks/act_overhead.py [--calls 3000] [--horizon 16 32] [--dims 4 14]
+
+For each size (make demo's H = 16, D = 4 with its three delta dims; Transfer Cube's H = 32,
+D = 14), an actor whose forward is a table lookup (so the figure is the runner's own cost:
+the observation's conversion, the prediction's bookkeeping, NTA's step and the action's
+conversion), B = 1, numpy in and out, in three loops:
+
+- ``sync, latency 0``: a new chunk every call (the simulators' loop, NTA's most work);
+- ``async, latency 2.5``: a new chunk every third call, the others execute the stored ones;
+- ``thread``: the worker thread on the wall clock, a new chunk whenever the last is done.
+
+Printed: p50 and p99 of the wall time of one ``act`` call in milliseconds (issue 45's
+floor: p99 <= 1 ms apart from the forward), after a warm-up of 200 calls.
+"""
+
+import argparse
+import time
+
+import numpy as np
+import torch
+from tensordict.nn import TensorDictModule
+
+from autospeed_rl.deploy import ChunkRunner, SimulatedLatency, ThreadedPredictor
+from autospeed_rl.keys import RATIO_KEY
+from autospeed_rl.transforms import NonlinearTemporalAggregation
+
+
+def lookup_actor(horizon: int, dims: int, obs_dim: int) -> TensorDictModule:
+    """A chunk and a ratio read from a table by the observation's first value: no model."""
+    chunks = 0.5 * torch.rand(64, horizon, dims)
+    ratios = 1.0 + torch.rand(64, 1)
+
+    def forward(observation):
+        i = int(observation[0, 0].item() * 1000) % 64
+        return chunks[i].unsqueeze(0), ratios[i].unsqueeze(0)
+
+    return TensorDictModule(
+        forward, in_keys=["observation"], out_keys=[("vla_action", "chunk"), RATIO_KEY]
+    )
+
+
+def time_calls(runner: ChunkRunner, observations: np.ndarray, warmup: int) -> np.ndarray:
+    times = []
+    for step, observation in enumerate(observations):
+        start = time.perf_counter()
+        runner.act(observation)
+        if step >= warmup:
+            times.append(time.perf_counter() - start)
+    return np.array(times)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--calls", type=int, default=3000)
+    parser.add_argument("--horizon", type=int, nargs="+", default=[16, 32])
+    parser.add_argument("--dims", type=int, nargs="+", default=[4, 14])
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    print(f"calls={args.calls} torch_threads={torch.get_num_threads()}")
+    print("| H | D | loop | p50 (ms) | p99 (ms) | max (ms) |")
+    print("|---|---|---|---|---|---|")
+    warmup = 200
+    for horizon, dims in zip(args.horizon, args.dims, strict=True):
+        obs_dim = 2 * dims
+        delta = [0, 1, 2] if dims == 4 else None  # make demo's xyz deltas
+
+        def execution(horizon=horizon, delta=delta):
+            return NonlinearTemporalAggregation(horizon, delta_dims=delta, ratio_range=(1.0, 2.0))
+
+        observations = np.random.default_rng(0).random((args.calls + warmup, obs_dim))
+        observations = observations.astype(np.float32)
+        loops = {
+            "sync, latency 0": dict(predictor=SimulatedLatency(0.0), asynchronous=False),
+            "async, latency 2.5": dict(predictor=SimulatedLatency(2.5)),
+            "thread": dict(predictor=ThreadedPredictor()),
+        }
+        for name, options in loops.items():
+            runner = ChunkRunner(lookup_actor(horizon, dims, obs_dim), execution, **options)
+            seconds = time_calls(runner, observations, warmup)
+            runner.close()
+            p50, p99, top = np.percentile(seconds, [50, 99, 100]) * 1e3
+            print(f"| {horizon} | {dims} | {name} | {p50:.3f} | {p99:.3f} | {top:.3f} |")
+
+
+if __name__ == "__main__":
+    main()
