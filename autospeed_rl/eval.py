@@ -352,6 +352,14 @@ def evaluate_checkpoint(
     :func:`~autospeed_rl.makers.make_eval_env`'s env.
     """
     # the checks read the file's state; the policy is built once, where it plays
+    state = _playable(cfg, checkpoint)
+    player = ("checkpoint", str(checkpoint))
+    return _evaluate_tasks(cfg, state["meta"], player, state["method"], progress=progress)
+
+
+def _playable(cfg: DictConfig, checkpoint: str | Path) -> dict:
+    """The checkpoint's state, checked to be complete (or ``eval.allow_incomplete``) and of
+    ``model.horizon``."""
     state = read_checkpoint(checkpoint)
     step, steps = state["step"], state["config"]["train"]["steps"]
     if step < steps:
@@ -360,15 +368,14 @@ def evaluate_checkpoint(
                 f"{checkpoint} is at step {step} of its run's {steps}: finish the run with "
                 "train.py, or set eval.allow_incomplete=true to evaluate it as it is."
             )
-        warnings.warn(f"{checkpoint}: evaluating step {step} of {steps}.", stacklevel=2)
+        warnings.warn(f"{checkpoint}: evaluating step {step} of {steps}.", stacklevel=3)
     horizon = state["spec"]["horizon"]
     if cfg.model.horizon != horizon:
         raise ValueError(
             f"model.horizon={cfg.model.horizon} but {checkpoint} was trained with "
             f"model.horizon={horizon}: evaluate it with its own."
         )
-    player = ("checkpoint", str(checkpoint))
-    return _evaluate_tasks(cfg, state["meta"], player, state["method"], progress=progress)
+    return state
 
 
 def evaluate_runner(
@@ -382,9 +389,9 @@ def evaluate_runner(
     """``{task: episodes}`` of a trained run driven by a
     :class:`~autospeed_rl.deploy.ChunkRunner`, whose chunks take ``latency`` control periods
     to predict while the simulator goes on (the robot's case); the same seeds, envs and
-    execution rule as :func:`evaluate_checkpoint`, which is the runner at ``latency=0``.
-    Serial (``eval.workers`` is not read)."""
-    state = read_checkpoint(checkpoint)
+    execution rule as :func:`evaluate_checkpoint`, which is the runner at ``latency=0``, and
+    the same checks of the checkpoint. Serial (``eval.workers`` is not read)."""
+    state = _playable(cfg, checkpoint)
     runner = ChunkRunner.from_checkpoint(
         checkpoint, latency=latency, asynchronous=asynchronous, execution=cfg.execution
     )

@@ -482,7 +482,7 @@ def make_execution(cfg: DictConfig, method: str, spec: SpeedSpec) -> Transform:
     window = cfg.execution.window
     one_ratio = method != "autospeed"
     if one_ratio and window is None:
-        return TemporalEnsemble(spec.horizon, decay=cfg.execution.decay)
+        return TemporalEnsemble(spec.horizon, decay=cfg.execution.decay, delta_dims=spec.delta_dims)
     # NTA reads no ratio for a one-ratio method: its chunks' steps are executed one by one
     return NonlinearTemporalAggregation.from_spec(
         spec.with_ratios([1.0]) if one_ratio else spec,

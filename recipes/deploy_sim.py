@@ -43,10 +43,13 @@ for method, checkpoint in checkpoints.items():
     for latency in latencies:
         modes = ["async"] if latency == 0 else list(cfg.deploy.modes)  # at 0 they coincide
         for mode in modes:
-            results = evaluate_runner(
-                cfg, checkpoint, latency=latency, asynchronous=mode == "async",
-                progress=cfg.progress,
-            )  # fmt: skip
+            try:
+                results = evaluate_runner(
+                    cfg, checkpoint, latency=latency, asynchronous=mode == "async",
+                    progress=cfg.progress,
+                )  # fmt: skip
+            except ValueError as error:  # an incomplete run, or another horizon
+                raise SystemExit(str(error)) from None
             episodes = [r for task_results in results.values() for r in task_results]
             reference = episodes if latency == 0 else reference
             rows.append({

@@ -265,3 +265,18 @@ def test_the_control_loop_keeps_its_period_and_counts_overruns():
     assert report.periods == 4 and report.overruns == 1 and robot.steps == 4
     np.testing.assert_allclose(slept, [0.018, 0.018, 0.018], atol=1e-9)
     np.testing.assert_allclose(report.act_seconds, [0.002, 0.05, 0.002, 0.002], atol=1e-9)
+
+
+def test_ensembling_with_delta_dims_executes_the_same_and_holds_without_motion():
+    """ACT's ensembling (vanilla's execution) told which dims are deltas: every covered step
+    as before, and a step no chunk covers commands no motion on them instead of repeating
+    the last displacement (a synchronous robot loop's wait)."""
+    chunks = torch.randn(8, 1, H, D, generator=torch.Generator().manual_seed(6))
+    plain, delta = TemporalEnsemble(H), TemporalEnsemble(H, delta_dims=[0])
+    for chunk in chunks:
+        torch.testing.assert_close(delta.execute(chunk), plain.execute(chunk))
+    for _ in range(H - 1):  # the last chunk's remaining steps
+        torch.testing.assert_close(delta.execute(None), plain.execute(None))
+    last = plain.execute(None)  # nothing covers this step: both hold
+    held = delta.execute(None)
+    assert held[0, 0] == 0 and held[0, 1] == last[0, 1]

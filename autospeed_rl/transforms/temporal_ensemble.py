@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 from tensordict.utils import NestedKey
 from torchrl.data.vla import ACTION_CHUNK_KEY, ACTION_KEY
 
@@ -26,12 +28,17 @@ class TemporalEnsemble(NonlinearTemporalAggregation):
     transforms share one implementation and one env contract (specs, partial resets,
     skipped steps, errors). Only the chunk replaces the base action in the input spec: no
     ratio is read and no progress is observed. A history of ``H`` chunks suffices.
+    ``delta_dims`` changes nothing a covered step executes (at integer indices a delta
+    dim's path increment is its action), only what a step that no chunk covers does: a
+    delta dim then commands no motion instead of repeating its last step (what a robot's
+    loop needs while it waits for a late chunk, :class:`~autospeed_rl.deploy.ChunkRunner`).
 
     Args:
         horizon: the chunk length ``H``.
 
     Keyword Args:
         decay: ACT's ``m``. Defaults to 0.01.
+        delta_dims: indices of the action dims that command displacements.
         chunk_key: defaults to ``("vla_action", "chunk")``.
         action_key: the base env's action. Defaults to ``"action"``.
 
@@ -55,6 +62,7 @@ class TemporalEnsemble(NonlinearTemporalAggregation):
         horizon: int,
         *,
         decay: float = 0.01,
+        delta_dims: Sequence[int] | None = None,
         chunk_key: NestedKey = ACTION_CHUNK_KEY,
         action_key: NestedKey = ACTION_KEY,
     ) -> None:
@@ -62,6 +70,7 @@ class TemporalEnsemble(NonlinearTemporalAggregation):
             horizon,
             decay=decay,
             window=horizon,
+            delta_dims=delta_dims,
             chunk_key=chunk_key,
             ratio_key=None,
             progress_key=None,
@@ -69,4 +78,7 @@ class TemporalEnsemble(NonlinearTemporalAggregation):
         )
 
     def __repr__(self) -> str:
-        return f"{type(self).__name__}(horizon={self.horizon}, decay={self.decay})"
+        return (
+            f"{type(self).__name__}(horizon={self.horizon}, decay={self.decay}, "
+            f"delta_dims={self.delta_dims})"
+        )
