@@ -9,7 +9,10 @@ conversion), B = 1, numpy in and out, in three loops:
 
 - ``sync, latency 0``: a new chunk every call (the simulators' loop, NTA's most work);
 - ``async, latency 2.5``: a new chunk every third call, the others execute the stored ones;
-- ``thread``: the worker thread on the wall clock, a new chunk whenever the last is done.
+- ``thread``: the worker thread on the wall clock, a new chunk whenever the last is done;
+- ``thread, MLP forward in flight``: the same with an actor that runs a real forward (an MLP
+  of ``--mlp-width`` units, a few milliseconds) in the worker, beside the loop's calls: what
+  the thread costs the loop (the GIL, the cores) while the model predicts.
 
 Printed: p50 and p99 of the wall time of one ``act`` call in milliseconds (issue 45's
 floor: p99 <= 1 ms apart from the forward), after a warm-up of 200 calls.
@@ -17,6 +20,7 @@ floor: p99 <= 1 ms apart from the forward), after a warm-up of 200 calls.
 
 import argparse
 import time
+import warnings
 
 import numpy as np
 import torch
@@ -41,6 +45,24 @@ def lookup_actor(horizon: int, dims: int, obs_dim: int) -> TensorDictModule:
     )
 
 
+def mlp_actor(horizon: int, dims: int, obs_dim: int, width: int) -> TensorDictModule:
+    """A chunk from a four-layer MLP (a forward of a few milliseconds), at ratio 1.5."""
+    mlp = torch.nn.Sequential(
+        torch.nn.Linear(obs_dim, width), torch.nn.ReLU(),
+        torch.nn.Linear(width, width), torch.nn.ReLU(),
+        torch.nn.Linear(width, width), torch.nn.ReLU(),
+        torch.nn.Linear(width, horizon * dims), torch.nn.Tanh(),
+    ).eval()  # fmt: skip
+
+    def forward(observation):
+        chunk = mlp(observation).view(-1, horizon, dims)
+        return chunk, torch.full((observation.shape[0], 1), 1.5)
+
+    return TensorDictModule(
+        forward, in_keys=["observation"], out_keys=[("vla_action", "chunk"), RATIO_KEY]
+    )
+
+
 def time_calls(runner: ChunkRunner, observations: np.ndarray, warmup: int) -> np.ndarray:
     times = []
     for step, observation in enumerate(observations):
@@ -56,8 +78,12 @@ def main() -> None:
     parser.add_argument("--calls", type=int, default=3000)
     parser.add_argument("--horizon", type=int, nargs="+", default=[16, 32])
     parser.add_argument("--dims", type=int, nargs="+", default=[4, 14])
+    parser.add_argument("--mlp-width", type=int, default=2048)
     args = parser.parse_args()
     torch.set_num_threads(1)
+    # act is called back to back, faster than any control rate, so a real forward outlasts
+    # the stored chunks and the runner holds: expected here, not worth a warning
+    warnings.filterwarnings("ignore", message="ChunkRunner: at period")
     print(f"calls={args.calls} torch_threads={torch.get_num_threads()}")
     print("| H | D | loop | p50 (ms) | p99 (ms) | max (ms) |")
     print("|---|---|---|---|---|---|")
@@ -71,13 +97,16 @@ def main() -> None:
 
         observations = np.random.default_rng(0).random((args.calls + warmup, obs_dim))
         observations = observations.astype(np.float32)
+        lookup = lookup_actor(horizon, dims, obs_dim)
+        mlp = mlp_actor(horizon, dims, obs_dim, args.mlp_width)
         loops = {
-            "sync, latency 0": dict(predictor=SimulatedLatency(0.0), asynchronous=False),
-            "async, latency 2.5": dict(predictor=SimulatedLatency(2.5)),
-            "thread": dict(predictor=ThreadedPredictor()),
+            "sync, latency 0": (lookup, dict(predictor=SimulatedLatency(0.0), asynchronous=False)),
+            "async, latency 2.5": (lookup, dict(predictor=SimulatedLatency(2.5))),
+            "thread": (lookup, dict(predictor=ThreadedPredictor())),
+            "thread, MLP forward in flight": (mlp, dict(predictor=ThreadedPredictor())),
         }
-        for name, options in loops.items():
-            runner = ChunkRunner(lookup_actor(horizon, dims, obs_dim), execution, **options)
+        for name, (actor, options) in loops.items():
+            runner = ChunkRunner(actor, execution, **options)
             seconds = time_calls(runner, observations, warmup)
             runner.close()
             p50, p99, top = np.percentile(seconds, [50, 99, 100]) * 1e3
