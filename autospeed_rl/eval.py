@@ -42,6 +42,8 @@ __all__ = [
     "evaluate",
     "evaluate_checkpoint",
     "evaluate_expert",
+    "evaluate_runner",
+    "playable",
     "run_episode",
     "summarize",
     "wilson_interval",
@@ -352,14 +354,15 @@ def evaluate_checkpoint(
     :func:`~autospeed_rl.makers.make_eval_env`'s env.
     """
     # the checks read the file's state; the policy is built once, where it plays
-    state = _playable(cfg, checkpoint)
+    state = playable(cfg, checkpoint)
     player = ("checkpoint", str(checkpoint))
     return _evaluate_tasks(cfg, state["meta"], player, state["method"], progress=progress)
 
 
-def _playable(cfg: DictConfig, checkpoint: str | Path) -> dict:
-    """The checkpoint's state, checked to be complete (or ``eval.allow_incomplete``) and of
-    ``model.horizon``."""
+def playable(cfg: DictConfig, checkpoint: str | Path) -> dict:
+    """The checkpoint's state (:func:`~autospeed_rl.checkpoint.read_checkpoint`), checked to
+    be complete (or ``eval.allow_incomplete``) and of ``cfg``'s ``model.horizon``: what an
+    evaluation refuses before it builds anything."""
     state = read_checkpoint(checkpoint)
     step, steps = state["step"], state["config"]["train"]["steps"]
     if step < steps:
@@ -391,7 +394,7 @@ def evaluate_runner(
     to predict while the simulator goes on (the robot's case); the same seeds, envs and
     execution rule as :func:`evaluate_checkpoint`, which is the runner at ``latency=0``, and
     the same checks of the checkpoint. Serial (``eval.workers`` is not read)."""
-    state = _playable(cfg, checkpoint)
+    state = playable(cfg, checkpoint)
     runner = ChunkRunner.from_checkpoint(
         checkpoint, latency=latency, asynchronous=asynchronous, execution=cfg.execution
     )

@@ -21,7 +21,7 @@ from pathlib import Path
 from omegaconf import OmegaConf
 
 from autospeed_rl.config import load_config
-from autospeed_rl.eval import compare, evaluate_runner
+from autospeed_rl.eval import compare, evaluate_runner, playable
 from autospeed_rl.report import method_summary
 
 # ---- config ----------------------------------------------------------------------------
@@ -35,6 +35,11 @@ checkpoints = {method: out_dir / method / "checkpoint.pt" for method in cfg.meth
 missing = [str(path) for path in checkpoints.values() if not path.exists()]
 if missing:
     raise SystemExit(f"no trained run at {missing}: train it first (recipes/train.py).")
+for checkpoint in checkpoints.values():
+    try:
+        playable(cfg, checkpoint)
+    except ValueError as error:  # an incomplete run, or another horizon
+        raise SystemExit(str(error)) from None
 
 # ---- each method, latency and mode --------------------------------------------------------
 rows = []
@@ -43,13 +48,10 @@ for method, checkpoint in checkpoints.items():
     for latency in latencies:
         modes = ["async"] if latency == 0 else list(cfg.deploy.modes)  # at 0 they coincide
         for mode in modes:
-            try:
-                results = evaluate_runner(
-                    cfg, checkpoint, latency=latency, asynchronous=mode == "async",
-                    progress=cfg.progress,
-                )  # fmt: skip
-            except ValueError as error:  # an incomplete run, or another horizon
-                raise SystemExit(str(error)) from None
+            results = evaluate_runner(
+                cfg, checkpoint, latency=latency, asynchronous=mode == "async",
+                progress=cfg.progress,
+            )  # fmt: skip
             episodes = [r for task_results in results.values() for r in task_results]
             reference = episodes if latency == 0 else reference
             rows.append({

@@ -26,14 +26,14 @@ H, D = 6, 2
 CHUNK = ("vla_action", "chunk")
 
 
-def random_actor(ratio=None, seed=0):
+def random_actor(ratio=None, seed=0, horizon=H):
     """An actor whose chunk is a fixed random function of the observation (so that a chunk
     can be recomputed from the observation it was predicted from), with a ratio if given."""
     gen = torch.Generator().manual_seed(seed)
-    mix = torch.randn(2 * D, H * D, generator=gen)
+    mix = torch.randn(2 * D, horizon * D, generator=gen)
 
     def chunk_of(observation):
-        return torch.tanh(observation @ mix).view(*observation.shape[:-1], H, D)
+        return torch.tanh(observation @ mix).view(*observation.shape[:-1], horizon, D)
 
     out_keys = [CHUNK]
     if ratio is None:
@@ -142,7 +142,7 @@ def test_a_prediction_that_outlasts_the_chunks_holds_warns_and_never_extrapolate
     runner = ChunkRunner(actor, lambda: TemporalEnsemble(H, decay=0.0),
                          predictor=SimulatedLatency(H + 3))  # fmt: skip
     observations = torch.randn(H + 6, 2 * D, generator=torch.Generator().manual_seed(2))
-    with pytest.warns(UserWarning, match="outlasted the stored chunks"):
+    with pytest.warns(UserWarning, match="no stored chunk covered the step"):
         actions = [runner.act(o) for o in observations]
     first, second = chunk_of(observations[0]), chunk_of(observations[1])
     # the first chunk to its end, then its last action held until the second arrives at
@@ -280,3 +280,59 @@ def test_ensembling_with_delta_dims_executes_the_same_and_holds_without_motion()
     last = plain.execute(None)  # nothing covers this step: both hold
     held = delta.execute(None)
     assert held[0, 0] == 0 and held[0, 1] == last[0, 1]
+
+
+def test_the_worker_reads_the_observation_as_it_was_and_in_the_models_dtype():
+    """A driver that reuses its observation buffer while the worker predicts, and hands in
+    numpy's default float64 to a float32 model."""
+    release = threading.Event()
+    linear = torch.nn.Linear(2 * D, H * D)
+    seen = []
+
+    def forward(observation):
+        if seen:  # the second prediction waits while the loop rewrites the buffer
+            assert release.wait(10)
+        seen.append(observation.clone())
+        return linear(observation).view(-1, H, D)
+
+    actor = TensorDictModule(forward, in_keys=["observation"], out_keys=[CHUNK])
+    actor.linear = linear  # the actor's parameters give the model's dtype
+    runner = ChunkRunner(actor, lambda: TemporalEnsemble(H), predictor=ThreadedPredictor())
+    buffer = np.arange(2 * D, dtype=np.float64)
+    try:
+        assert runner.act(buffer).dtype == np.float32
+        runner.act(buffer)  # the second prediction starts from this buffer's values
+        buffer[:] = -1.0
+        release.set()
+        assert runner.predictor.finished(10)
+        runner.act(buffer)
+    finally:
+        release.set()
+        runner.close()
+    assert seen[1].dtype == torch.float32
+    torch.testing.assert_close(seen[1][0], torch.arange(2.0 * D))
+
+
+def test_a_late_chunk_that_arrives_past_its_end_is_counted_as_a_hold():
+    """A first chunk at ratio 4, the next at ratio 1, three periods late: by its arrival the
+    first has moved the clock 12 steps of demonstration past the second's issue, beyond
+    its H - 1 = 3: it arrives past its end, covers nothing, and its period holds."""
+    _, chunk_of = random_actor(horizon=4)
+
+    def forward(observation):
+        fast = observation[..., :1] > 0  # the first observation is positive, the rest not
+        return chunk_of(observation), torch.where(fast, 4.0, 1.0)
+
+    actor = TensorDictModule(forward, in_keys=["observation"], out_keys=[CHUNK, RATIO_KEY])
+    runner = ChunkRunner(
+        actor, lambda: NonlinearTemporalAggregation(4, ratio_range=(1.0, 4.0)),
+        predictor=SimulatedLatency(3.0),
+    )  # fmt: skip
+    observations = -torch.rand(8, 2 * D, generator=torch.Generator().manual_seed(7))
+    observations[0] = 1.0
+    with pytest.warns(UserWarning, match="no stored chunk covered the step"):
+        for observation in observations:
+            runner.act(observation)
+    # periods 0-3 run the first chunk; the second arrives at 4 past its end (held), 5 and
+    # 6 wait for the third (held), which arrives at 7 at its step 0
+    assert runner.held == 3

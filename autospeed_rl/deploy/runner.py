@@ -43,8 +43,10 @@ class ChunkRunner:
       counts the period in :attr:`held` and warns once an episode: it never extrapolates
       past a chunk's end.
     - **synchronous**: the loop waits for each prediction and the world does not: every
-      period while one is in flight holds, and the period it arrives executes its first
-      step. With a latency of 0 both modes are the simulators' own loop.
+      period while one is in flight holds, and the period it arrives executes the stored
+      chunks from the clock (the new one from about its step 1: its observation was taken
+      before the last executed step). With a latency of at most one period the two modes
+      are the same; at 0 both are the simulators' own loop.
 
     An episode's first chunk is waited for (the robot is at rest until it has one). Inputs
     are plain: ``observation`` is a mapping from the policy's input keys (``"observation"``,
@@ -105,6 +107,8 @@ class ChunkRunner:
         self.chunk_key, self.ratio_key = chunk_key, ratio_key
         self.device = torch.device(device)
         self.in_keys = list(actor.in_keys)
+        parameter = next(iter(actor.parameters()), None)
+        self._dtype = torch.get_default_dtype() if parameter is None else parameter.dtype
         self.reset()
 
     @classmethod
@@ -167,9 +171,11 @@ class ChunkRunner:
                 if arrived is None:  # a prediction that takes no time arrives at once
                     arrived = self.predictor.arrived(self.tick)
             if arrived is not None:
-                action = self._store(arrived)
+                action = self._executed(self._store(arrived), clock)
+            elif self.asynchronous:
+                action = self._executed(self.execution.execute(None), clock)
             else:
-                action = self._execute_stored() if self.asynchronous else self._block()
+                action = self._block()
         self.tick += 1
         action = action[0].detach().cpu()
         return action.numpy() if as_numpy else action
@@ -191,10 +197,13 @@ class ChunkRunner:
                 f"reads {self.in_keys}; got {list(observation)})."
             )
         as_numpy = isinstance(observation[self.in_keys[0]], np.ndarray)
-        entries = {
-            key: torch.as_tensor(observation[key], device=self.device).unsqueeze(0)
-            for key in self.in_keys
-        }
+        entries = {}
+        for key in self.in_keys:
+            # a copy: the caller may reuse its buffer while a worker thread reads this one
+            value = torch.as_tensor(observation[key]).to(self.device, copy=True)
+            if value.is_floating_point():  # float64 numpy in, the model's dtype
+                value = value.to(self._dtype)
+            entries[key] = value.unsqueeze(0)
         return TensorDict(entries, batch_size=[1], device=self.device), as_numpy
 
     def _predict(self, inputs: TensorDict, issued_at: torch.Tensor) -> tuple:
@@ -213,16 +222,16 @@ class ChunkRunner:
         chunk, ratio, issued_at = prediction
         return self.execution.execute(chunk, ratio, issued_at=issued_at)
 
-    def _execute_stored(self) -> torch.Tensor:
-        before = self.execution.progress
-        action = self.execution.execute(None)
-        if torch.equal(before, self.execution.progress):  # no stored chunk covered it
+    def _executed(self, action: torch.Tensor, clock: torch.Tensor) -> torch.Tensor:
+        """``action``, counted in :attr:`held` (and warned of, once an episode) when no
+        stored chunk covered its period: the clock did not move."""
+        if torch.equal(clock, self.execution.progress):
             self.held += 1
             if not self._warned:
                 warnings.warn(
-                    f"ChunkRunner: at period {self.tick} the prediction in flight outlasted "
-                    "the stored chunks; the robot holds until it arrives (ChunkRunner.held "
-                    "counts such periods).",
+                    f"ChunkRunner: at period {self.tick} no stored chunk covered the step (the "
+                    "prediction in flight outlasted them, or arrived past its end); the robot "
+                    "holds until one does (ChunkRunner.held counts such periods).",
                     stacklevel=3,
                 )
                 self._warned = True
