@@ -14,8 +14,10 @@ conversion), B = 1, numpy in and out, in three loops:
   of ``--mlp-width`` units, a few milliseconds) in the worker, beside the loop's calls: what
   the thread costs the loop (the GIL, the cores) while the model predicts.
 
-Printed: p50 and p99 of the wall time of one ``act`` call in milliseconds (issue 45's
-floor: p99 <= 1 ms apart from the forward), after a warm-up of 200 calls.
+Printed, after a warm-up of 200 calls: p50 and p99 of the wall time of one ``act`` call in
+milliseconds, and of the same less the actor's call where the loop runs it (the synchronous
+and simulated loops; the worker thread's forward is not in ``act``): issue 45's floor is
+p99 <= 1 ms apart from the forward.
 """
 
 import argparse
@@ -63,14 +65,33 @@ def mlp_actor(horizon: int, dims: int, obs_dim: int, width: int) -> TensorDictMo
     )
 
 
-def time_calls(runner: ChunkRunner, observations: np.ndarray, warmup: int) -> np.ndarray:
-    times = []
+class TimedActor(torch.nn.Module):
+    """``actor``, with the seconds its calls took summed in ``spent``."""
+
+    def __init__(self, actor: torch.nn.Module) -> None:
+        super().__init__()
+        self.actor, self.spent = actor, 0.0
+        self.in_keys, self.out_keys = actor.in_keys, actor.out_keys
+
+    def forward(self, tensordict):
+        start = time.perf_counter()
+        out = self.actor(tensordict)
+        self.spent += time.perf_counter() - start
+        return out
+
+
+def time_calls(runner: ChunkRunner, observations: np.ndarray, warmup: int) -> tuple:
+    """``act``'s seconds per call, and the same less the actor's call made inside it."""
+    times, apart = [], []
     for step, observation in enumerate(observations):
+        spent = runner.actor.spent
         start = time.perf_counter()
         runner.act(observation)
+        elapsed = time.perf_counter() - start
         if step >= warmup:
-            times.append(time.perf_counter() - start)
-    return np.array(times)
+            times.append(elapsed)
+            apart.append(elapsed - (runner.actor.spent - spent))
+    return np.array(times), np.array(apart)
 
 
 def main() -> None:
@@ -85,8 +106,8 @@ def main() -> None:
     # the stored chunks and the runner holds: expected here, not worth a warning
     warnings.filterwarnings("ignore", message="ChunkRunner: at period")
     print(f"calls={args.calls} torch_threads={torch.get_num_threads()}")
-    print("| H | D | loop | p50 (ms) | p99 (ms) | max (ms) |")
-    print("|---|---|---|---|---|---|")
+    print("| H | D | loop | act p50 (ms) | act p99 | less the forward: p50 | p99 | max |")
+    print("|---|---|---|---|---|---|---|---|")
     warmup = 200
     for horizon, dims in zip(args.horizon, args.dims, strict=True):
         obs_dim = 2 * dims
@@ -106,11 +127,17 @@ def main() -> None:
             "thread, MLP forward in flight": (mlp, dict(predictor=ThreadedPredictor())),
         }
         for name, (actor, options) in loops.items():
-            runner = ChunkRunner(actor, execution, **options)
-            seconds = time_calls(runner, observations, warmup)
+            runner = ChunkRunner(TimedActor(actor), execution, **options)
+            seconds, apart = time_calls(runner, observations, warmup)
             runner.close()
-            p50, p99, top = np.percentile(seconds, [50, 99, 100]) * 1e3
-            print(f"| {horizon} | {dims} | {name} | {p50:.3f} | {p99:.3f} | {top:.3f} |")
+            if isinstance(runner.predictor, ThreadedPredictor):
+                apart = seconds  # the forward ran in the worker, not in act
+            p50, p99 = np.percentile(seconds, [50, 99]) * 1e3
+            a50, a99, top = np.percentile(apart, [50, 99, 100]) * 1e3
+            print(
+                f"| {horizon} | {dims} | {name} | {p50:.3f} | {p99:.3f} | {a50:.3f} | "
+                f"{a99:.3f} | {top:.3f} |"
+            )
 
 
 if __name__ == "__main__":
