@@ -75,11 +75,15 @@ HEADLINE = (
         "frontier/transfer_cube/frontier.json",
         controller="high_gain",
     ),
-    Benchmark("ALOHA Insertion, ACT", "docs/aloha.md#insertion", "aloha_insertion/results.json"),
+    Benchmark(
+        "ALOHA Insertion, ACT",
+        "docs/frontier.md#aloha-insertion-where-speed-costs-success-and-autospeed-pays-seed-0",
+        "frontier/insertion/frontier.json",
+    ),
     Benchmark(
         "ALOHA Insertion, ACT, high-gain controller",
-        "docs/aloha.md#insertion",
-        "aloha_insertion/results.json",
+        "docs/frontier.md#aloha-insertion-where-speed-costs-success-and-autospeed-pays-seed-0",
+        "frontier/insertion/frontier.json",
         controller="high_gain",
     ),
     Benchmark(
