@@ -10,6 +10,8 @@ conversion), B = 1, numpy in and out, in three loops:
 - ``sync, latency 0``: a new chunk every call (the simulators' loop, NTA's most work);
 - ``async, latency 2.5``: a new chunk every third call, the others execute the stored ones;
 - ``thread``: the worker thread on the wall clock, a new chunk whenever the last is done;
+- ``NTA's step alone``: ``NonlinearTemporalAggregation.execute`` with a new chunk every call,
+  no runner: the part of ``act`` that is the execution rule itself (the env transform's);
 - ``thread, MLP forward in flight``: the same with an actor that runs a real forward (an MLP
   of ``--mlp-width`` units, a few milliseconds) in the worker, beside the loop's calls: what
   the thread costs the loop (the GIL, the cores) while the model predicts.
@@ -126,6 +128,15 @@ def main() -> None:
             "thread": (lookup, dict(predictor=ThreadedPredictor())),
             "thread, MLP forward in flight": (mlp, dict(predictor=ThreadedPredictor())),
         }
+        nta, chunk, ratio = execution(), 0.5 * torch.rand(1, horizon, dims), torch.ones(1, 1)
+        steps = []
+        for step in range(args.calls + warmup):
+            start = time.perf_counter()
+            nta.execute(chunk, ratio)
+            if step >= warmup:
+                steps.append(time.perf_counter() - start)
+        s50, s99, top = np.percentile(steps, [50, 99, 100]) * 1e3
+        print(f"| {horizon} | {dims} | NTA's step alone | {s50:.3f} | {s99:.3f} | | | {top:.3f} |")
         for name, (actor, options) in loops.items():
             runner = ChunkRunner(TimedActor(actor), execution, **options)
             seconds, apart = time_calls(runner, observations, warmup)
