@@ -168,15 +168,16 @@ def test_collect_train_evaluate_compare(tmp_path):
     for name in ("report.md", "ratio_traces.png", "sr_len.png", "hand_speed.png", "episodes.json"):
         assert (out / name).stat().st_size > 0
 
-    # both trained runs under a latency of 2 control periods, each mode, beside latency 0
+    # both trained runs under a latency of 2 control periods beside latency 0 (the modes
+    # themselves: tests/test_deploy.py)
     printed = run(
         "deploy_sim.py", out, "train.steps=30", "methods=[vanilla,autospeed]",
-        "deploy.latencies=[2.0]", "eval.episodes=1", "eval.max_steps=40",
+        "deploy.latencies=[2.0]", "deploy.modes=[sync]", "eval.episodes=1", "eval.max_steps=40",
     )  # fmt: skip
     rows = json.loads((out / "deploy.json").read_text())["rows"]
     assert [(r["method"], r["latency"], r["mode"]) for r in rows] == [
         (m, latency, mode) for m in ("vanilla", "autospeed")
-        for latency, mode in ((0.0, "-"), (2.0, "async"), (2.0, "sync"))
+        for latency, mode in ((0.0, "-"), (2.0, "sync"))
     ]  # fmt: skip
     for row in rows:  # each paired with its method's latency 0 on the same seeds
         assert row["paired"]["episodes"] == row["episodes"] == 2
