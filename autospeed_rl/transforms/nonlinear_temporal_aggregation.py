@@ -311,12 +311,7 @@ class NonlinearTemporalAggregation(Transform):
                 raise KeyError(f"{type(self).__name__}.execute: a chunk came without its ratio.")
             ratio = self._checked_ratio(self._per_env(ratio, batch_shape, "ratio"), "ratio")
         self._check_chunk(chunk, batch_shape)
-        history = self._history_for(batch_shape, chunk)
-        if history.batch_shape != batch_shape:
-            raise ValueError(
-                f"{type(self).__name__}.execute: the batch shape changed from "
-                f"{tuple(history.batch_shape)} to {tuple(batch_shape)}."
-            )
+        history = self._history_for(batch_shape, chunk)  # refuses another batch shape
         starts = None
         if issued_at is not None:
             starts = self._checked_issue(issued_at, history, batch_shape)
@@ -334,8 +329,7 @@ class NonlinearTemporalAggregation(Transform):
                 "action to hold."
             )
         history = self._history
-        held = torch.where(history.is_delta, 0.0, history.last)
-        return held.to(history.action_dtype).reshape(*history.batch_shape, -1)
+        return history.held().to(history.action_dtype).reshape(*history.batch_shape, -1)
 
     @property
     def progress(self) -> torch.Tensor | None:
@@ -625,6 +619,11 @@ class _History:
         low = torch.where(self.has_last, self.speed - change, -unbounded)
         return low, torch.where(self.has_last, self.speed + change, unbounded)
 
+    def held(self) -> torch.Tensor:
+        """``[N, D]``: what a step no chunk covers executes: the last action on absolute
+        dims, no motion on delta dims."""
+        return torch.where(self.is_delta, 0.0, self.last)
+
     def advance(self, action: torch.Tensor, speed: torch.Tensor, covered: torch.Tensor) -> None:
         """Executes a step: uncovered envs hold (absolute dims) or stay still (delta dims)."""
         if covered.all():  # the usual case, without the masking
@@ -632,8 +631,7 @@ class _History:
             self.speed.copy_(speed)
             self.progress += speed
         else:
-            held = torch.where(self.is_delta, 0.0, self.last)
-            self.last.copy_(torch.where(covered.unsqueeze(-1), action, held))
+            self.last.copy_(torch.where(covered.unsqueeze(-1), action, self.held()))
             self.speed.copy_(torch.where(covered, speed, self.speed))
             self.progress += torch.where(covered, speed, 0.0)
         if not self.all_have_last:
