@@ -53,6 +53,7 @@ HEADLINE = (
         "make demo's 4 Meta-World tasks, MLP head",
         "docs/frontier.md#make-demos-setup-nothing-there-costs-success",
         "frontier/make_demo/frontier.json",
+        autospeed="autospeed_allow_r4",  # the config's setting since that frontier ran
     ),
     Benchmark(
         "MT10, MLP head",
@@ -63,6 +64,7 @@ HEADLINE = (
         "door-lock (Meta-World, outside make demo's set)",
         "docs/frontier.md#door-lock-where-speed-costs-success",
         "frontier/door_lock/frontier.json",
+        autospeed="autospeed_allow_r4",  # make demo's config, the task changed
     ),
     Benchmark(
         "ALOHA Transfer Cube, ACT",

@@ -41,7 +41,9 @@ def test_an_edited_figure_is_found_and_written_back(copy_root, capsys):
     row = next(
         line for line in _headline(copy_root).splitlines() if line.startswith("| [make demo")
     )
-    readme.write_text(original.replace(row, row.replace("0.52", "0.42", 1)))
+    cells = row.split("|")
+    cells[6] = " 0.11 "  # AutoSpeed's Len ratio
+    readme.write_text(original.replace(row, "|".join(cells)))
     assert tables.main(["--check", "--root", str(copy_root)]) == 1
     assert "stale: README.md" in capsys.readouterr().out
     assert tables.main(["--root", str(copy_root)]) == 0
@@ -52,7 +54,7 @@ def test_an_edited_figure_is_found_and_written_back(copy_root, capsys):
 def test_a_changed_results_file_reaches_the_table_and_its_markdown(copy_root):
     path = copy_root / MAKE_DEMO / "frontier.json"
     result = json.loads(path.read_text())
-    result["default"]["rows"]["autospeed"]["len_ratio"] = 0.4444
+    result["default"]["rows"][tables.HEADLINE[0].autospeed]["len_ratio"] = 0.4444
     path.write_text(json.dumps(result))
     stale = tables.stale_files(copy_root)
     assert set(stale) == {copy_root / "README.md", copy_root / MAKE_DEMO / "frontier.md"}

@@ -19,6 +19,7 @@ from autospeed_rl.frontier import (
 )
 
 CONFIG = "recipes/configs/metaworld_quick.yaml"
+QUICK_RATIOS = [round(0.8 + 0.2 * i, 1) for i in range(17)]  # its set, 0.8 to 4.0 by 0.2
 
 
 def points_of(*overrides):
@@ -29,7 +30,7 @@ def test_each_point_once_and_the_configured_values_are_the_configured_point():
     points = points_of(
         "frontier.constant_ratios=[1.5,3.0]",
         "frontier.w=[0.0,-1.5]",  # 0.0 is the config's w
-        "frontier.ratio_sets=[[0.8,1.0,1.2,1.4,1.6,1.8,2.0,2.2],[1.0,2.0,4.0]]",  # the first is its
+        f"frontier.ratio_sets=[{QUICK_RATIOS},[1.0,2.0,4.0]]",  # the first is the config's
     )
     assert [(p.name, p.method, p.overrides, p.family) for p in points] == [
         ("vanilla", "vanilla", (), "vanilla"),
@@ -40,10 +41,10 @@ def test_each_point_once_and_the_configured_values_are_the_configured_point():
         ("autospeed_r1-4x3", "autospeed", ("autospeed.ratios=[1.0,2.0,4.0]",), "autospeed_ratios"),
         ("demospeedup", "demospeedup", (), "demospeedup"),
     ]
-    variant = points_of("frontier.variants.unbounded=[autospeed.out_of_bounds=allow]")[-2]
+    variant = points_of("frontier.variants.bounded=[autospeed.out_of_bounds=infeasible]")[-2]
     assert (variant.name, variant.overrides) == (
-        "autospeed_unbounded",
-        ("autospeed.out_of_bounds=allow",),
+        "autospeed_bounded",
+        ("autospeed.out_of_bounds=infeasible",),
     )
     assert variant.family == "autospeed_variant"
     # every override is a config the recipe loads

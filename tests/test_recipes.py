@@ -12,6 +12,7 @@ pytest.importorskip("metaworld")
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIG = ROOT / "recipes" / "configs" / "metaworld_quick.yaml"
+QUICK_RATIOS = [round(0.8 + 0.2 * i, 1) for i in range(17)]  # the config's set, 0.8 to 4.0 by 0.2
 
 
 # the recipes' tiny budget: two tasks, two demonstrations and two episodes each
@@ -63,8 +64,10 @@ def test_collect_train_evaluate_compare(tmp_path):
     # between the two stages' means
     free, contact, mean = (logged(f"selected_ratio_{n}") for n in ("free", "contact", "mean"))
     assert len(free) == len(contact) == len(mean) == 2  # step 0 and the last (log_every 100)
+    lowest, highest = min(QUICK_RATIOS), max(QUICK_RATIOS)
     for f, c, m in zip(free, contact, mean, strict=True):
-        assert min(f, c) - 1e-6 <= m <= max(f, c) + 1e-6 and 0.8 <= min(f, c) <= max(f, c) <= 2.2
+        assert min(f, c) - 1e-6 <= m <= max(f, c) + 1e-6
+        assert lowest <= min(f, c) <= max(f, c) <= highest
 
     from autospeed_rl.checkpoint import load_checkpoint
     from autospeed_rl.config import make_config
@@ -309,7 +312,7 @@ def test_predictability_reports_each_stage_and_error_space(tmp_path):
     printed = run("predictability.py", out, "data.num_demos=3", "model.trunk_cells=[32]")
     results = json.loads((out / "predictability.json").read_text())
     ratios = results["ratios"]
-    assert ratios == [0.8, 1.0, 1.2, 1.4, 1.6, 1.8, 2.0, 2.2]
+    assert ratios == QUICK_RATIOS
     # 2 tasks x 3 demonstrations: episodes 0 and 5 are held out, the other four train
     meta = json.loads((out / "data" / "meta.json").read_text())
     assert meta["episodes"] == 6 and 0 < results["held_out_rows"] < meta["steps"] / 2
@@ -326,12 +329,13 @@ def test_predictability_reports_each_stage_and_error_space(tmp_path):
         assert len(fractions) == len(ratios) and fractions[1] == 1.0  # r = 1 is always feasible
         assert all(0.0 <= value <= 1.0 for value in fractions)
     assert "the cost picks" in printed
-    # the expert at full speed saturates the bound in free motion: no row there has every
-    # candidate feasible, and the curve is null rather than a median over nothing
+    # the expert at full speed saturates the bound in free motion: under the bounds no row
+    # there has every candidate feasible, and the curve is null rather than a median over
+    # nothing
     expert = tmp_path / "expert"
     printed = run(
         "predictability.py", expert, "data.num_demos=3", "model.trunk_cells=[32]",
-        "data.pace_model=none", "data.pace_min=1.0",
+        "data.pace_model=none", "data.pace_min=1.0", "autospeed.out_of_bounds=infeasible",
     )  # fmt: skip
     results = json.loads((expert / "predictability.json").read_text())
     free = results["unit"]["free"]

@@ -25,7 +25,11 @@ model:
   trunk_cells: [256]
 
 autospeed:
-  ratios: [0.8, 1.0, 1.2, 1.4, 1.6, 1.8, 2.0, 2.2]
+  # up to 4x, candidates past the action bounds selectable (clipped by the env, as the
+  # constant speed-up's targets are): the bounds, not the cost, held the paper's set
+  # (0.8-2.2, out_of_bounds: infeasible) slow here (docs/frontier.md, "make demo's setup")
+  ratios: [0.8, 1.0, 1.2, 1.4, 1.6, 1.8, 2.0, 2.2, 2.4, 2.6, 2.8, 3.0, 3.2, 3.4, 3.6, 3.8, 4.0]
+  out_of_bounds: allow
   w: 0.0
   ratio_coef: 1.0
   ratio_detach: true     # the ratio head reads the features without reshaping them (docs/metaworld.md)
