@@ -1,7 +1,9 @@
-"""Import your own demonstrations (a LeRobot v3.0/v2.1 folder, or ACT HDF5 episodes).
+"""Import your own demonstrations (a LeRobot v3.0/v2.1 folder, ACT or robomimic HDF5).
 
     python recipes/import_data.py --format lerobot --src DIR out_dir=DIR2 [key=value ...]
     python recipes/import_data.py --format act_hdf5 --src DIR out_dir=DIR2 fps=50 task=NAME
+    python recipes/import_data.py --format robomimic_hdf5 --src FILE_OR_DIR out_dir=DIR2 \
+        'observation_keys=[joint_states,gripper_states]'   # LIBERO's files: a task each
 
 Writes ``out_dir``: the replay buffer of steps and its meta.json, which the other recipes
 train on with ``data.source=imported data.dir=DIR2``. The keys below (dotted overrides)
@@ -16,6 +18,7 @@ from omegaconf import OmegaConf
 from autospeed_rl.data.act_hdf5 import import_act_hdf5
 from autospeed_rl.data.importing import ImportSettings
 from autospeed_rl.data.lerobot import import_lerobot
+from autospeed_rl.data.robomimic_hdf5 import import_robomimic_hdf5
 from autospeed_rl.retiming import window_length
 from autospeed_rl.spec import DEFAULT_HORIZON, DEFAULT_RATIOS
 
@@ -31,15 +34,20 @@ DEFAULTS = {
     "ratios": list(DEFAULT_RATIOS),
     "min_length": None,  # null: that window's length
     "observation_columns": ["observation.state"],  # lerobot
-    "cameras": [],  # lerobot: video features decoded into frames, e.g. [observation.images.top]
-    "image_size": None,  # lerobot: [height, width] of the frames (null: as recorded)
+    # lerobot: video features decoded into frames, e.g. [observation.images.top];
+    # robomimic_hdf5: obs/ image datasets, e.g. [agentview_rgb, eye_in_hand_rgb]
+    "cameras": [],
+    "image_size": None,  # lerobot, robomimic_hdf5: [height, width] of the frames (null: as is)
     "video_tolerance_s": 1e-4,  # lerobot: the largest timestamp-to-frame distance
-    "observation_keys": ["qpos", "qvel"],  # act_hdf5
-    "fps": 50,  # act_hdf5 (LeRobot records its own)
+    # the datasets concatenated into the observation: under /observations (act_hdf5, null:
+    # its default, qpos and qvel) or each demonstration's obs/ (robomimic_hdf5, required)
+    "observation_keys": None,
+    "fps": None,  # the HDF5 formats (null: the importer's default); LeRobot records its own
     "task": None,  # act_hdf5: the task's name (null: the folder's)
 }
+FORMATS = ["lerobot", "act_hdf5", "robomimic_hdf5"]
 parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-parser.add_argument("--format", required=True, choices=["lerobot", "act_hdf5"])
+parser.add_argument("--format", required=True, choices=FORMATS)
 parser.add_argument("--src", required=True, help="the dataset's folder on local disk")
 parser.add_argument("overrides", nargs="*", help=f"key=value among {sorted(DEFAULTS)}")
 args = parser.parse_args()
@@ -47,6 +55,10 @@ cfg = OmegaConf.merge(DEFAULTS, OmegaConf.from_dotlist(args.overrides))
 unknown = sorted(set(cfg) - set(DEFAULTS))
 if unknown or cfg.out_dir is None:
     parser.error(f"out_dir=DIR is required; unknown keys: {unknown}")
+if args.format == "robomimic_hdf5" and not cfg.observation_keys:
+    parser.error("--format robomimic_hdf5 needs observation_keys=[...] (obs/ datasets)")
+if args.format == "lerobot" and cfg.fps is not None:
+    parser.error("fps: a LeRobot dataset records its own (meta/info.json)")
 
 
 def as_tuple(value):
@@ -77,15 +89,19 @@ with warnings.catch_warnings(record=True) as assumed:
             image_size=as_tuple(cfg.image_size),
             tolerance_s=cfg.video_tolerance_s,
         )
-    else:
-        out = import_act_hdf5(
-            args.src,
-            cfg.out_dir,
-            settings,
-            observation_keys=list(cfg.observation_keys),
-            fps=cfg.fps,
-            task=cfg.task,
-        )
+    else:  # the HDF5 formats: what is left unset takes the importer's default
+        given = {k: as_tuple(cfg[k]) for k in ("observation_keys", "fps") if cfg[k] is not None}
+        if args.format == "act_hdf5":
+            out = import_act_hdf5(args.src, cfg.out_dir, settings, task=cfg.task, **given)
+        else:
+            out = import_robomimic_hdf5(
+                args.src,
+                cfg.out_dir,
+                settings,
+                cameras=list(cfg.cameras),
+                image_size=as_tuple(cfg.image_size),
+                **given,
+            )
 for warning in assumed:
     print(f"assumed: {warning.message}")
 

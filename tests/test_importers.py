@@ -17,6 +17,7 @@ from autospeed_rl.data import load_demonstrations  # noqa: E402
 from autospeed_rl.data.act_hdf5 import import_act_hdf5  # noqa: E402
 from autospeed_rl.data.importing import ImportSettings  # noqa: E402
 from autospeed_rl.data.lerobot import export_lerobot, import_lerobot  # noqa: E402
+from autospeed_rl.data.robomimic_hdf5 import import_robomimic_hdf5  # noqa: E402
 from autospeed_rl.data.video import resize_frames, write_video  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -272,6 +273,136 @@ def test_act_hdf5_import_in_episode_order(tmp_path):
         "observations/qpos",
         "observations/qvel",
     ]
+
+
+def robomimic_images(length, seed):
+    """``[L, 8, 10, 3]`` uint8 images as robomimic stores them (channels last), each pixel
+    its own value."""
+    return (np.arange(length * 8 * 10 * 3).reshape(length, 8, 10, 3) * 7 + seed) % 251
+
+
+def write_robomimic(path, episodes, *, instruction=None, demo_numbers=None):
+    """A robomimic / LIBERO file: ``/data/demo_<i>`` with actions, obs/joint_states (the
+    state), obs/gripper_states (the env state) and obs/agentview_rgb images."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with h5py.File(path, "w") as f:
+        data = f.create_group("data")
+        if instruction is not None:  # LIBERO's problem_info: a JSON string
+            data.attrs["problem_info"] = json.dumps({"language_instruction": instruction})
+        for number, (state, env, action, _) in zip(
+            demo_numbers or range(len(episodes)), episodes, strict=True
+        ):
+            demo = data.create_group(f"demo_{number}")
+            demo["actions"] = action
+            demo["obs/joint_states"] = state
+            demo["obs/gripper_states"] = env
+            demo["obs/agentview_rgb"] = robomimic_images(len(action), number).astype(np.uint8)
+            demo["states"] = np.zeros((len(action), 5))
+        f["mask/train"] = np.array([b"demo_0"])  # a filter key, not read
+    return path
+
+
+def test_robomimic_import_a_task_per_file_in_demo_order(tmp_path):
+    first = [(*e[:3], 0) for e in make_episodes([35] * 3 + [36] * 9)]
+    second = [(*e[:3], 1) for e in make_episodes([38, 39], seed=1)]
+    # written out of order: demo_10 and demo_11 sort after demo_9, and demo_2 before them
+    order = [10, 0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 11]
+    write_robomimic(
+        tmp_path / "libero/A_SCENE1_put_the_bowl_demo.hdf5",
+        [first[i] for i in order],
+        instruction="put the bowl on the plate",
+        demo_numbers=order,
+    )
+    write_robomimic(tmp_path / "libero/B_SCENE2_open_the_drawer_demo.hdf5", second)
+    settings = ImportSettings(action_kinds=("delta", "delta", "delta", "absolute"))
+    out = import_robomimic_hdf5(
+        tmp_path / "libero",
+        tmp_path / "data",
+        settings,
+        observation_keys=["joint_states", "gripper_states"],
+        cameras=["agentview_rgb"],
+    )
+    rows, meta = load_demonstrations(out)
+    episodes = first + second
+    assert_rows_match(
+        rows, episodes, lambda e: np.concatenate([e[0], e[1]], axis=1), task_ids=[0, 1]
+    )
+    assert meta["tasks"] == ["put the bowl on the plate", "B_SCENE2_open_the_drawer"]
+    assert meta["fps"] == 20.0 and meta["delta_dims"] == [0, 1, 2]
+    assert [(c["name"], c["dim"]) for c in meta["observation_columns"]] == [
+        ("obs/joint_states", STATE),
+        ("obs/gripper_states", ENV_STATE),
+    ]
+    assert meta["cameras"] == {"agentview_rgb": [8, 10]}
+    # the frames are the stored images, channels first, episode by episode in demo order
+    numbers = list(range(12)) + [0, 1]
+    for e, number in enumerate(numbers):
+        frames = rows["pixels", "agentview_rgb"][rows["episode"] == e].numpy()
+        stored = robomimic_images(len(episodes[e][2]), number).astype(np.uint8)
+        np.testing.assert_array_equal(frames, stored.transpose(0, 3, 1, 2))
+
+
+def test_robomimic_import_of_one_file_resized(tmp_path):
+    episodes = make_episodes([40, 41])
+    src = write_robomimic(tmp_path / "pick_place_demo.hdf5", episodes)
+    out = import_robomimic_hdf5(
+        src,
+        tmp_path / "data",
+        DECLARED,
+        observation_keys=["gripper_states"],
+        cameras=["agentview_rgb"],
+        image_size=(4, 5),
+        fps=10.0,
+    )
+    rows, meta = load_demonstrations(out)
+    assert_rows_match(rows, episodes, lambda e: e[1])
+    assert meta["tasks"] == ["pick_place"] and meta["fps"] == 10.0
+    assert meta["cameras"] == {"agentview_rgb": [4, 5]}
+    assert tuple(rows["pixels", "agentview_rgb"].shape) == (81, 3, 4, 5)
+
+
+def test_robomimic_errors_name_the_file_and_the_dataset(tmp_path):
+    keys = ["joint_states", "gripper_states"]
+    src = write_robomimic(tmp_path / "task_demo.hdf5", make_episodes([40, 40]))
+    out = tmp_path / "data"
+    with pytest.raises(ValueError, match=r"task_demo.hdf5: no /data/demo_0/obs/eef_pos dataset"):
+        import_robomimic_hdf5(src, out, DECLARED, observation_keys=["eef_pos"])
+    with pytest.raises(ValueError, match=r"observation_keys must name at least one"):
+        import_robomimic_hdf5(src, out, DECLARED, observation_keys=[])
+    with pytest.raises(ValueError, match=r"/data/demo_0/obs/states must be uint8 images"):
+        with h5py.File(src, "a") as f:
+            f["data/demo_0/obs/states"] = np.zeros((40, 8, 8, 3), np.float32)
+        import_robomimic_hdf5(src, out, DECLARED, observation_keys=keys, cameras=["states"])
+    with h5py.File(src, "a") as f:
+        del f["data/demo_1/obs/gripper_states"]
+        f["data/demo_1/obs/gripper_states"] = np.zeros((37, 3))
+    with pytest.raises(ValueError, match=r"/data/demo_1/actions has 40 steps but "):
+        import_robomimic_hdf5(src, out, DECLARED, observation_keys=keys)
+    empty = tmp_path / "empty.hdf5"
+    with h5py.File(empty, "w") as f:
+        f.create_group("data")
+    with pytest.raises(ValueError, match=r"empty.hdf5: /data holds no demo_<i> group"):
+        import_robomimic_hdf5(empty, out, DECLARED, observation_keys=keys)
+    with pytest.raises(FileNotFoundError, match=r"no .hdf5 file"):
+        import_robomimic_hdf5(tmp_path / "nothing", out, DECLARED, observation_keys=keys)
+    assert_nothing_written(out)
+
+
+def test_import_recipe_reads_robomimic_files(tmp_path):
+    src = write_robomimic(tmp_path / "libero/task_demo.hdf5", make_episodes([40, 40]))
+    command = [ROOT / "recipes/import_data.py", "--format", "robomimic_hdf5", "--src", src]
+    result = run_script(
+        *command,
+        f"out_dir={tmp_path / 'data'}",
+        "observation_keys=[joint_states,gripper_states]",
+        "cameras=[agentview_rgb]",
+        "action_kinds=absolute",
+    )
+    assert result.returncode == 0, result.stderr[-3000:]
+    assert "2 episodes, 80 steps at 20.0 Hz" in result.stdout
+    assert "observation 9 dims" in result.stdout and "agentview_rgb" in result.stdout
+    bad = run_script(*command, f"out_dir={tmp_path / 'none'}")
+    assert bad.returncode != 0 and "needs observation_keys" in bad.stderr
 
 
 def test_oversampled_import_halves_the_period(tmp_path):

@@ -10,6 +10,7 @@ from autospeed_rl.data.metaworld_demos import (
     collect_metaworld,
 )
 from autospeed_rl.data.oversample import oversample
+from autospeed_rl.data.robomimic_hdf5 import import_robomimic_hdf5
 from autospeed_rl.data.storage import (
     ACTION_KINDS,
     delta_dims_of,
@@ -32,6 +33,7 @@ __all__ = [
     "export_lerobot",
     "import_act_hdf5",
     "import_lerobot",
+    "import_robomimic_hdf5",
     "load_demonstrations",
     "oversample",
     "reuse_collection",

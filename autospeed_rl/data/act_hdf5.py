@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
+from autospeed_rl.data._hdf5 import open_hdf5, read_array
 from autospeed_rl.data.importing import ImportSettings, RecordedEpisode, write_imported
 
 __all__ = ["import_act_hdf5"]
@@ -46,8 +47,6 @@ def import_act_hdf5(
             lengths between the action and an observation, non-finite values, ...: the
             message names the file and the dataset.
     """
-    import h5py
-
     settings = settings or ImportSettings()
     src = Path(src)
     files = sorted(
@@ -58,13 +57,11 @@ def import_act_hdf5(
         raise FileNotFoundError(f"{src}: no episode_<i>.hdf5 file.")
     episodes = []
     for path in files:
-        try:
-            file = h5py.File(path, "r")
-        except OSError as error:
-            raise ValueError(f"{path}: not a readable HDF5 file ({error}).") from None
-        with file:
-            action = _read(file, "action", path)
-            observations = [_read(file, f"observations/{key}", path) for key in observation_keys]
+        with open_hdf5(path) as file:
+            action = read_array(file, "action", path)
+            observations = [
+                read_array(file, f"observations/{key}", path) for key in observation_keys
+            ]
         for key, values in zip(observation_keys, observations, strict=True):
             if values.shape[0] != action.shape[0]:
                 raise ValueError(
@@ -91,21 +88,3 @@ def import_act_hdf5(
         ],
     }
     return write_imported(episodes, meta, out_dir, settings, default_kind="absolute")
-
-
-def _read(file, name: str, path: Path) -> np.ndarray:
-    if name not in file:
-        raise ValueError(f"{path}: no /{name} dataset (it has {sorted(_datasets(file))}).")
-    values = np.asarray(file[name][()])
-    if not np.issubdtype(values.dtype, np.number) or values.ndim < 2:
-        raise ValueError(
-            f"{path}: /{name} must be a numeric [steps, dim] array, got {values.dtype} "
-            f"{values.shape}."
-        )
-    return values.astype(np.float64)
-
-
-def _datasets(file) -> list[str]:
-    names = []
-    file.visit(lambda name: names.append(name) if hasattr(file[name], "shape") else None)
-    return names
