@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
@@ -28,6 +29,25 @@ def read_array(file, name: str, path: Path) -> np.ndarray:
             f"{values.shape}."
         )
     return values.astype(np.float64)
+
+
+def read_steps(
+    file, action_name: str, observation_names: Sequence[str], path: Path
+) -> tuple[np.ndarray, np.ndarray, list[int]]:
+    """The action ``[T, action_dim]`` and the named observation datasets, each flattened
+    per step and concatenated in order, ``[T, obs_dim]``, with each one's width: every
+    dataset checked to have the action's ``T`` steps."""
+    action = read_array(file, action_name, path)
+    observations = [read_array(file, name, path) for name in observation_names]
+    for name, values in zip(observation_names, observations, strict=True):
+        if values.shape[0] != action.shape[0]:
+            raise ValueError(
+                f"{path}: /{action_name} has {action.shape[0]} steps but /{name} has "
+                f"{values.shape[0]}."
+            )
+    flat = [values.reshape(len(values), -1) for values in observations]
+    widths = [values.shape[1] for values in flat]
+    return action.reshape(len(action), -1), np.concatenate(flat, axis=1), widths
 
 
 def datasets(file) -> list[str]:

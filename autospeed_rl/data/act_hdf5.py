@@ -16,9 +16,7 @@ import re
 from collections.abc import Sequence
 from pathlib import Path
 
-import numpy as np
-
-from autospeed_rl.data._hdf5 import open_hdf5, read_array
+from autospeed_rl.data._hdf5 import open_hdf5, read_steps
 from autospeed_rl.data.importing import ImportSettings, RecordedEpisode, write_imported
 
 __all__ = ["import_act_hdf5"]
@@ -55,36 +53,19 @@ def import_act_hdf5(
     )
     if not files:
         raise FileNotFoundError(f"{src}: no episode_<i>.hdf5 file.")
+    names = [f"observations/{key}" for key in observation_keys]
     episodes = []
     for path in files:
         with open_hdf5(path) as file:
-            action = read_array(file, "action", path)
-            observations = [
-                read_array(file, f"observations/{key}", path) for key in observation_keys
-            ]
-        for key, values in zip(observation_keys, observations, strict=True):
-            if values.shape[0] != action.shape[0]:
-                raise ValueError(
-                    f"{path}: /action has {action.shape[0]} steps but /observations/{key} "
-                    f"has {values.shape[0]}."
-                )
-        episodes.append(
-            RecordedEpisode(
-                source=str(path),
-                observation=np.concatenate(
-                    [values.reshape(len(values), -1) for values in observations], axis=1
-                ),
-                action=action.reshape(len(action), -1),
-            )
-        )
+            action, observation, widths = read_steps(file, "action", names, path)
+        episodes.append(RecordedEpisode(str(path), observation, action))
     meta = {
         "source": "act_hdf5",
         "src": str(src),
         "fps": float(fps),
         "tasks": [task or src.resolve().name],
         "observation_columns": [
-            {"name": f"observations/{key}", "dim": int(np.prod(values.shape[1:]))}
-            for key, values in zip(observation_keys, observations, strict=True)
+            {"name": name, "dim": width} for name, width in zip(names, widths, strict=True)
         ],
     }
     return write_imported(episodes, meta, out_dir, settings, default_kind="absolute")

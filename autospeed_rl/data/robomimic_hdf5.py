@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from autospeed_rl.data._hdf5 import datasets, open_hdf5, read_array
+from autospeed_rl.data._hdf5 import datasets, open_hdf5, read_steps
 from autospeed_rl.data.importing import ImportSettings, RecordedEpisode, write_imported
 from autospeed_rl.data.video import resize_frames
 
@@ -80,33 +80,14 @@ def import_robomimic_hdf5(
             tasks.append(_task_name(file, path))
             for demo in _demos(file, path):
                 group = f"data/{demo}"
-                action = read_array(file, f"{group}/actions", path)
-                observations = [
-                    read_array(file, f"{group}/obs/{key}", path) for key in observation_keys
-                ]
-                for key, values in zip(observation_keys, observations, strict=True):
-                    if values.shape[0] != action.shape[0]:
-                        raise ValueError(
-                            f"{path}: /{group}/actions has {action.shape[0]} steps but "
-                            f"/{group}/obs/{key} has {values.shape[0]}."
-                        )
+                names = [f"{group}/obs/{key}" for key in observation_keys]
+                action, observation, widths = read_steps(file, f"{group}/actions", names, path)
                 frames = {
-                    camera: _frames(
-                        file, f"{group}/obs/{camera}", path, action.shape[0], image_size
-                    )
+                    camera: _frames(file, f"{group}/obs/{camera}", path, len(action), image_size)
                     for camera in cameras
                 }
-                widths = widths or [int(np.prod(values.shape[1:])) for values in observations]
                 episodes.append(
-                    RecordedEpisode(
-                        source=f"{path}: {demo}",
-                        observation=np.concatenate(
-                            [values.reshape(len(values), -1) for values in observations], axis=1
-                        ),
-                        action=action.reshape(len(action), -1),
-                        task=task,
-                        frames=frames,
-                    )
+                    RecordedEpisode(f"{path}: {demo}", observation, action, task, frames)
                 )
     meta = {
         "source": "robomimic_hdf5",
