@@ -45,29 +45,42 @@ DEFAULTS = {
     "fps": None,  # the HDF5 formats (null: the importer's default); LeRobot records its own
     "task": None,  # act_hdf5: the task's name (null: the folder's)
 }
-FORMATS = ["lerobot", "act_hdf5", "robomimic_hdf5"]
+# the keys only some formats read (the others are every format's)
+FORMAT_KEYS = {
+    "lerobot": {"observation_columns", "cameras", "image_size", "video_tolerance_s"},
+    "act_hdf5": {"observation_keys", "fps", "task"},
+    "robomimic_hdf5": {"observation_keys", "cameras", "image_size", "fps"},
+}
 parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-parser.add_argument("--format", required=True, choices=FORMATS)
-parser.add_argument("--src", required=True, help="the dataset's folder on local disk")
+parser.add_argument("--format", required=True, choices=sorted(FORMAT_KEYS))
+parser.add_argument("--src", required=True, help="the dataset's folder (or robomimic file)")
 parser.add_argument("overrides", nargs="*", help=f"key=value among {sorted(DEFAULTS)}")
 args = parser.parse_args()
-cfg = OmegaConf.merge(DEFAULTS, OmegaConf.from_dotlist(args.overrides))
+given = OmegaConf.from_dotlist(args.overrides)
+cfg = OmegaConf.merge(DEFAULTS, given)
 unknown = sorted(set(cfg) - set(DEFAULTS))
 if unknown or cfg.out_dir is None:
     parser.error(f"out_dir=DIR is required; unknown keys: {unknown}")
+unread = sorted((set().union(*FORMAT_KEYS.values()) - FORMAT_KEYS[args.format]) & set(given))
+if unread:
+    parser.error(f"--format {args.format} does not read {unread}")
 if args.format == "robomimic_hdf5" and not cfg.observation_keys:
     parser.error("--format robomimic_hdf5 needs observation_keys=[...] (obs/ datasets)")
-if args.format == "lerobot" and cfg.fps is not None:
-    parser.error("fps: a LeRobot dataset records its own (meta/info.json)")
 
 
 def as_tuple(value):
     return tuple(value) if OmegaConf.is_list(value) else value
 
 
+def names(value):
+    """A list of names from a list, or from one name given bare (``cameras=top``)."""
+    return [value] if isinstance(value, str) else list(value)
+
+
 min_length = cfg.min_length
-if min_length is None:  # absolute dims need the longer window of the two kinds
-    min_length = window_length(cfg.horizon, list(cfg.ratios))
+if min_length is None:  # delta dims need the longer window of the two kinds
+    kinds = names(cfg.action_kinds or [])
+    min_length = window_length(cfg.horizon, list(cfg.ratios), delta="delta" in kinds)
 settings = ImportSettings(
     action_kinds=as_tuple(cfg.action_kinds),
     action_low=as_tuple(cfg.action_low),
@@ -84,23 +97,25 @@ with warnings.catch_warnings(record=True) as assumed:
             args.src,
             cfg.out_dir,
             settings,
-            observation_columns=list(cfg.observation_columns),
-            cameras=list(cfg.cameras),
+            observation_columns=names(cfg.observation_columns),
+            cameras=names(cfg.cameras),
             image_size=as_tuple(cfg.image_size),
             tolerance_s=cfg.video_tolerance_s,
         )
     else:  # the HDF5 formats: what is left unset takes the importer's default
-        given = {k: as_tuple(cfg[k]) for k in ("observation_keys", "fps") if cfg[k] is not None}
+        chosen = {} if cfg.fps is None else {"fps": cfg.fps}
+        if cfg.observation_keys is not None:
+            chosen["observation_keys"] = names(cfg.observation_keys)
         if args.format == "act_hdf5":
-            out = import_act_hdf5(args.src, cfg.out_dir, settings, task=cfg.task, **given)
+            out = import_act_hdf5(args.src, cfg.out_dir, settings, task=cfg.task, **chosen)
         else:
             out = import_robomimic_hdf5(
                 args.src,
                 cfg.out_dir,
                 settings,
-                cameras=list(cfg.cameras),
+                cameras=names(cfg.cameras),
                 image_size=as_tuple(cfg.image_size),
-                **given,
+                **chosen,
             )
 for warning in assumed:
     print(f"assumed: {warning.message}")

@@ -358,7 +358,42 @@ def test_robomimic_import_of_one_file_resized(tmp_path):
     assert_rows_match(rows, episodes, lambda e: e[1])
     assert meta["tasks"] == ["pick_place"] and meta["fps"] == 10.0
     assert meta["cameras"] == {"agentview_rgb": [4, 5]}
-    assert tuple(rows["pixels", "agentview_rgb"].shape) == (81, 3, 4, 5)
+    for e in range(2):  # the stored images, channels first, then resized (8 x 10 to 4 x 5)
+        stored = robomimic_images(len(episodes[e][2]), e).astype(np.uint8)
+        expected = resize_frames(stored.transpose(0, 3, 1, 2), (4, 5))
+        frames = rows["pixels", "agentview_rgb"][rows["episode"] == e].numpy()
+        np.testing.assert_array_equal(frames, expected)
+
+
+def test_robomimic_tasks_are_named_by_the_files_attributes(tmp_path):
+    episodes = make_episodes([40])
+    libero = write_robomimic(tmp_path / "a/KITCHEN_SCENE1_x_demo.hdf5", episodes)
+    robomimic = write_robomimic(tmp_path / "a/low_dim_v141.hdf5", episodes)
+    with h5py.File(libero, "a") as f:  # attributes as bytes, as some writers store them
+        f["data"].attrs["problem_info"] = json.dumps({"language_instruction": "open it"}).encode()
+    with h5py.File(robomimic, "a") as f:
+        f["data"].attrs["env_args"] = json.dumps({"env_name": "Lift", "type": 1})
+    out = import_robomimic_hdf5(
+        tmp_path / "a", tmp_path / "data", DECLARED, observation_keys=["joint_states"]
+    )
+    _, meta = load_demonstrations(out)
+    assert meta["tasks"] == ["open it", "Lift"]
+    assert meta["task_files"] == ["KITCHEN_SCENE1_x_demo.hdf5", "low_dim_v141.hdf5"]
+    # robomimic's image file of the same demonstrations is the same task: refused
+    write_robomimic(tmp_path / "a/image_v141.hdf5", episodes)
+    with h5py.File(tmp_path / "a/image_v141.hdf5", "a") as f:
+        f["data"].attrs["env_args"] = json.dumps({"env_name": "Lift"})
+    with pytest.raises(ValueError, match=r"low_dim_v141.hdf5: its task 'Lift' is image_v141"):
+        import_robomimic_hdf5(
+            tmp_path / "a", tmp_path / "again", DECLARED, observation_keys=["joint_states"]
+        )
+    with h5py.File(libero, "a") as f:
+        f["data"].attrs["problem_info"] = "not json"
+    with pytest.raises(ValueError, match=r"_demo.hdf5: /data's problem_info is not a JSON object"):
+        import_robomimic_hdf5(
+            libero, tmp_path / "again", DECLARED, observation_keys=["joint_states"]
+        )
+    assert_nothing_written(tmp_path / "again")
 
 
 def test_robomimic_errors_name_the_file_and_the_dataset(tmp_path):
@@ -378,6 +413,30 @@ def test_robomimic_errors_name_the_file_and_the_dataset(tmp_path):
         f["data/demo_1/obs/gripper_states"] = np.zeros((37, 3))
     with pytest.raises(ValueError, match=r"/data/demo_1/actions has 40 steps but "):
         import_robomimic_hdf5(src, out, DECLARED, observation_keys=keys)
+    with h5py.File(src, "a") as f:
+        del f["data/demo_1/obs/gripper_states"]
+        f["data/demo_1/obs/gripper_states"] = np.zeros((40, 3))
+        f["data/demo_1/obs/gripper_states"][5, 1] = np.inf
+    with pytest.raises(
+        ValueError, match=r"/data/demo_1/obs/gripper_states holds 1 non-finite value.* step 5"
+    ):
+        import_robomimic_hdf5(src, out, DECLARED, observation_keys=keys)
+    with pytest.raises(
+        ValueError, match=r"no /data/demo_0/obs/wrist_rgb dataset \(/data/demo_0/obs"
+    ):
+        import_robomimic_hdf5(src, out, DECLARED, observation_keys=keys, cameras=["wrist_rgb"])
+    with h5py.File(src, "a") as f:
+        f["data/demo_0/obs/short_rgb"] = np.zeros((39, 8, 8, 3), np.uint8)
+    with pytest.raises(ValueError, match=r"/data/demo_0/obs/short_rgb has 39 frames for 40"):
+        import_robomimic_hdf5(src, out, DECLARED, observation_keys=keys, cameras=["short_rgb"])
+    for options, message in [
+        (dict(observation_keys=keys, cameras=["joint_states"]), "named in both"),
+        (dict(observation_keys=["joint_states", "joint_states"]), "must name distinct"),
+        (dict(observation_keys="joint_states"), "must be a sequence of obs/ dataset names"),
+        (dict(observation_keys=keys, image_size=(4, 4)), "no cameras to resize"),
+    ]:
+        with pytest.raises(ValueError, match=message):
+            import_robomimic_hdf5(src, out, DECLARED, **options)
     empty = tmp_path / "empty.hdf5"
     with h5py.File(empty, "w") as f:
         f.create_group("data")
@@ -403,6 +462,13 @@ def test_import_recipe_reads_robomimic_files(tmp_path):
     assert "observation 9 dims" in result.stdout and "agentview_rgb" in result.stdout
     bad = run_script(*command, f"out_dir={tmp_path / 'none'}")
     assert bad.returncode != 0 and "needs observation_keys" in bad.stderr
+    # a key another format reads is refused, not ignored
+    act = write_act_hdf5(tmp_path / "act", make_episodes([40]), images=False)
+    unread = run_script(
+        ROOT / "recipes/import_data.py", "--format", "act_hdf5", "--src", act,
+        f"out_dir={tmp_path / 'act_data'}", "cameras=[top]",
+    )  # fmt: skip
+    assert unread.returncode != 0 and "act_hdf5 does not read ['cameras']" in unread.stderr
 
 
 def test_oversampled_import_halves_the_period(tmp_path):
@@ -702,7 +768,7 @@ def test_nan_in_actions(tmp_path):
     episodes = make_episodes([40, 40])
     episodes[1][2][7, 2] = np.nan
     src = write_act_hdf5(tmp_path / "act", episodes)
-    with pytest.raises(ValueError, match=r"episode_1.hdf5: action holds 1 non-finite .* step 7"):
+    with pytest.raises(ValueError, match=r"episode_1.hdf5: /action holds 1 non-finite .* step 7"):
         import_act_hdf5(src, tmp_path / "data", DECLARED)
     assert_nothing_written(tmp_path / "data")
 
