@@ -95,6 +95,14 @@ def test_collect_train_evaluate_compare(tmp_path):
     assert "was trained as autospeed with the speed spec" in refused
     assert torch.load(checkpoint, weights_only=True)["step"] == 20  # left as it was
 
+    # the ratio head on the demonstrations, beside the training selection of the last step
+    table = run("ratio_head.py", out).split("\n")
+    for name, selection in (("free", free), ("contact", contact)):
+        (line,) = [row for row in table if row.startswith(f"| {name} |")]
+        steps, mean, p10, p50, p90, selected = line.strip("|").split("|")[1:]
+        assert 0 < int(steps) and lowest <= float(p10) <= float(p50) <= float(p90) <= highest
+        assert lowest <= float(mean) <= highest and selected.strip() == f"{selection[-1]:.2f}"
+
     printed = run("evaluate.py", out, "method=autospeed")
     assert "SR" in printed
     summary = json.loads((out / "autospeed" / "eval.json").read_text())
