@@ -57,8 +57,8 @@ HEADLINE = (
     ),
     Benchmark(
         "MT10, MLP head",
-        "docs/frontier.md#mt10-one-training-seed",
-        "frontier/mt10/frontier.json",
+        "docs/frontier.md#mt10-three-training-seeds",
+        "frontier/mt10_seeds12/frontier.json",
     ),
     Benchmark(
         "door-lock (Meta-World, outside make demo's set)",

@@ -2,7 +2,7 @@
 # Run once per training seed (seed=0, 1, 2) and head (model.head=mlp | flow | diffusion: the
 # generative two compare their noise or velocity errors at unit speed too); for the
 # experts' own speed add data.pace_model=none data.pace_min=1.0. The filed results are in
-# docs/frontier.md, "MT10 (one training seed)".
+# docs/frontier.md, "MT10 (three training seeds)".
 seed: 0
 out_dir: out/metaworld_mt10/${model.head}-${data.pace_model}-seed${seed}
 progress: true
