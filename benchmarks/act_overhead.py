@@ -14,7 +14,10 @@ conversion), B = 1, numpy in and out, in three loops:
   no runner: the part of ``act`` that is the execution rule itself (the env transform's);
 - ``thread, MLP forward in flight``: the same with an actor that runs a real forward (an MLP
   of ``--mlp-width`` units, a few milliseconds) in the worker, beside the loop's calls: what
-  the thread costs the loop (the GIL, the cores) while the model predicts.
+  the thread costs the loop (the GIL, the cores) while the model predicts;
+- ``thread at R Hz`` (both actors): the worker-thread loops called once every control period
+  of ``--rate`` Hz (``--paced-calls`` calls), as a robot's loop calls ``act``, where the
+  back-to-back loops above call it again at once, into the worker's start.
 
 Printed, after a warm-up of 200 calls: p50 and p99 of the wall time of one ``act`` call in
 milliseconds, and of the same less the actor's call where the loop runs it (the synchronous
@@ -82,10 +85,18 @@ class TimedActor(torch.nn.Module):
         return out
 
 
-def time_calls(runner: ChunkRunner, observations: np.ndarray, warmup: int) -> tuple:
-    """``act``'s seconds per call, and the same less the actor's call made inside it."""
+def time_calls(
+    runner: ChunkRunner, observations: np.ndarray, warmup: int, period: float | None = None
+) -> tuple:
+    """``act``'s seconds per call, and the same less the actor's call made inside it: back to
+    back, or once every ``period`` seconds as a robot's loop calls it."""
     times, apart = [], []
+    due = time.perf_counter()
     for step, observation in enumerate(observations):
+        if period is not None:  # wait for the period's start
+            due += period
+            while time.perf_counter() < due:
+                time.sleep(max(0.0, due - time.perf_counter() - 2e-4))
         spent = runner.actor.spent
         start = time.perf_counter()
         runner.act(observation)
@@ -102,6 +113,8 @@ def main() -> None:
     parser.add_argument("--horizon", type=int, nargs="+", default=[16, 32])
     parser.add_argument("--dims", type=int, nargs="+", default=[4, 14])
     parser.add_argument("--mlp-width", type=int, default=2048)
+    parser.add_argument("--rate", type=float, default=50.0, help="the paced loops' control Hz")
+    parser.add_argument("--paced-calls", type=int, default=1000)
     args = parser.parse_args()
     torch.set_num_threads(1)
     # act is called back to back, faster than any control rate, so a real forward outlasts
@@ -127,6 +140,11 @@ def main() -> None:
             "async, latency 2.5": (lookup, dict(predictor=SimulatedLatency(2.5))),
             "thread": (lookup, dict(predictor=ThreadedPredictor())),
             "thread, MLP forward in flight": (mlp, dict(predictor=ThreadedPredictor())),
+            f"thread at {args.rate:g} Hz": (lookup, dict(predictor=ThreadedPredictor())),
+            f"thread at {args.rate:g} Hz, MLP forward in flight": (
+                mlp,
+                dict(predictor=ThreadedPredictor()),
+            ),
         }
         nta, chunk, ratio = execution(), 0.5 * torch.rand(1, horizon, dims), torch.ones(1, 1)
         steps = []
@@ -139,7 +157,9 @@ def main() -> None:
         print(f"| {horizon} | {dims} | NTA's step alone | {s50:.3f} | {s99:.3f} | | | {top:.3f} |")
         for name, (actor, options) in loops.items():
             runner = ChunkRunner(TimedActor(actor), execution, **options)
-            seconds, apart = time_calls(runner, observations, warmup)
+            paced = " Hz" in name
+            calls = observations[: args.paced_calls + warmup] if paced else observations
+            seconds, apart = time_calls(runner, calls, warmup, 1 / args.rate if paced else None)
             runner.close()
             if isinstance(runner.predictor, ThreadedPredictor):
                 apart = seconds  # the forward ran in the worker, not in act
