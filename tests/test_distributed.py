@@ -143,6 +143,8 @@ def _draws(rank, store, out):
     with rank_random_stream():
         own = torch.randn(4)
     torch.save({"own": own, "shared": torch.randn(4)}, f"{out}/{rank}.pt")
+    # neither rank tears the group down while the other may still be connecting to it
+    dist.barrier()
     dist.destroy_process_group()
 
 
