@@ -90,6 +90,7 @@ settings = ImportSettings(
 )
 
 # ---- import ------------------------------------------------------------------------------
+frames = {"cameras": names(cfg.cameras), "image_size": as_tuple(cfg.image_size)}
 with warnings.catch_warnings(record=True) as assumed:
     warnings.simplefilter("always")
     if args.format == "lerobot":
@@ -98,9 +99,8 @@ with warnings.catch_warnings(record=True) as assumed:
             cfg.out_dir,
             settings,
             observation_columns=names(cfg.observation_columns),
-            cameras=names(cfg.cameras),
-            image_size=as_tuple(cfg.image_size),
             tolerance_s=cfg.video_tolerance_s,
+            **frames,
         )
     else:  # the HDF5 formats: what is left unset takes the importer's default
         chosen = {} if cfg.fps is None else {"fps": cfg.fps}
@@ -109,14 +109,7 @@ with warnings.catch_warnings(record=True) as assumed:
         if args.format == "act_hdf5":
             out = import_act_hdf5(args.src, cfg.out_dir, settings, task=cfg.task, **chosen)
         else:
-            out = import_robomimic_hdf5(
-                args.src,
-                cfg.out_dir,
-                settings,
-                cameras=names(cfg.cameras),
-                image_size=as_tuple(cfg.image_size),
-                **chosen,
-            )
+            out = import_robomimic_hdf5(args.src, cfg.out_dir, settings, **frames, **chosen)
 for warning in assumed:
     print(f"assumed: {warning.message}")
 
