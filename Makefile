@@ -13,7 +13,7 @@ venv: $(STAMP)
 $(STAMP): pyproject.toml constraints.txt
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install --quiet --upgrade pip
-	$(BIN)/pip install --quiet -c constraints.txt -e '.[test,metaworld,aloha,datasets,baselines,cluster]'
+	$(BIN)/pip install --quiet -c constraints.txt -e '.[test,metaworld,aloha,libero,datasets,baselines,cluster]'
 	touch $(STAMP)
 
 # The main job: vanilla against AutoSpeed on a few Meta-World tasks (human-paced demos).

@@ -54,14 +54,14 @@ METHODS = ("vanilla", "autospeed", "constant", "demospeedup")
 #: whose candidate errors the selection reads (``autospeed.scorer``)
 SCORERS = ("policy", "oracle")
 DATA_SOURCES = ("metaworld", "aloha", "imported")
-ENVS = ("metaworld", "aloha", "none")
+ENVS = ("metaworld", "aloha", "libero", "none")
 #: ``model.head``: a :func:`~autospeed_rl.modules.make_chunk_policy` head, or ACT.
 POLICY_HEADS = (*HEADS, "act")
 
 
 @dataclass
 class EnvConfig:
-    """The simulator that evaluates (``name``: ``metaworld`` | ``aloha`` | ``none``)."""
+    """The simulator that evaluates (``name``: ``metaworld``, ``aloha``, ``libero`` or ``none``)."""
 
     name: str = MISSING
     tasks: list[str] = field(default_factory=list)  # what the scripted experts collect

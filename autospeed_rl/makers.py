@@ -388,6 +388,10 @@ def env_class(cfg: DictConfig) -> type[EnvBase]:
         from autospeed_rl.envs.aloha import AlohaEnv
 
         return AlohaEnv
+    if cfg.env.name == "libero":
+        from autospeed_rl.envs.libero import LiberoEnv
+
+        return LiberoEnv
     raise ValueError(f"env.name must be one of {ENVS}, got {cfg.env.name!r}.")
 
 
