@@ -8,14 +8,18 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from launch import run_script
 from omegaconf import OmegaConf
 from torchrl.envs import ParallelEnv
 from torchrl.envs.utils import check_env_specs
 
 pytest.importorskip("metaworld")
 
+ROOT = Path(__file__).resolve().parents[1]
+
 from autospeed_rl.data import DemoSettings, HumanPace, collect_metaworld, load_demonstrations  # noqa: E402
-from autospeed_rl.data.metaworld_demos import PaceStep  # noqa: E402
+from autospeed_rl.data.metaworld_demos import PaceStep, ScriptedExpert  # noqa: E402
+from autospeed_rl.data.scripted import attempt_seed  # noqa: E402
 from autospeed_rl.data.storage import reuse_collection  # noqa: E402
 from autospeed_rl.envs.metaworld import MetaWorldEnv, contact_stage, lifted  # noqa: E402
 from autospeed_rl.launch import forkserver  # noqa: E402
@@ -209,7 +213,7 @@ def test_human_pace_cruise_slowdown_pauses_and_corrections():
 def test_the_config_sets_the_human_operator():
     from autospeed_rl.config import make_config
 
-    quick = Path(__file__).resolve().parents[1] / "recipes" / "configs" / "metaworld_quick.yaml"
+    quick = ROOT / "recipes" / "configs" / "metaworld_quick.yaml"
     near = observation_at([0.0, 0.6, 0.2], [0.0, 0.6, 0.21], [0.3, 0.8, 0.2])
     # the schema's defaults are the settings' own
     default = DemoSettings.from_config(make_config(quick))
@@ -467,3 +471,32 @@ def test_the_human_gripper_lags_the_expert_at_the_pace(tmp_path):
             gripper = gripper + settings.gripper_rate * pace[t] * (commands[t] - gripper)
         assert executed[t] == pytest.approx(gripper, abs=1e-6)
     assert len(set(np.round(commands, 3))) > 1  # the expert did close the gripper
+
+
+def test_expert_success_script_counts_the_collections_attempts():
+    script = ROOT / "recipes" / "metaworld_expert_success.py"
+    config = ROOT / "recipes" / "configs" / "metaworld_mt50.yaml"
+    result = run_script(
+        script,
+        "--config",
+        str(config),
+        "--attempts",
+        "3",
+        "env.tasks=[reach-v3]",
+        "data.pace_model=none",
+        "data.pace_min=1.0",
+    )
+    assert result.returncode == 0, result.stderr[-3000:]
+    # the expert's own rollouts from the collection's first three seeds, step by step
+    env, expert = MetaWorldEnv("reach-v3", max_steps=500), ScriptedExpert("reach-v3")
+    lengths = []
+    for attempt in range(3):
+        env.set_seed(attempt_seed(0, 0, attempt))
+        rollout = env.rollout(500, expert)
+        if rollout["next", "success"][-1].item():
+            lengths.append(rollout.shape[0])
+    env.close()
+    line = next(line for line in result.stdout.splitlines() if line.startswith("reach-v3"))
+    assert line.split()[1:4] == [str(len(lengths)), "of", "3"]
+    assert line.split()[5] == f"{sum(lengths) / len(lengths):.0f}"
+    assert "(a collection would stop): none" in result.stdout

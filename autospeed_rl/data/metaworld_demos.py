@@ -84,7 +84,14 @@ from autospeed_rl.envs.metaworld import (
 from autospeed_rl.keys import PIXELS_KEY
 from autospeed_rl.locks import folder_lock
 
-__all__ = ["DemoSettings", "HumanPace", "PaceStep", "ScriptedExpert", "collect_metaworld"]
+__all__ = [
+    "DemoSettings",
+    "HumanPace",
+    "PaceStep",
+    "ScriptedExpert",
+    "collect_metaworld",
+    "record_episode",
+]
 
 PACE_MODELS = ("none", "random", "contact", "human")
 #: Meta-World's action: an xyz hand displacement (delta dims) and the gripper (absolute).
@@ -358,7 +365,7 @@ def collect_metaworld(
                 **render_options(settings.cameras, settings.image_size, settings.render_quality),
             )
             try:
-                yield lambda seed: _run_episode(env, experts[task_id], settings, seed)
+                yield lambda seed: record_episode(env, experts[task_id], settings, seed)
             finally:
                 env.close()  # its cameras' OpenGL context
 
@@ -380,10 +387,12 @@ def collect_metaworld(
         return write_demonstrations(data, meta, out_dir)
 
 
-def _run_episode(
+def record_episode(
     env, expert: ScriptedExpert, settings: DemoSettings, seed: int
 ) -> TensorDict | None:
-    """One expert episode at the human pace; None if it does not succeed."""
+    """One episode of ``expert`` in ``env`` from the seeded initial state, at the pace of
+    ``settings`` (its operator drawn from ``seed`` too): the recorded steps, or None if it
+    does not succeed within ``settings.max_steps``."""
     pace = HumanPace(settings, np.random.default_rng(seed))
     env.set_seed(seed)
     td = env.reset()

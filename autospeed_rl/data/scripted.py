@@ -14,6 +14,7 @@ from autospeed_rl.data.oversample import oversample
 
 __all__ = [
     "MAX_ATTEMPTS_PER_DEMO",
+    "attempt_seed",
     "camera_meta",
     "camera_settings",
     "collect_successes",
@@ -28,6 +29,13 @@ MAX_ATTEMPTS_PER_DEMO = 5
 CAMERA_SETTINGS = ("cameras", "image_size", "render_quality")
 
 
+def attempt_seed(seed: int, task_id: int, attempt: int) -> int:
+    """The seed of attempt ``attempt`` at task ``task_id`` of a collection seeded ``seed``:
+    ``seed * 1_000_003 + task_id * 10_007 + attempt``, distinct for every task and attempt
+    (up to 10,007 attempts a task), so a rerun records the same episodes."""
+    return seed * 1_000_003 + task_id * 10_007 + attempt
+
+
 def collect_successes(
     settings,
     make_recorder: Callable[[int, str], AbstractContextManager[Callable[[int], TensorDict | None]]],
@@ -40,10 +48,10 @@ def collect_successes(
     ``make_recorder(task_id, task)`` is a context manager giving ``record(seed)``: one
     episode ``[steps]`` from the seeded initial state, or None when it failed; it is left
     (its simulator closed) once the task has its episodes, or on an error. Attempt ``a`` of
-    task ``t`` uses seed ``settings.seed * 1_000_003 + t * 10_007 + a``, so a rerun records
-    the same episodes; a task that needs more than ``MAX_ATTEMPTS_PER_DEMO num_demos``
-    attempts is an error. Each episode gets its ``"episode"`` id and is oversampled by
-    ``settings.oversample`` (``delta_dims`` of its actions integrated as a path).
+    task ``t`` uses seed ``attempt_seed(settings.seed, t, a)``; a task that needs more than
+    ``MAX_ATTEMPTS_PER_DEMO num_demos`` attempts is an error. Each episode gets its
+    ``"episode"`` id and is oversampled by ``settings.oversample`` (``delta_dims`` of its
+    actions integrated as a path).
 
     Returns the rows and the meta.json fields ``counts`` (per task ``attempts`` and
     ``successes``), ``attempts`` and ``successes``.
@@ -59,7 +67,7 @@ def collect_successes(
                         f"{task}: only {successes} of {attempts} scripted attempts succeeded "
                         f"({settings})."
                     )
-                demo = record(settings.seed * 1_000_003 + task_id * 10_007 + attempts)
+                demo = record(attempt_seed(settings.seed, task_id, attempts))
                 attempts += 1
                 if demo is None:
                     continue
