@@ -13,6 +13,7 @@ attempts first, so this is the success rate it sees.
 """
 
 import argparse
+import dataclasses
 import time
 
 from autospeed_rl.config import make_config
@@ -30,7 +31,8 @@ if cfg.data.source != "metaworld":
     raise SystemExit(f"data.source must be metaworld, got {cfg.data.source!r}.")
 if args.attempts < 1:
     raise SystemExit(f"--attempts must be at least 1, got {args.attempts}.")
-settings = DemoSettings.from_config(cfg)
+# no cameras: frames do not change the physics, and cost more than it
+settings = dataclasses.replace(DemoSettings.from_config(cfg), cameras=())
 
 rates = {}
 print(f"pace {settings.pace_model} (pace_min {settings.pace_min}), {args.attempts} attempts a task")
@@ -39,12 +41,14 @@ for task_id, task in enumerate(settings.tasks):
     expert = ScriptedExpert(task)
     env = MetaWorldEnv(task, task_id=task_id, max_steps=settings.max_steps)
     lengths = []
-    for attempt in range(args.attempts):
-        seed = attempt_seed(settings.seed, task_id, attempt)
-        episode = record_episode(env, expert, settings, seed)
-        if episode is not None:
-            lengths.append(episode.shape[0])
-    env.close()
+    try:
+        for attempt in range(args.attempts):
+            seed = attempt_seed(settings.seed, task_id, attempt)
+            episode = record_episode(env, expert, settings, seed)
+            if episode is not None:
+                lengths.append(episode.shape[0])
+    finally:
+        env.close()
     rates[task] = len(lengths) / args.attempts
     mean = f"{sum(lengths) / len(lengths):.0f}" if lengths else "-"
     print(

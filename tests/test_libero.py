@@ -65,6 +65,7 @@ def test_specs_truncation_and_success(env):
     assert rollout["next", "observation"].shape == (3, OBS_DIM)
     assert rollout["task"].eq(9).all()
     assert rollout["next", "truncated"].squeeze(-1).tolist() == [False, False, True]
+    assert rollout["next", "done"].squeeze(-1).tolist() == [False, False, True]
     assert not rollout["next", "success"].any() and rollout["next", "reward"].eq(0).all()
 
     # the task's goal, set by hand: the mug in the microwave's heating region, its door shut
@@ -89,13 +90,24 @@ def test_specs_truncation_and_success(env):
 def test_resets_start_from_the_official_states_in_order(env):
     states = env.init_states
     assert states.shape[0] == 50
-    env.set_seed(49)
-    for expected in (49, 0):  # the next reset takes the next state, wrapping round
+    settle = env.settle_steps
+    env.settle_steps = 0  # the state as restored, before the physics settles
+    try:
+        env.set_seed(49)
+        for expected in (49, 0):  # the next reset takes the next state, wrapping round
+            env.reset()
+            state = env.unwrapped.sim.get_state().flatten()
+            np.testing.assert_array_equal(state, states[expected])
+        env.set_seed(1049)  # an evaluation seed: state 1049 mod 50
         env.reset()
-        np.testing.assert_array_equal(env.unwrapped.sim.get_state().flatten(), states[expected])
-    env.set_seed(1049)  # an evaluation seed: state 1049 mod 50
-    env.reset()
-    np.testing.assert_array_equal(env.unwrapped.sim.get_state().flatten(), states[49])
+        np.testing.assert_array_equal(env.unwrapped.sim.get_state().flatten(), states[49])
+    finally:
+        env.settle_steps = settle
+    # then it settles: the settle steps of physics, and no step counted
+    env.set_seed(49)
+    td = env.reset()
+    assert env.unwrapped.sim.data.time == pytest.approx(states[49][0] + settle * 0.05)
+    assert env._steps == 0 and not td["done"].item()
 
 
 def test_a_seed_is_one_scene_and_the_callers_generator_is_untouched(env):
@@ -104,18 +116,27 @@ def test_a_seed_is_one_scene_and_the_callers_generator_is_untouched(env):
         return env.reset()["observation"][PROPRIO_DIM + 7 : PROPRIO_DIM + 10]  # the microwave
 
     np.random.seed(123)
-    caller = np.random.get_state()[1].copy()
+    np.random.uniform()
+    caller = np.random.get_state()
     first = fixtures(1000)
     assert torch.equal(fixtures(1050), fixtures(1050))  # state 0 both times, one placement
     assert not torch.equal(first, fixtures(1050))  # state 0 again, its fixtures placed anew
-    np.testing.assert_array_equal(np.random.get_state()[1], caller)
+    after = np.random.get_state()
+    assert after[0] == caller[0] and after[2:] == caller[2:]
+    np.testing.assert_array_equal(after[1], caller[1])
 
 
 def test_observation_and_images_match_robosuites(env, reference):
-    env.set_seed(7)
-    td = env.reset()
+    # compared at the state as restored, where both compute their observations from it
+    settle, env.settle_steps = env.settle_steps, 0
+    try:
+        env.set_seed(7)
+        td = env.reset()
+    finally:
+        env.settle_steps = settle
     reference.reset()  # with fixtures placed as this env's reset placed them
     reference.sim.model.body_pos[:] = env.unwrapped.sim.model.body_pos
+    reference.sim.model.body_quat[:] = env.unwrapped.sim.model.body_quat
     theirs = reference.set_init_state(env.init_states[7])
     ours = td["observation"].numpy()
 
@@ -127,8 +148,14 @@ def test_observation_and_images_match_robosuites(env, reference):
     np.testing.assert_allclose(mug[:3], theirs["white_yellow_mug_1_pos"], atol=1e-6)
     xyzw = theirs["white_yellow_mug_1_quat"]  # robosuite's order; the observation's is MuJoCo's
     np.testing.assert_allclose(mug[3:], np.roll(xyzw, 1), atol=1e-6)
-    microwave = reference.sim.data.body_xpos[reference.sim.model.body_name2id("microwave_1_main")]
-    np.testing.assert_allclose(ours[PROPRIO_DIM + 7 : PROPRIO_DIM + 10], microwave, atol=1e-6)
+    microwave = reference.sim.model.body_name2id("microwave_1_main")
+    np.testing.assert_allclose(
+        ours[PROPRIO_DIM + 7 : PROPRIO_DIM + 14],
+        np.concatenate(
+            [reference.sim.data.body_xpos[microwave], reference.sim.data.body_xquat[microwave]]
+        ),
+        atol=1e-6,
+    )
     assert not ours[PROPRIO_DIM + 14 : PROPRIO_DIM + MAX_OBJECTS * 7].any()  # two empty slots
     joints = ours[PROPRIO_DIM + MAX_OBJECTS * 7 :]
     assert len(joints) == MAX_JOINTS
@@ -175,6 +202,9 @@ def test_stage_against_a_loop():
     assert libero_stage(observations).tolist() == expected
     assert libero_stage(torch.as_tensor(observations)).tolist() == expected
     assert LiberoEnv.stage(TASK, torch.as_tensor(observations)).tolist() == expected
+    for shape in [(OBS_DIM,), (2, 3, OBS_DIM), (0, OBS_DIM), (3, OBS_DIM - 1)]:
+        with pytest.raises(ValueError, match=r"one episode's states \[T, 70\]"):
+            libero_stage(np.zeros(shape))
 
 
 def test_bad_names_are_refused_before_a_scene_is_built():
@@ -184,6 +214,8 @@ def test_bad_names_are_refused_before_a_scene_is_built():
         LiberoEnv(TASK, suite="libero_11")
     with pytest.raises(ValueError, match="max_steps must be at least 1"):
         LiberoEnv(TASK, max_steps=0)
+    with pytest.raises(ValueError, match="settle_steps must be at least 0"):
+        LiberoEnv(TASK, settle_steps=-1)
 
 
 def test_config_names_the_env():

@@ -496,6 +496,7 @@ def test_expert_success_script_counts_the_collections_attempts():
         if rollout["next", "success"][-1].item():
             lengths.append(rollout.shape[0])
     env.close()
+    assert lengths, "reach-v3's expert succeeds from these seeds"
     line = next(line for line in result.stdout.splitlines() if line.startswith("reach-v3"))
     assert line.split()[1:4] == [str(len(lengths)), "of", "3"]
     assert line.split()[5] == f"{sum(lengths) / len(lengths):.0f}"

@@ -50,6 +50,8 @@ _EEF = slice(28, 31)
 MAX_OBJECTS, MAX_JOINTS = 4, 3
 _POSE = 7  # a position (3) and a quaternion (4)
 OBS_DIM = PROPRIO_DIM + MAX_OBJECTS * _POSE + MAX_JOINTS
+#: Tries at placing a scene's fixtures before a reset gives up.
+_PLACEMENT_ATTEMPTS = 100
 #: How far above its height at step 1 an object counts as carried (metres).
 LIFT_HEIGHT = 0.01
 #: Near contact: the hand within this distance of an object of interest it does not carry.
@@ -116,10 +118,12 @@ class LiberoEnv(CameraObservations, EnvBase):
     - Seeded resets from the task's official initial states (50 per task): :meth:`set_seed`
       with ``s`` makes the next reset start from state ``s mod 50``, and each later reset
       from the next one (``s + 1``, ...), so evaluation seeds ``s, s + 1, ...`` visit the
-      official states in order. The states hold the robot and the objects but not the
-      fixtures, which LIBERO places anew at each reset within a few millimetres: from the
-      reset's seed here, so that a seed is one scene. A reset restores the state without
-      rebuilding the scene (robosuite's ``hard_reset=False``).
+      official states in order (unseeded: from state 0). The states hold the robot and the
+      objects but not the fixtures, which LIBERO places anew at each reset within a
+      centimetre or so: from the reset's seed here, so that a seed is one scene. A reset
+      restores the state without rebuilding the scene (robosuite's ``hard_reset=False``),
+      then lets the physics settle for ``settle_steps`` steps of no motion, as LIBERO's
+      evaluation scripts do (5); those steps are not counted in ``max_steps``.
 
     Args:
         task: a task name of ``suite``, e.g. ``LIBERO_10[0]`` (see :data:`LIBERO_10`).
@@ -128,7 +132,9 @@ class LiberoEnv(CameraObservations, EnvBase):
         suite: the LIBERO suite the task is in. Defaults to ``"libero_10"``.
         task_id: the integer written as ``"task"``. Defaults to 0.
         end_on_success: terminate at success. Defaults to True.
-        max_steps: truncation. Defaults to 520 (LIBERO-10's evaluation limit).
+        max_steps: truncation. Defaults to 520 (the limit of OpenVLA's LIBERO-10
+            evaluation).
+        settle_steps: steps of no motion (the gripper open) after a reset. Defaults to 5.
         pixels: also return camera images. Defaults to False.
         camera: the camera, or cameras, whose images are returned. Defaults to
             ``("agentview", "robot0_eye_in_hand")``.
@@ -170,6 +176,7 @@ class LiberoEnv(CameraObservations, EnvBase):
         task_id: int = 0,
         end_on_success: bool = True,
         max_steps: int = 520,
+        settle_steps: int = 5,
         pixels: bool = False,
         camera: str | Sequence[str] = ("agentview", "robot0_eye_in_hand"),
         size: tuple[int, int] = (128, 128),
@@ -179,10 +186,13 @@ class LiberoEnv(CameraObservations, EnvBase):
 
         if max_steps < 1:
             raise ValueError(f"max_steps must be at least 1, got {max_steps}.")
+        if settle_steps < 0:
+            raise ValueError(f"settle_steps must be at least 0, got {settle_steps}.")
         bddl, self._init_states = _task_files(suite, task)
         super().__init__(batch_size=torch.Size([]))
         self.task, self.suite, self.task_id = task, suite, int(task_id)
         self.end_on_success, self.max_steps = bool(end_on_success), int(max_steps)
+        self.settle_steps = int(settle_steps)
         # robosuite's horizon and done are left to this class: truncation is max_steps
         self._env = ControlEnv(
             bddl_file_name=bddl,
@@ -244,12 +254,14 @@ class LiberoEnv(CameraObservations, EnvBase):
         if missing:
             raise ValueError(f"{self.task!r}: no body '<name>_main' for the objects {missing}.")
         moving = (mujoco.mjtJoint.mjJNT_HINGE, mujoco.mjtJoint.mjJNT_SLIDE)
+        joint_names = [
+            mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_JOINT, j) or "" for j in range(model.njnt)
+        ]
         joints = [
             int(model.jnt_qposadr[j])
             for name in names
             for j in range(model.njnt)
-            if model.jnt_type[j] in moving
-            and mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_JOINT, j).startswith(f"{name}_")
+            if model.jnt_type[j] in moving and joint_names[j].startswith(f"{name}_")
         ]
         if len(joints) > MAX_JOINTS:
             raise ValueError(
@@ -277,15 +289,27 @@ class LiberoEnv(CameraObservations, EnvBase):
         # a reset places the fixtures (the cabinet, the microwave: not in the initial
         # states) anew, from numpy's global generator: seeded here by the reset's own seed,
         # and the caller's generator left as it was
+        from robosuite.utils.errors import RandomizationError
+
         caller = np.random.get_state()
         np.random.seed(self._next_state % 2**32)
         try:
-            self._env.reset()
+            for attempt in range(_PLACEMENT_ATTEMPTS):  # LIBERO's own reset retries forever
+                try:
+                    self.unwrapped.reset()
+                    break
+                except RandomizationError:
+                    if attempt == _PLACEMENT_ATTEMPTS - 1:
+                        raise
         finally:
             np.random.set_state(caller)
         state = self._init_states[self._next_state % len(self._init_states)]
         self._next_state += 1
         observation = self._env.set_init_state(state)
+        settle = np.zeros(7)
+        settle[6] = -1.0  # open
+        for _ in range(self.settle_steps):
+            observation, _, _, _ = self._env.step(settle)
         self._steps = 0
         false = torch.zeros(1, dtype=torch.bool)
         return TensorDict(
@@ -307,7 +331,7 @@ class LiberoEnv(CameraObservations, EnvBase):
         self._steps += 1
         success = bool(self._env.check_success())
         terminated = success and self.end_on_success
-        truncated = self._steps >= self.max_steps and not terminated
+        truncated = self._steps >= self.max_steps
         return TensorDict(
             {
                 "observation": self._observation(observation["robot0_proprio-state"]),
@@ -341,8 +365,16 @@ def libero_stage(
     does not carry (Meta-World's rule, with the objects of interest as its object and goal).
     An object is carried where its height is more than ``lift_height`` above its height at
     step 1 (the first state after a physics step); the observation's empty object slots
-    (zero quaternions) never count.
+    (zero quaternions) never count. Two approximations: the distance is to each object's
+    body origin, which for a large fixture (the cabinet, the microwave) lies some
+    centimetres from the part the hand acts on; and an object left on a raised fixture (a
+    moka pot on the stove) stays "carried".
     """
+    if observations.ndim != 2 or observations.shape[0] < 1 or observations.shape[1] != OBS_DIM:
+        raise ValueError(
+            f"observations must be one episode's states [T, {OBS_DIM}] with T >= 1, got "
+            f"{tuple(observations.shape)}."
+        )
     lib = torch if torch.is_tensor(observations) else np
     start = PROPRIO_DIM
     objects = observations[..., start : start + MAX_OBJECTS * _POSE]
