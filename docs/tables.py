@@ -79,13 +79,13 @@ HEADLINE = (
     ),
     Benchmark(
         "ALOHA Insertion, ACT",
-        "docs/frontier.md#aloha-insertion-where-speed-costs-success-seeds-0-and-1",
-        "frontier/insertion_seeds01/frontier.json",
+        "docs/frontier.md#aloha-insertion-where-speed-costs-success-three-seeds",
+        "frontier/insertion_seeds012/frontier.json",
     ),
     Benchmark(
         "ALOHA Insertion, ACT, high-gain controller",
-        "docs/frontier.md#aloha-insertion-where-speed-costs-success-seeds-0-and-1",
-        "frontier/insertion_seeds01/frontier.json",
+        "docs/frontier.md#aloha-insertion-where-speed-costs-success-three-seeds",
+        "frontier/insertion_seeds012/frontier.json",
         controller="high_gain",
     ),
     Benchmark(
