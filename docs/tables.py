@@ -61,6 +61,11 @@ HEADLINE = (
         "frontier/mt10_seeds12/frontier.json",
     ),
     Benchmark(
+        "MT50 less 3 (47 tasks), MLP head",
+        "docs/metaworld.md#mt50",
+        "mt50/seed0/results.json",
+    ),
+    Benchmark(
         "door-lock (Meta-World, outside make demo's set)",
         "docs/frontier.md#door-lock-where-speed-costs-success",
         "frontier/door_lock/frontier.json",
