@@ -8,10 +8,11 @@ from collections.abc import Sequence
 
 import numpy as np
 import torch
-from tensordict import TensorDict, TensorDictBase
+from tensordict import TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
+from autospeed_rl.envs._results import step_result
 from autospeed_rl.envs.cameras import CameraObservations
 
 __all__ = [
@@ -311,39 +312,22 @@ class LiberoEnv(CameraObservations, EnvBase):
         for _ in range(self.settle_steps):
             observation, _, _, _ = self._env.step(settle)
         self._steps = 0
-        false = torch.zeros(1, dtype=torch.bool)
-        return TensorDict(
-            {
-                "observation": self._observation(observation["robot0_proprio-state"]),
-                "task": torch.tensor([self.task_id]),
-                "done": false,
-                "terminated": false.clone(),
-                "truncated": false.clone(),
-                "success": false.clone(),
-                **self._images(),
-            },
-            batch_size=[],
-        )
+        proprio = observation["robot0_proprio-state"]
+        return step_result(self._observation(proprio), self.task_id, self._images())
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         action = tensordict.get("action").detach().cpu().numpy().astype(np.float64)
         observation, _, _, _ = self._env.step(action)
         self._steps += 1
         success = bool(self._env.check_success())
-        terminated = success and self.end_on_success
-        truncated = self._steps >= self.max_steps
-        return TensorDict(
-            {
-                "observation": self._observation(observation["robot0_proprio-state"]),
-                "task": torch.tensor([self.task_id]),
-                "reward": torch.tensor([float(success)]),
-                "done": torch.tensor([terminated or truncated]),
-                "terminated": torch.tensor([terminated]),
-                "truncated": torch.tensor([truncated]),
-                "success": torch.tensor([success]),
-                **self._images(),
-            },
-            batch_size=[],
+        return step_result(
+            self._observation(observation["robot0_proprio-state"]),
+            self.task_id,
+            self._images(),
+            reward=float(success),
+            success=success,
+            terminated=success and self.end_on_success,
+            truncated=self._steps >= self.max_steps,
         )
 
     def close(self, *, raise_if_closed: bool = True) -> None:

@@ -7,10 +7,11 @@ from collections.abc import Sequence
 
 import numpy as np
 import torch
-from tensordict import TensorDict, TensorDictBase
+from tensordict import TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
+from autospeed_rl.envs._results import step_result
 from autospeed_rl.envs.cameras import CameraObservations
 
 __all__ = [
@@ -194,37 +195,21 @@ class MetaWorldEnv(CameraObservations, EnvBase):
 
     def _reset(self, tensordict: TensorDictBase | None, **kwargs) -> TensorDictBase:
         observation, _ = self._env.reset()
-        false = torch.zeros(1, dtype=torch.bool)
-        return TensorDict(
-            {
-                "observation": torch.as_tensor(observation, dtype=torch.float32),
-                "task": torch.tensor([self.task_id]),
-                "done": false,
-                "terminated": false.clone(),
-                "truncated": false.clone(),
-                "success": false.clone(),
-                **self._images(),
-            },
-            batch_size=[],
-        )
+        observation = torch.as_tensor(observation, dtype=torch.float32)
+        return step_result(observation, self.task_id, self._images())
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         action = tensordict.get("action").detach().cpu().numpy().astype(np.float64)
         observation, reward, _, truncated, info = self._env.step(action)
         success = bool(info["success"])
-        terminated = success and self.end_on_success
-        return TensorDict(
-            {
-                "observation": torch.as_tensor(observation, dtype=torch.float32),
-                "task": torch.tensor([self.task_id]),
-                "reward": torch.tensor([float(reward)]),
-                "done": torch.tensor([terminated or bool(truncated)]),
-                "terminated": torch.tensor([terminated]),
-                "truncated": torch.tensor([bool(truncated)]),
-                "success": torch.tensor([success]),
-                **self._images(),
-            },
-            batch_size=[],
+        return step_result(
+            torch.as_tensor(observation, dtype=torch.float32),
+            self.task_id,
+            self._images(),
+            reward=reward,
+            success=success,
+            terminated=success and self.end_on_success,
+            truncated=bool(truncated),
         )
 
 
