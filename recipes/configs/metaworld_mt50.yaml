@@ -56,6 +56,13 @@ train:
   log_every: 200
   checkpoint_every: 2000
 
+execution:
+  window: null
+  decay: 0.01
+  ratio_rule: argmax
+  ratio_quantile: 0.5
+  max_speed_change: null
+
 eval:
   episodes: 10
   seed: 1000
