@@ -58,7 +58,7 @@ HEADLINE = (
     Benchmark(
         "MT10, MLP head",
         "docs/frontier.md#mt10-three-training-seeds",
-        "frontier/mt10_seeds12/frontier.json",
+        "frontier/mt10_seeds012/frontier.json",
     ),
     Benchmark(
         "MT50 less 3 (47 tasks), MLP head",
