@@ -1,9 +1,17 @@
-"""The entries a reset or a step of the simulators returns, where success is an observation."""
+"""What the simulators' resets and steps return, where success is an observation: the done
+spec and the entries."""
 
 from __future__ import annotations
 
 import torch
 from tensordict import TensorDict
+from torchrl.data import Categorical, Composite
+
+
+def done_spec() -> Composite:
+    """``done``, ``terminated`` and ``truncated``, each ``[1]`` bool (an unbatched env's)."""
+    flag = Categorical(2, shape=(1,), dtype=torch.bool)
+    return Composite(done=flag, terminated=flag.clone(), truncated=flag.clone())
 
 
 def step_result(

@@ -15,6 +15,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
+from autospeed_rl.envs._results import done_spec
 from autospeed_rl.envs.cameras import CameraObservations
 
 __all__ = [
@@ -275,11 +276,7 @@ class AlohaEnv(CameraObservations, EnvBase):
                 self.physics.model.ptr, self.physics.data.ptr, camera, size, render_quality
             )
         self.reward_spec = Unbounded(shape=(1,))
-        self.full_done_spec = Composite(
-            done=Categorical(2, shape=(1,), dtype=torch.bool),
-            terminated=Categorical(2, shape=(1,), dtype=torch.bool),
-            truncated=Categorical(2, shape=(1,), dtype=torch.bool),
-        )
+        self.full_done_spec = done_spec()
 
     def _set_seed(self, seed: int | None) -> None:
         self._rng = np.random.default_rng(seed)

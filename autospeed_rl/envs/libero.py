@@ -12,8 +12,9 @@ from tensordict import TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
-from autospeed_rl.envs._results import step_result
+from autospeed_rl.envs._results import done_spec, step_result
 from autospeed_rl.envs.cameras import CameraObservations
+from autospeed_rl.envs.metaworld import above_resting_height
 
 __all__ = [
     "FREE_RADIUS",
@@ -214,11 +215,7 @@ class LiberoEnv(CameraObservations, EnvBase):
             success=Categorical(2, shape=(1,), dtype=torch.bool),
         )
         self.reward_spec = Unbounded(shape=(1,))
-        self.full_done_spec = Composite(
-            done=Categorical(2, shape=(1,), dtype=torch.bool),
-            terminated=Categorical(2, shape=(1,), dtype=torch.bool),
-            truncated=Categorical(2, shape=(1,), dtype=torch.bool),
-        )
+        self.full_done_spec = done_spec()
         if pixels:
             sim = self._env.sim
             self._add_cameras(sim.model._model, sim.data._data, camera, size, render_quality)
@@ -365,9 +362,7 @@ def libero_stage(
     objects = objects.reshape(*objects.shape[:-1], MAX_OBJECTS, _POSE)
     position, quaternion = objects[..., :3], objects[..., 3:]
     present = (quaternion != 0).any(-1)
-    height = position[..., 2]
-    carried = height - height[min(1, len(height) - 1)] > lift_height
-    carried[0] = False
+    carried = above_resting_height(position[..., 2], lift_height)
     hand = observations[..., None, _EEF]
     distance = lib.linalg.norm(hand - position, axis=-1)
     near = (distance < free_radius) & present & ~carried

@@ -11,7 +11,7 @@ from tensordict import TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
-from autospeed_rl.envs._results import step_result
+from autospeed_rl.envs._results import done_spec, step_result
 from autospeed_rl.envs.cameras import CameraObservations
 
 __all__ = [
@@ -19,6 +19,7 @@ __all__ = [
     "LIFT_HEIGHT",
     "MT10",
     "MetaWorldEnv",
+    "above_resting_height",
     "contact_distance",
     "contact_stage",
     "hand_position",
@@ -166,11 +167,7 @@ class MetaWorldEnv(CameraObservations, EnvBase):
             success=Categorical(2, shape=(1,), dtype=torch.bool),
         )
         self.reward_spec = Unbounded(shape=(1,))
-        self.full_done_spec = Composite(
-            done=Categorical(2, shape=(1,), dtype=torch.bool),
-            terminated=Categorical(2, shape=(1,), dtype=torch.bool),
-            truncated=Categorical(2, shape=(1,), dtype=torch.bool),
-        )
+        self.full_done_spec = done_spec()
         if pixels:
             self._add_cameras(
                 self.unwrapped.model, self.unwrapped.data, camera, size, render_quality
@@ -229,7 +226,13 @@ def lifted(observations: np.ndarray | torch.Tensor, lift_height: float = LIFT_HE
     True where the object is more than ``lift_height`` above its height at step 1 (the first
     state after a physics step); never at step 0.
     """
-    height = object_height(observations)
+    return above_resting_height(object_height(observations), lift_height)
+
+
+def above_resting_height(height: np.ndarray | torch.Tensor, lift_height: float = LIFT_HEIGHT):
+    """``[T, ...]`` bool: where the heights ``[T, ...]`` of one episode's objects are more than
+    ``lift_height`` above their height at step 1 (the first state after a physics step,
+    the resting one); never at step 0."""
     carried = height - height[min(1, len(height) - 1)] > lift_height
     carried[0] = False
     return carried
