@@ -223,3 +223,36 @@ def test_config_names_the_env():
         ROOT / "recipes/configs/metaworld_quick.yaml", ["env.name=libero", "data.source=imported"]
     )
     assert env_class(cfg) is LiberoEnv
+
+
+def test_steps_count_the_control_steps_since_the_reset(env):
+    env.set_seed(0)
+    env.max_steps = 520
+    rollout = env.rollout(3)
+    assert rollout.shape[0] == 3 and env.steps == 3
+    env.reset()
+    assert env.steps == 0  # the settle steps are not counted
+
+
+def test_the_expert_puts_both_objects_in_the_basket():
+    from autospeed_rl.data.libero_experts import LIBERO_EXPERT_TASKS, LiberoExpert
+
+    assert LIBERO_10[7] in LIBERO_EXPERT_TASKS
+    env = LiberoEnv(LIBERO_10[7], task_id=7, max_steps=320)
+    try:
+        env.set_seed(49)  # an official state no plan was tuned on (docs/libero.md)
+        rollout = env.rollout(320, LiberoExpert(env))
+        assert rollout["next", "success"][-1].item()
+        # LIBERO's own goal, read from the scene: both objects in the basket's region
+        problem = env.unwrapped
+        assert all(problem._eval_predicate(goal) for goal in problem.parsed_problem["goal_state"])
+        assert rollout.shape[0] < 320
+    finally:
+        env.close()
+
+
+def test_a_task_without_an_expert_is_refused(env):
+    from autospeed_rl.data.libero_experts import LiberoExpert
+
+    with pytest.raises(ValueError, match=r"no scripted expert .*\[0, 2, 4, 6, 7\]"):
+        LiberoExpert(env)

@@ -226,6 +226,11 @@ class LiberoEnv(CameraObservations, EnvBase):
         return self._env.env
 
     @property
+    def steps(self) -> int:
+        """Control steps taken since the last reset (its settle steps not counted)."""
+        return self._steps
+
+    @property
     def init_states(self) -> np.ndarray:
         """``[N, S]``: the task's official initial states (MuJoCo states, flattened)."""
         return self._init_states
