@@ -112,50 +112,42 @@ class LiberoExpert:
     def _data(self):
         return self.env.unwrapped.sim.data._data
 
-    def _id(self, kind, name: str) -> int:
+    def _id(self, kind: str, name: str) -> int:
+        """The id of the ``kind`` (``"body"``, ``"site"``, ``"joint"``) named ``name``."""
         import mujoco
 
-        index = mujoco.mj_name2id(self._model, kind, name)
+        kind_id = getattr(mujoco.mjtObj, f"mjOBJ_{kind.upper()}")
+        index = mujoco.mj_name2id(self._model, kind_id, name)
         if index < 0:
-            raise ValueError(f"{self.env.task!r}: no {kind.name[6:].lower()} named {name!r}.")
+            raise ValueError(f"{self.env.task!r}: no {kind} named {name!r}.")
         return index
 
     def _body(self, name: str) -> np.ndarray:
         """An object's position (its ``<name>_main`` body, LiberoEnv's objects' origin)."""
-        import mujoco
-
-        return self._data.xpos[self._id(mujoco.mjtObj.mjOBJ_BODY, f"{name}_main")].copy()
+        return self._data.xpos[self._id("body", f"{name}_main")].copy()
 
     def _site(self, name: str) -> np.ndarray:
-        import mujoco
-
-        return self._data.site_xpos[self._id(mujoco.mjtObj.mjOBJ_SITE, name)].copy()
+        return self._data.site_xpos[self._id("site", name)].copy()
 
     def _reference(self, name: str) -> np.ndarray:
         """Where a place puts the held object: a region (a site) or an object (its body)."""
         return self._site(name) if name.endswith(("_region", "_site")) else self._body(name)
 
     def _joint(self, name: str) -> float:
-        import mujoco
-
-        joint = self._id(mujoco.mjtObj.mjOBJ_JOINT, name)
+        joint = self._id("joint", name)
         return float(self._data.qpos[self._model.jnt_qposadr[joint]])
 
     def _hand(self) -> np.ndarray:
         return self._site(GRIP_SITE)
 
     def _hand_yaw(self) -> float:
-        import mujoco
-
-        frame = self._data.site_xmat[self._id(mujoco.mjtObj.mjOBJ_SITE, GRIP_SITE)]
+        frame = self._data.site_xmat[self._id("site", GRIP_SITE)]
         return float(np.arctan2(frame[3], frame[0]))
 
     def _geometry(self, name: str) -> np.ndarray:
         """``[G, 3]``: the centres of an object's collision geoms (its bodies' tree)."""
-        import mujoco
-
         model, data = self._model, self._data
-        root = model.body_rootid[self._id(mujoco.mjtObj.mjOBJ_BODY, f"{name}_main")]
+        root = model.body_rootid[self._id("body", f"{name}_main")]
         geoms = [
             g
             for g in range(model.ngeom)
@@ -243,9 +235,7 @@ class LiberoExpert:
         joint = f"{stove}_button"
         if self._joint(joint) >= KNOB_ON:
             return
-        import mujoco
-
-        knob = self._id(mujoco.mjtObj.mjOBJ_BODY, joint)
+        knob = self._id("body", joint)
         at = lambda: self._data.xpos[knob] + [0, 0, 0.03]  # noqa: E731
         bar = self._yaw0 + self._joint(joint)
         yield from self.move(lambda: at() + [0, 0, APPROACH], -1, tolerance=0.02, yaw=bar)
