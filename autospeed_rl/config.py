@@ -53,7 +53,7 @@ __all__ = [
 METHODS = ("vanilla", "autospeed", "constant", "demospeedup")
 #: whose candidate errors the selection reads (``autospeed.scorer``)
 SCORERS = ("policy", "oracle")
-DATA_SOURCES = ("metaworld", "aloha", "imported")
+DATA_SOURCES = ("metaworld", "aloha", "libero", "imported")
 ENVS = ("metaworld", "aloha", "libero", "none")
 #: ``model.head``: a :func:`~autospeed_rl.modules.make_chunk_policy` head, or ACT.
 POLICY_HEADS = (*HEADS, "act")
@@ -70,7 +70,7 @@ class EnvConfig:
 
 @dataclass
 class HumanPaceConfig:
-    """Meta-World's ``pace_model: human`` operator: the fields of the same names of
+    """Meta-World's ``pace_model: human`` operator (LIBERO's too): the fields of the same names of
     :class:`~autospeed_rl.data.DemoSettings`, which owns their defaults (the reasoning is in
     :mod:`autospeed_rl.data.metaworld_demos`)."""
 
@@ -86,12 +86,12 @@ class HumanPaceConfig:
 class DataConfig:
     """Where the demonstrations come from and, for the scripted experts, how they are paced."""
 
-    source: str = MISSING  # metaworld | aloha (scripted experts) | imported (data.dir as is)
+    source: str = MISSING  # metaworld | aloha | libero (scripted) | imported (data.dir as is)
     dir: str = MISSING
     num_demos: int = 50  # per task
     pace_model: str = "human"  # see DemoSettings / AlohaDemoSettings
     pace_min: float = 0.15
-    human: HumanPaceConfig = field(default_factory=HumanPaceConfig)  # Meta-World only
+    human: HumanPaceConfig = field(default_factory=HumanPaceConfig)  # Meta-World, LIBERO
     max_steps: int = 500
     oversample: int = 1
     # the simulator's cameras whose frames are recorded, at image_size (height, width)
@@ -418,7 +418,7 @@ def check_config(cfg: DictConfig) -> None:
             f"methods must be distinct names from {METHODS} including vanilla (the baseline of "
             f"every comparison), got {methods}."
         )
-    scripted = cfg.data.source in ("metaworld", "aloha")
+    scripted = cfg.data.source in ("metaworld", "aloha", "libero")
     if scripted and not cfg.env.tasks:
         raise ValueError(f"data.source={cfg.data.source!r} collects env.tasks: name at least one.")
     if scripted and cfg.env.name != cfg.data.source:
@@ -433,6 +433,7 @@ def check_config(cfg: DictConfig) -> None:
             "a Meta-World collection; the human pace's fields are data.human.*",
         ),
         "aloha": (AlohaDemoSettings, "an ALOHA collection"),
+        "libero": (DemoSettings, "a LIBERO collection; the human pace's fields are data.human.*"),
     }
     if cfg.data.source in collections:
         settings, what = collections[cfg.data.source]

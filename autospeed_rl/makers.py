@@ -79,6 +79,11 @@ def make_demonstrations(cfg: DictConfig) -> tuple[TensorDict, dict]:
         from autospeed_rl.data.aloha_demos import AlohaDemoSettings, collect_aloha
 
         collect_aloha(AlohaDemoSettings.from_config(cfg), cfg.data.dir, progress=cfg.progress)
+    elif cfg.data.source == "libero":
+        from autospeed_rl.data import DemoSettings
+        from autospeed_rl.data.libero_demos import collect_libero
+
+        collect_libero(DemoSettings.from_config(cfg), cfg.data.dir, progress=cfg.progress)
     elif cfg.data.source != "imported":
         raise ValueError(f"data.source must be one of {DATA_SOURCES}, got {cfg.data.source!r}.")
     return load_demonstrations(cfg.data.dir)

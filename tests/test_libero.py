@@ -10,6 +10,7 @@ from torchrl.envs.utils import check_env_specs
 pytest.importorskip("libero")
 
 from autospeed_rl.config import make_config  # noqa: E402
+from autospeed_rl.data.metaworld_demos import DemoSettings, HumanPace  # noqa: E402
 from autospeed_rl.envs.libero import (  # noqa: E402
     LIBERO_10,
     MAX_JOINTS,
@@ -18,6 +19,8 @@ from autospeed_rl.envs.libero import (  # noqa: E402
     PROPRIO_DIM,
     LiberoEnv,
     _task_files,
+    libero_contact_distance,
+    libero_object_heights,
     libero_stage,
 )
 from autospeed_rl.makers import env_class  # noqa: E402
@@ -126,6 +129,22 @@ def test_a_seed_is_one_scene_and_the_callers_generator_is_untouched(env):
     np.testing.assert_array_equal(after[1], caller[1])
 
 
+def test_an_episode_does_not_depend_on_the_one_before(env):
+    def after(gripper):  # 10 steps with the gripper held at `gripper`, then seed 3's reset
+        action = torch.zeros(7)
+        action[6] = gripper
+        env.set_seed(0)
+        td = env.reset()
+        for _ in range(10):
+            td = env.step(td.set("action", action))["next"]
+        env.set_seed(3)
+        return env.reset()["observation"]
+
+    # robosuite's soft reset would keep the gripper's command: the fingers would settle
+    # elsewhere after an episode that ended closed
+    assert torch.equal(after(-1.0), after(1.0))
+
+
 def test_observation_and_images_match_robosuites(env, reference):
     # compared at the state as restored, where both compute their observations from it
     settle, env.settle_steps = env.settle_steps, 0
@@ -187,7 +206,9 @@ def naive_stage(observations, radius=0.10, lift=0.01):
     return stages
 
 
-def test_stage_against_a_loop():
+def stage_episode():
+    """40 states of three objects, the hand wandering; the last object lifted from step 5,
+    the hand on the second from step 20."""
     rng = np.random.default_rng(0)
     observations = np.zeros((40, OBS_DIM))
     observations[:, 28:31] = rng.uniform(-0.15, 0.15, (40, 3))  # the hand
@@ -197,6 +218,11 @@ def test_stage_against_a_loop():
         observations[5:, slot + 2] += height
         observations[:, slot + 3] = 1.0  # an identity quaternion
     observations[20:, PROPRIO_DIM + 14 : PROPRIO_DIM + 17] = observations[20:, 28:31]  # on it
+    return observations
+
+
+def test_stage_against_a_loop():
+    observations = stage_episode()
     expected = naive_stage(observations)
     assert 0 < sum(expected) < 40
     assert libero_stage(observations).tolist() == expected
@@ -205,6 +231,38 @@ def test_stage_against_a_loop():
     for shape in [(OBS_DIM,), (2, 3, OBS_DIM), (0, OBS_DIM), (3, OBS_DIM - 1)]:
         with pytest.raises(ValueError, match=r"one episode's states \[T, 70\]"):
             libero_stage(np.zeros(shape))
+
+
+def test_the_operator_stages_each_step_as_the_episode_rule():
+    observations = stage_episode()
+    for model in ("none", "human"):
+        operator = HumanPace(
+            DemoSettings((TASK,), 1, model, 0.15),
+            np.random.default_rng(0),
+            heights=libero_object_heights,
+            distance=libero_contact_distance,
+        )
+        stages = [operator(o, step).stage for step, o in enumerate(observations)]
+        assert stages == naive_stage(observations), model
+    nothing = np.zeros((1, OBS_DIM))  # no object: no contact anywhere
+    assert libero_contact_distance(nothing, np.zeros((1, MAX_OBJECTS), bool)).tolist() == [np.inf]
+
+
+def test_sampled_initial_states_are_seeded_placements(env):
+    def objects(seed):
+        env.set_seed(seed)
+        return env.reset()["observation"][PROPRIO_DIM : PROPRIO_DIM + 3 * 7].clone()
+
+    official = objects(0)
+    env.initial_states = "sampled"
+    try:
+        first = objects(0)
+        assert torch.equal(first, objects(0))  # one seed, one placement
+        assert not torch.equal(first, objects(1))
+        assert not torch.allclose(first, official, atol=1e-3)  # not the official state 0
+    finally:
+        env.initial_states = "official"
+    assert torch.equal(objects(0), official)
 
 
 def test_bad_names_are_refused_before_a_scene_is_built():
@@ -216,6 +274,8 @@ def test_bad_names_are_refused_before_a_scene_is_built():
         LiberoEnv(TASK, max_steps=0)
     with pytest.raises(ValueError, match="settle_steps must be at least 0"):
         LiberoEnv(TASK, settle_steps=-1)
+    with pytest.raises(ValueError, match=r"initial_states must be one of \('official', 'samp"):
+        LiberoEnv(TASK, initial_states="random")
 
 
 def test_config_names_the_env():

@@ -10,21 +10,29 @@ grasp, a box pushed by a finger) rather than replaying a fixed path:
   (``a[5] = clip(4 (yaw* - yaw), -1, 1)``); done within a tolerance, or when the hand has moved
   less than 1 mm over 15 steps within 3 cm of the point (it is in contact: a finger on a rim,
   the fingertips on the table);
-- **grip**: the gripper command (absolute, -1 open, 1 closed) held for some steps;
+- **grip**: the gripper command (absolute, -1 open, 1 closed) held until the gripper has
+  followed it for some steps (robosuite moves the fingers' command at a fixed rate towards
+  the action's sign; an operator's command may take a while to change sign);
 - **pick**: above a grasp point, down to it, close, lift; **place**: the *held object*
   (not the hand) over a target body or region, down to a height over it, open, up;
 - **turn the knob**: grasp the stove knob's bar and turn the wrist until the hinge reads on.
+
+Each skill keeps its own time in *expert steps*: a step that an operator executes at a pace
+``p`` (:func:`~autospeed_rl.data.metaworld_demos.record_episode`, which passes it) counts as
+``p`` of one, so a skill's step limit and its stall window mean the same motion at any pace.
+At full speed (the pace 1 of a policy's call) an expert step is a control step.
 
 The grasps are chosen per object from its collision geometry: a can or a box at its origin
 (the fingers close along the world's y axis, across the box's short side); a mug by the
 rim on the side away from its handle; a moka pot by its handle, the hand turned so that
 the fingers close across it. Tasks with an expert: :data:`LIBERO_EXPERT_TASKS` (the others
 were tried, docs/libero.md says why they are left out). The experts run at full speed;
-human-paced demonstrations are not built on them yet.
+:func:`~autospeed_rl.data.libero_demos.collect_libero` records them human-paced.
 """
 
 from __future__ import annotations
 
+from collections import deque
 from collections.abc import Callable, Iterator
 
 import numpy as np
@@ -39,7 +47,7 @@ __all__ = ["LIBERO_EXPERT_TASKS", "LiberoExpert"]
 GRIP_SITE = "gripper0_grip_site"
 MOVE_GAIN = 12.0  # action per metre of error: saturates beyond 8 cm
 YAW_GAIN = 4.0  # rotation action per radian of yaw error
-MOVE_LIMIT = 150  # steps a move may take before the plan goes on
+MOVE_LIMIT = 150  # expert steps a move may take before the plan goes on
 STALL_WINDOW, STALL_MOTION, STALL_RADIUS = 15, 0.001, 0.03
 CLOSE_STEPS, OPEN_STEPS = 12, 8
 APPROACH = 0.10  # above a grasp point before descending to it
@@ -80,15 +88,24 @@ class LiberoExpert:
             )
         self.env = env
         self._actions: Iterator[np.ndarray] = iter(())
+        self._clock = self._pace = 0.0
 
     # ---- the policy ------------------------------------------------------------------------
     def reset(self) -> None:
         """Starts the plan from the env's current state (after its reset)."""
         self._yaw0 = self._hand_yaw()
+        self._clock = self._pace = 0.0
         self._actions = self._plan()
 
-    def action(self) -> np.ndarray:
-        """``[7]`` float64: the next action of the plan (holding still once it is done)."""
+    def action(self, observation: np.ndarray | None = None, pace: float = 1.0) -> np.ndarray:
+        """``[7]`` float64: the next action of the plan (holding still once it is done).
+
+        The state is read from the simulator, not from ``observation``; ``pace`` is the
+        fraction of the action that will be executed (the expert's clock advances by it once
+        the step is taken).
+        """
+        self._clock += self._pace  # the step just taken
+        self._pace = float(pace)
         return next(self._actions, _hold())
 
     def __call__(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -140,6 +157,11 @@ class LiberoExpert:
     def _hand(self) -> np.ndarray:
         return self._site(GRIP_SITE)
 
+    def _gripper_state(self) -> float:
+        """robosuite's command to the fingers, -1 open to 1 closed: it moves at a fixed rate
+        towards the sign of the action's gripper command."""
+        return float(self.env.unwrapped.robots[0].gripper.current_action[1])
+
     def _hand_yaw(self) -> float:
         frame = self._data.site_xmat[self._id("site", GRIP_SITE)]
         return float(np.arctan2(frame[3], frame[0]))
@@ -169,18 +191,21 @@ class LiberoExpert:
     ) -> Iterator[np.ndarray]:
         """The grip site to ``target()`` (read every step), the yaw held at ``yaw`` (None: the
         episode's first; then the move does not wait for it)."""
-        trail = []
-        for _ in range(MOVE_LIMIT):
+        start, trail = self._clock, deque()  # (expert step, hand) over the stall window
+        while self._clock - start < MOVE_LIMIT:
             hand = self._hand()
-            trail.append(hand)
+            trail.append((self._clock, hand))
+            while len(trail) > 1 and trail[1][0] <= self._clock - STALL_WINDOW:
+                trail.popleft()
             error = target() - hand
             goal = self._yaw0 if yaw is None else yaw
             turn = float(np.angle(np.exp(1j * (goal - self._hand_yaw()))))
             if np.linalg.norm(error) < tolerance and (yaw is None or abs(turn) < 0.1):
                 return
+            then, before = trail[0]
             stalled = (
-                len(trail) > STALL_WINDOW
-                and np.linalg.norm(hand - trail[-1 - STALL_WINDOW]) < STALL_MOTION
+                then <= self._clock - STALL_WINDOW
+                and np.linalg.norm(hand - before) < STALL_MOTION
                 and np.linalg.norm(error) < STALL_RADIUS
             )
             if stalled:  # in contact near the target
@@ -191,8 +216,14 @@ class LiberoExpert:
             yield action
 
     def grip(self, gripper: float, steps: int) -> Iterator[np.ndarray]:
-        for _ in range(steps):
+        """The command ``gripper`` until the gripper has followed it for ``steps`` steps
+        (control steps: robosuite closes the fingers at its own rate)."""
+        followed = 0
+        while followed < steps:
+            before = self._gripper_state()
             yield _hold(gripper)
+            after = self._gripper_state()
+            followed += (after - before) * gripper > 0 or after == gripper
 
     def pick(self, name: str, grasp: str = "origin", dz: float = 0.0, lift: float = 0.22):
         """Grasps ``name`` at its ``grasp`` point (:meth:`_grasp`) ``dz`` higher, and lifts it
@@ -241,7 +272,8 @@ class LiberoExpert:
         yield from self.move(lambda: at() + [0, 0, APPROACH], -1, tolerance=0.02, yaw=bar)
         yield from self.move(at, -1, tolerance=0.008, yaw=bar)
         yield from self.grip(1, CLOSE_STEPS)
-        for _ in range(MOVE_LIMIT):
+        start = self._clock
+        while self._clock - start < MOVE_LIMIT:
             if self._joint(joint) >= KNOB_ON:
                 break
             turn = _hold(1)

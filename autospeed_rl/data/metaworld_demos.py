@@ -56,7 +56,7 @@ from __future__ import annotations
 
 import contextlib
 import math
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from types import MappingProxyType
@@ -226,15 +226,30 @@ class PaceStep:
 
 
 class HumanPace:
-    """The operator of one episode: a :class:`PaceStep` per step (see the module docstring)."""
+    """The operator of one episode: a :class:`PaceStep` per step (see the module docstring).
 
-    def __init__(self, settings: DemoSettings, rng: np.random.Generator) -> None:
+    Where contact is comes from two functions of a state: ``heights`` (``[...]``, the heights
+    of the objects an operator may carry) and ``distance(state, carried)`` (the hand's
+    distance to the goal and the objects not ``carried``). They default to Meta-World's
+    (:func:`~autospeed_rl.envs.metaworld.object_height`,
+    :func:`~autospeed_rl.envs.metaworld.contact_distance`); LIBERO's collection passes its own.
+    """
+
+    def __init__(
+        self,
+        settings: DemoSettings,
+        rng: np.random.Generator,
+        *,
+        heights: Callable = object_height,
+        distance: Callable = contact_distance,
+    ) -> None:
         self.settings, self.rng = settings, rng
+        self.heights, self.distance = heights, distance
         self.periods = rng.uniform(40, 120, size=2)
         self.phases = rng.uniform(0, 2 * math.pi, size=2)
         self.cruise = float(rng.uniform(*settings.cruise_range))
         self._paused_until = -1
-        self._rest_height = math.nan
+        self._rest_height = math.inf  # until step 1: nothing is carried
         self._gripper: float | None = None
 
     def smooth(self, step: int) -> float:
@@ -247,9 +262,9 @@ class HumanPace:
         ``contact_radius``; steps must come in order (step 1 gives the resting height)."""
         s = self.settings
         if step == 1:
-            self._rest_height = float(object_height(observation))
-        carried = step >= 1 and object_height(observation) - self._rest_height > s.lift_height
-        distance = float(contact_distance(observation, carried))
+            self._rest_height = np.asarray(self.heights(observation))
+        carried = (self.heights(observation) - self._rest_height > s.lift_height) & (step >= 1)
+        distance = float(self.distance(observation, carried))
         return float(np.clip((s.free_radius - distance) / (s.free_radius - s.contact_radius), 0, 1))
 
     def __call__(self, observation: np.ndarray, step: int) -> PaceStep:
@@ -318,8 +333,12 @@ class ScriptedExpert:
             raise ValueError(f"no scripted expert for task {task!r} in metaworld.policies.")
         self.task, self.policy = task, ENV_POLICY_MAP[task]()
 
-    def action(self, observation: np.ndarray) -> np.ndarray:
-        """``[4]`` float64: the clipped expert action at a state ``[39]``."""
+    def reset(self) -> None:
+        """Nothing: the expert's action is a function of the state alone."""
+
+    def action(self, observation: np.ndarray, pace: float = 1.0) -> np.ndarray:
+        """``[4]`` float64: the clipped expert action at a state ``[39]`` (whatever the
+        operator's ``pace``: the expert is closed loop and keeps no time)."""
         return np.clip(np.asarray(self.policy.get_action(observation), dtype=np.float64), -1, 1)
 
     def __call__(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -388,14 +407,28 @@ def collect_metaworld(
 
 
 def record_episode(
-    env, expert: ScriptedExpert, settings: DemoSettings, seed: int
+    env,
+    expert,
+    settings: DemoSettings,
+    seed: int,
+    *,
+    heights: Callable = object_height,
+    distance: Callable = contact_distance,
 ) -> TensorDict | None:
     """One episode of ``expert`` in ``env`` from the seeded initial state, at the pace of
-    ``settings`` (its operator drawn from ``seed`` too): the recorded steps, or None if it
-    does not succeed within ``settings.max_steps``."""
-    pace = HumanPace(settings, np.random.default_rng(seed))
+    ``settings`` (its operator drawn from ``seed`` too, a :class:`HumanPace` with
+    ``heights`` and ``distance``): the recorded steps, or None if it does not succeed within
+    ``settings.max_steps``.
+
+    ``expert`` is reset after the env and gives ``action(state, pace)`` at each step: the
+    last action dim is the gripper, the others the arm's, which the operator slows by
+    ``pace`` (the first three, the hand's position, also take its corrective drift); an
+    expert that times its own skills counts ``pace`` as its clock.
+    """
+    pace = HumanPace(settings, np.random.default_rng(seed), heights=heights, distance=distance)
     env.set_seed(seed)
     td = env.reset()
+    expert.reset()
     columns = {"observation": [], "action": [], "stage": [], "pace": [], "pause": []}
     frames = []
     for step in range(settings.max_steps):
@@ -404,10 +437,12 @@ def record_episode(
             frames.append(td[PIXELS_KEY])
         # clipped first (what the arm would do), then slowed down: slowing the unclipped
         # command would often lose the pace to the clip
-        action = expert.action(observation)
         operator = pace(observation, step)
-        action[:3] = np.clip(action[:3] * operator.pace + operator.drift, -1, 1)
-        action[3] = pace.gripper(action[3], operator)
+        action = expert.action(observation, operator.pace)
+        action[:-1] *= operator.pace
+        action[:3] += operator.drift
+        action[:-1] = np.clip(action[:-1], -1, 1)
+        action[-1] = pace.gripper(action[-1], operator)
         td["action"] = torch.as_tensor(action, dtype=torch.float32)
         td = env.step(td)
         values = (observation, action, operator.stage, operator.pace, operator.pause)

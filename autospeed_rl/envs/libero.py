@@ -18,6 +18,7 @@ from autospeed_rl.envs.metaworld import above_resting_height
 
 __all__ = [
     "FREE_RADIUS",
+    "INITIAL_STATES",
     "LIBERO_10",
     "LIFT_HEIGHT",
     "MAX_JOINTS",
@@ -25,6 +26,8 @@ __all__ = [
     "OBS_DIM",
     "PROPRIO_DIM",
     "LiberoEnv",
+    "libero_contact_distance",
+    "libero_object_heights",
     "libero_stage",
 ]
 
@@ -58,6 +61,8 @@ _PLACEMENT_ATTEMPTS = 100
 LIFT_HEIGHT = 0.01
 #: Near contact: the hand within this distance of an object of interest it does not carry.
 FREE_RADIUS = 0.10
+#: Where a reset starts: the task's official initial states, or a placement drawn anew.
+INITIAL_STATES = ("official", "sampled")
 
 
 @functools.cache
@@ -126,6 +131,10 @@ class LiberoEnv(CameraObservations, EnvBase):
       restores the state without rebuilding the scene (robosuite's ``hard_reset=False``),
       then lets the physics settle for ``settle_steps`` steps of no motion, as LIBERO's
       evaluation scripts do (5); those steps are not counted in ``max_steps``.
+      ``initial_states="sampled"`` starts instead from a placement of the objects that
+      LIBERO's reset draws from the task's BDDL regions (seeded by the reset's seed, so that
+      seed ``s`` is one scene): the states the official ones were drawn from, for
+      demonstrations that must not share the evaluation's initial states.
 
     Args:
         task: a task name of ``suite``, e.g. ``LIBERO_10[0]`` (see :data:`LIBERO_10`).
@@ -137,6 +146,8 @@ class LiberoEnv(CameraObservations, EnvBase):
         max_steps: truncation. Defaults to 520 (the limit of OpenVLA's LIBERO-10
             evaluation).
         settle_steps: steps of no motion (the gripper open) after a reset. Defaults to 5.
+        initial_states: ``"official"`` (the task's 50) or ``"sampled"`` (drawn at each
+            reset from the BDDL's placement regions). Defaults to ``"official"``.
         pixels: also return camera images. Defaults to False.
         camera: the camera, or cameras, whose images are returned. Defaults to
             ``("agentview", "robot0_eye_in_hand")``.
@@ -179,6 +190,7 @@ class LiberoEnv(CameraObservations, EnvBase):
         end_on_success: bool = True,
         max_steps: int = 520,
         settle_steps: int = 5,
+        initial_states: str = "official",
         pixels: bool = False,
         camera: str | Sequence[str] = ("agentview", "robot0_eye_in_hand"),
         size: tuple[int, int] = (128, 128),
@@ -190,11 +202,15 @@ class LiberoEnv(CameraObservations, EnvBase):
             raise ValueError(f"max_steps must be at least 1, got {max_steps}.")
         if settle_steps < 0:
             raise ValueError(f"settle_steps must be at least 0, got {settle_steps}.")
+        if initial_states not in INITIAL_STATES:
+            raise ValueError(
+                f"initial_states must be one of {INITIAL_STATES}, got {initial_states!r}."
+            )
         bddl, self._init_states = _task_files(suite, task)
         super().__init__(batch_size=torch.Size([]))
         self.task, self.suite, self.task_id = task, suite, int(task_id)
         self.end_on_success, self.max_steps = bool(end_on_success), int(max_steps)
-        self.settle_steps = int(settle_steps)
+        self.settle_steps, self.initial_states = int(settle_steps), initial_states
         # robosuite's horizon and done are left to this class: truncation is max_steps
         self._env = ControlEnv(
             bddl_file_name=bddl,
@@ -306,7 +322,15 @@ class LiberoEnv(CameraObservations, EnvBase):
                         raise
         finally:
             np.random.set_state(caller)
-        state = self._init_states[self._next_state % len(self._init_states)]
+        # the soft reset keeps the gripper's command (it moves at a fixed rate towards each
+        # action's sign) from the last episode, where a hard reset builds the gripper anew:
+        # zero it, so that an episode does not depend on the one before
+        for robot in self.unwrapped.robots:
+            robot.gripper.current_action = np.zeros(robot.gripper.dof)
+        if self.initial_states == "official":
+            state = self._init_states[self._next_state % len(self._init_states)]
+        else:  # the placement that the reset just drew
+            state = self._env.sim.get_state().flatten()
         self._next_state += 1
         observation = self._env.set_init_state(state)
         settle = np.zeros(7)
@@ -340,6 +364,31 @@ class LiberoEnv(CameraObservations, EnvBase):
         super().close(raise_if_closed=raise_if_closed)
 
 
+def libero_contact_distance(observations: np.ndarray | torch.Tensor, carried):
+    """``[...]``: the end effector's distance to the nearest object of interest in LIBERO
+    states ``[..., 70]`` that is present and not ``carried`` (bool ``[..., MAX_OBJECTS]``),
+    to each object's body origin; infinite where there is none."""
+    lib = torch if torch.is_tensor(observations) else np
+    position, present = _object_positions(observations)
+    distance = lib.linalg.norm(observations[..., None, _EEF] - position, axis=-1)
+    return lib.amin(lib.where(present & ~carried, distance, lib.inf), -1)
+
+
+def libero_object_heights(observations: np.ndarray | torch.Tensor):
+    """``[..., MAX_OBJECTS]``: the heights of the objects of interest in LIBERO states
+    ``[..., 70]`` (zeros in the empty slots)."""
+    return _object_positions(observations)[0][..., 2]
+
+
+def _object_positions(observations):
+    """``[..., MAX_OBJECTS, 3]`` the objects' positions and ``[..., MAX_OBJECTS]`` whether the
+    slot holds one (its quaternion is not zero)."""
+    start = PROPRIO_DIM
+    objects = observations[..., start : start + MAX_OBJECTS * _POSE]
+    objects = objects.reshape(*objects.shape[:-1], MAX_OBJECTS, _POSE)
+    return objects[..., :3], (objects[..., 3:] != 0).any(-1)
+
+
 def libero_stage(
     observations: np.ndarray | torch.Tensor,
     free_radius: float = FREE_RADIUS,
@@ -361,14 +410,5 @@ def libero_stage(
             f"observations must be one episode's states [T, {OBS_DIM}] with T >= 1, got "
             f"{tuple(observations.shape)}."
         )
-    lib = torch if torch.is_tensor(observations) else np
-    start = PROPRIO_DIM
-    objects = observations[..., start : start + MAX_OBJECTS * _POSE]
-    objects = objects.reshape(*objects.shape[:-1], MAX_OBJECTS, _POSE)
-    position, quaternion = objects[..., :3], objects[..., 3:]
-    present = (quaternion != 0).any(-1)
-    carried = above_resting_height(position[..., 2], lift_height)
-    hand = observations[..., None, _EEF]
-    distance = lib.linalg.norm(hand - position, axis=-1)
-    near = (distance < free_radius) & present & ~carried
-    return near.any(-1) * 1
+    carried = above_resting_height(libero_object_heights(observations), lift_height)
+    return (libero_contact_distance(observations, carried) < free_radius) * 1
