@@ -1,6 +1,7 @@
 """LIBERO demonstrations: the scripted expert human-paced, recorded from sampled placements."""
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -14,6 +15,7 @@ from autospeed_rl.data.libero_experts import LiberoExpert  # noqa: E402
 from autospeed_rl.data.metaworld_demos import record_episode  # noqa: E402
 from autospeed_rl.envs.libero import LIBERO_10, LiberoEnv, libero_stage  # noqa: E402
 
+ROOT = Path(__file__).resolve().parents[1]
 # the soup and the cream cheese into the basket: the shortest plan
 TASK = LIBERO_10[7]
 MAX_STEPS = 1500
@@ -83,3 +85,18 @@ def test_a_task_without_an_expert_is_refused_before_a_scene_is_built(tmp_path):
     with pytest.raises(ValueError, match=r"no scripted LIBERO expert .*\[0, 2, 4, 6, 7\]"):
         collect_libero(DemoSettings((LIBERO_10[9],), 1), tmp_path / "data")
     assert not (tmp_path / "data").exists()
+
+
+def test_the_config_collects_every_expert_task_with_libero_units():
+    from autospeed_rl.config import make_config
+    from autospeed_rl.data.libero_experts import LIBERO_EXPERT_TASKS
+
+    cfg = make_config(ROOT / "recipes" / "configs" / "libero_10.yaml")
+    settings = DemoSettings.from_config(cfg)
+    assert settings.tasks == LIBERO_EXPERT_TASKS and cfg.env.name == "libero"
+    assert settings.correction == 0.06 and settings.pace_model == "human"
+    # the official initial states 0-49 of every task, in order
+    from autospeed_rl.eval import eval_seeds
+
+    for task_id in range(len(settings.tasks)):
+        assert [seed % 50 for seed in eval_seeds(cfg, task_id)] == list(range(50))
