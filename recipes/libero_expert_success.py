@@ -20,15 +20,10 @@ import time
 
 from autospeed_rl.config import make_config
 from autospeed_rl.data import DemoSettings
+from autospeed_rl.data.libero_demos import record_libero_episode
 from autospeed_rl.data.libero_experts import LIBERO_EXPERT_TASKS, LiberoExpert
-from autospeed_rl.data.metaworld_demos import record_episode
 from autospeed_rl.data.scripted import attempt_seed
-from autospeed_rl.envs.libero import (
-    LIBERO_10,
-    LiberoEnv,
-    libero_contact_distance,
-    libero_object_heights,
-)
+from autospeed_rl.envs.libero import LIBERO_10, LiberoEnv
 
 parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
 parser.add_argument(
@@ -87,14 +82,7 @@ for index, task_id in enumerate(tasks):
                 steps = rollout.shape[0] if rollout["next", "success"][-1].item() else None
             else:
                 seed = attempt_seed(settings.seed, index, episode)
-                rows = record_episode(
-                    env,
-                    expert,
-                    settings,
-                    seed,
-                    heights=libero_object_heights,
-                    distance=libero_contact_distance,
-                )
+                rows = record_libero_episode(env, expert, settings, seed)
                 steps = None if rows is None else rows.shape[0]
             if steps is None:
                 failed.append(episode)

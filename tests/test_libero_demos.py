@@ -10,9 +10,8 @@ import torch
 pytest.importorskip("libero")
 
 from autospeed_rl.data import DemoSettings, load_demonstrations  # noqa: E402
-from autospeed_rl.data.libero_demos import collect_libero  # noqa: E402
+from autospeed_rl.data.libero_demos import collect_libero, record_libero_episode  # noqa: E402
 from autospeed_rl.data.libero_experts import LiberoExpert  # noqa: E402
-from autospeed_rl.data.metaworld_demos import record_episode  # noqa: E402
 from autospeed_rl.envs.libero import LIBERO_10, LiberoEnv, libero_stage  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -60,7 +59,7 @@ def test_a_human_paced_demonstration(demos):
     try:
         expert = LiberoExpert(env)
         full = DemoSettings((TASK,), 1, max_steps=MAX_STEPS)
-        recorded = record_episode(env, expert, full, attempt)
+        recorded = record_libero_episode(env, expert, full, attempt)
         env.set_seed(attempt)
         rollout = env.rollout(MAX_STEPS, expert)
     finally:

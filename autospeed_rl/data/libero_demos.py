@@ -21,6 +21,8 @@ from __future__ import annotations
 import contextlib
 from pathlib import Path
 
+from tensordict import TensorDict
+
 from autospeed_rl.data.libero_experts import LIBERO_EXPERT_TASKS, LiberoExpert
 from autospeed_rl.data.metaworld_demos import DemoSettings, record_episode
 from autospeed_rl.data.scripted import camera_meta, collect_successes
@@ -34,7 +36,7 @@ from autospeed_rl.envs.libero import (
 )
 from autospeed_rl.locks import folder_lock
 
-__all__ = ["LIBERO_ACTION_KINDS", "collect_libero"]
+__all__ = ["LIBERO_ACTION_KINDS", "collect_libero", "record_libero_episode"]
 
 #: LIBERO's action: the end effector's position and rotation displacements, the gripper.
 LIBERO_ACTION_KINDS = ["delta"] * 6 + ["absolute"]
@@ -76,14 +78,7 @@ def collect_libero(settings: DemoSettings, out_dir: str | Path, *, progress: boo
             )
             expert = LiberoExpert(env)
             try:
-                yield lambda seed: record_episode(
-                    env,
-                    expert,
-                    settings,
-                    seed,
-                    heights=libero_object_heights,
-                    distance=libero_contact_distance,
-                )
+                yield lambda seed: record_libero_episode(env, expert, settings, seed)
             finally:
                 env.close()
 
@@ -107,3 +102,20 @@ def collect_libero(settings: DemoSettings, out_dir: str | Path, *, progress: boo
             **camera_meta(settings),
         }
         return write_demonstrations(data, meta, out_dir)
+
+
+def record_libero_episode(
+    env: LiberoEnv, expert: LiberoExpert, settings: DemoSettings, seed: int
+) -> TensorDict | None:
+    """One episode of ``expert`` in ``env`` from the seeded initial state at the pace of
+    ``settings``, near contact by LIBERO's rule: the recorded steps, or None if it does not
+    succeed within ``settings.max_steps``
+    (:func:`~autospeed_rl.data.metaworld_demos.record_episode`)."""
+    return record_episode(
+        env,
+        expert,
+        settings,
+        seed,
+        heights=libero_object_heights,
+        distance=libero_contact_distance,
+    )
