@@ -11,7 +11,6 @@ expert on a recipe config's tasks and seeds.
 from __future__ import annotations
 
 import atexit
-import functools
 import math
 import warnings
 from collections.abc import Callable, Iterator, Sequence
@@ -416,13 +415,19 @@ def evaluate_expert(
 ) -> dict[str, list[EpisodeResult]] | None:
     """The scripted expert at full speed on the evaluation seeds: the limit of the speed-up.
 
-    Meta-World's :class:`~autospeed_rl.data.metaworld_demos.ScriptedExpert` and ALOHA's
+    Meta-World's :class:`~autospeed_rl.data.metaworld_demos.ScriptedExpert`, ALOHA's
     :class:`~autospeed_rl.data.aloha_demos.AlohaExpertPolicy` (ACT's schedule, under the
-    controller of ``env.high_gain``, grasping as the collection of ``meta`` did); None
-    without a simulator.
+    controller of ``env.high_gain``, grasping as the collection of ``meta`` did) and LIBERO's
+    :class:`~autospeed_rl.data.libero_experts.LiberoExpert`; None without a simulator, or on
+    LIBERO where a task of ``meta`` has no expert.
     """
-    if cfg.env.name not in ("metaworld", "aloha"):
+    if cfg.env.name not in ("metaworld", "aloha", "libero"):
         return None
+    if cfg.env.name == "libero":
+        from autospeed_rl.data.libero_experts import LIBERO_EXPERT_TASKS
+
+        if not set(meta["tasks"]) <= set(LIBERO_EXPERT_TASKS):
+            return None
     return _evaluate_tasks(cfg, meta, ("expert",), "expert", progress=progress)
 
 
@@ -542,27 +547,32 @@ def _ray_jobs(cfg: DictConfig, jobs: list[tuple]) -> Iterator[tuple[int, list]]:
 def _make_player(
     cfg: DictConfig, meta: dict, player: Player
 ) -> tuple[Callable[[str], Callable], Callable[[], object] | None]:
-    """``policy_for(task)`` and the ``execution()`` transform factory (None: none) of a
-    player; ALOHA's expert grasps as the dataset of ``meta`` was collected."""
+    """``policy_for(task, env)`` and the ``execution()`` transform factory (None: none) of a
+    player; ALOHA's expert grasps as the dataset of ``meta`` was collected, LIBERO's reads
+    its env's simulator."""
     if player[0] == "expert" and cfg.env.name == "aloha":
         from autospeed_rl.data.aloha_demos import AlohaDemoSettings, AlohaExpertPolicy
 
         lift = AlohaDemoSettings.grasp_lift_of(meta)
         # it plans each episode at its first step
-        return functools.partial(AlohaExpertPolicy, grasp_lift=lift), InitTracker
+        return (lambda task, env: AlohaExpertPolicy(task, grasp_lift=lift)), InitTracker
+    if player[0] == "expert" and cfg.env.name == "libero":
+        from autospeed_rl.data.libero_experts import LiberoExpert
+
+        return (lambda task, env: LiberoExpert(env)), None
     if player[0] == "expert":
         from autospeed_rl.data.metaworld_demos import ScriptedExpert
 
-        return ScriptedExpert, None
+        return (lambda task, env: ScriptedExpert(task)), None
     run = load_checkpoint(player[1])
     actor = run.actor(cfg.execution)
-    return (lambda task: actor), (lambda: make_execution(cfg, run.method, run.spec))
+    return (lambda task, env: actor), (lambda: make_execution(cfg, run.method, run.spec))
 
 
 def _play(
     cfg: DictConfig,
     meta: dict,
-    policy_for: Callable[[str], Callable],
+    policy_for: Callable[[str, EnvBase], Callable],
     execution: Callable[[], object] | None,
     task_id: int,
     seeds: Sequence[int],
@@ -573,9 +583,9 @@ def _play(
     """Task ``task_id``'s episodes on ``seeds`` in a fresh env (and execution transform);
     ``cameras=False`` (the scripted expert: it reads the state) renders none."""
     env, probes = make_eval_env(cfg, meta, task_id, cameras=cameras)
+    policy = policy_for(meta["tasks"][task_id], env)
     if execution is not None:
         env = TransformedEnv(env, execution())
-    policy = policy_for(meta["tasks"][task_id])
     return evaluate(env, policy, seeds, max_steps=cfg.eval.max_steps, **probes, **options)
 
 

@@ -309,6 +309,18 @@ def test_the_expert_puts_both_objects_in_the_basket():
         assert rollout.shape[0] < 320
     finally:
         env.close()
+    # the evaluation's expert reference plays the same episode
+    from autospeed_rl.eval import evaluate_expert
+
+    cfg = make_config(
+        ROOT / "recipes/configs/libero_10.yaml",
+        [f"env.tasks=[{LIBERO_10[7]}]", "eval.seed=49", "eval.episodes=1", "eval.max_steps=320"],
+    )
+    meta = {"tasks": [LIBERO_10[7]], "obs_dim": OBS_DIM, "fps": LiberoEnv.fps}
+    (episode,) = evaluate_expert(cfg, meta, progress=False)[LIBERO_10[7]]
+    assert (episode.seed, episode.success, episode.steps) == (49, True, rollout.shape[0])
+    no_expert = {**meta, "tasks": [LIBERO_10[9]]}
+    assert evaluate_expert(cfg, no_expert, progress=False) is None
 
 
 def test_a_task_without_an_expert_is_refused(env):
