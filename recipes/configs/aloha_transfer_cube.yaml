@@ -47,7 +47,8 @@ autospeed:
   ratios: [1.0, 1.5, 2.0, 2.5, 3.0]
   # the cost's style constant: below 0 leans to faster candidates (the paper's w). -2 ran
   # faster than 0 on every training seed measured, at about the same success under these
-  # gains and less under high gain (docs/aloha.md, its earlier measurements)
+  # gains and less under high gain (docs/aloha.md, its earlier measurements; seed 0 again on
+  # the current code: docs/frontier.md, "One w for both ALOHA tasks")
   w: -2.0
   ratio_coef: 0.01       # the ratio loss reaches the decoder: at 1.0 it swamps ACT's L1 (see the note)
   error_space: action    # every ALOHA dim is an absolute joint target
