@@ -348,7 +348,7 @@ def test_the_reference_expert_grasps_as_the_collection_did():
     older = {"settings": {k: v for k, v in act["settings"].items() if k != "grasp_lift"}}
     for meta, lift in ((lifted, 0.01), (act, 0.0), (older, 0.0), ({}, 0.0)):
         policy_for, _ = _make_player(cfg, meta, ("expert",))
-        assert policy_for("insertion").settings.grasp_lift == lift
+        assert policy_for("insertion", None).settings.grasp_lift == lift  # it reads no env
     # what older collections were made with is one value for every reader: not writable
     with pytest.raises(TypeError, match="does not support item assignment"):
         AlohaDemoSettings.UNRECORDED["grasp_lift"] = 0.01
