@@ -11,7 +11,9 @@ demonstrations, then vanilla training on them) with ``recipes/train.py`` (the sa
 config and overrides, ``method=`` set for each),
 evaluates each on the same episode seeds, and the scripted expert at full speed on them too
 (Meta-World's, ALOHA's on ACT's schedule): the reference of how fast the task can be done.
-Every method is paired against vanilla. Writes into ``out_dir``: results.json,
+Every method is paired against vanilla. Each evaluation is kept beside what it evaluated
+(:mod:`autospeed_rl.kept_evaluation`), so a second run trains and evaluates only what
+changed. Writes into ``out_dir``: results.json,
 episodes.json, report.md, ratio_traces.png, hand_speed.png and sr_len.png. Prints the report.
 ``eval.high_gain=true`` (ALOHA) evaluates each once more with the stiffer position
 controller (``env.high_gain``) and reports that too.
@@ -23,7 +25,7 @@ from pathlib import Path
 from omegaconf import OmegaConf
 
 from autospeed_rl.config import load_config
-from autospeed_rl.eval import evaluate_checkpoint, evaluate_expert
+from autospeed_rl.kept_evaluation import checkpoint_episodes, expert_episodes
 from autospeed_rl.launch import run_script
 from autospeed_rl.makers import env_class, episode_probes, make_demonstrations, reward_levels
 from autospeed_rl.report import demonstration_stage_speed, wrap_prose, write_report
@@ -40,24 +42,23 @@ demonstrations = demonstration_stage_speed(rows, meta["tasks"], hand_fn)
 # ---- train each method with train.py, then evaluate each on the same seeds ----------------
 train_py = Path(__file__).with_name("train.py")
 demospeedup_py = Path(__file__).with_name("demospeedup.py")
-high_gain = OmegaConf.merge(cfg, {"env": {"high_gain": True}})
+controllers = {"": cfg}  # eval.high_gain (ALOHA): each once more, the stiffer controller
+if cfg.eval.high_gain:
+    controllers["_high_gain"] = OmegaConf.merge(cfg, {"env": {"high_gain": True}})
 results = {}
 for method in cfg.methods:
     script = demospeedup_py if method == "demospeedup" else train_py  # it trains twice
     run_script(script, *sys.argv[1:], f"method={method}", check=True)
     checkpoint = out_dir / method / "checkpoint.pt"
-    results[method] = evaluate_checkpoint(cfg, checkpoint, progress=cfg.progress)
-    if cfg.eval.high_gain:  # ALOHA: a stiffer controller
-        results[f"{method}_high_gain"] = evaluate_checkpoint(
-            high_gain, checkpoint, progress=cfg.progress
+    for suffix, eval_cfg in controllers.items():
+        results[f"{method}{suffix}"] = checkpoint_episodes(
+            eval_cfg, checkpoint, progress=cfg.progress
         )
 
 # ---- the limit: the scripted expert at full speed on the same seeds -----------------------
-expert = evaluate_expert(cfg, meta, progress=cfg.progress)
-if expert is not None:
-    results["expert"] = expert
-    if cfg.eval.high_gain:
-        results["expert_high_gain"] = evaluate_expert(high_gain, meta, progress=cfg.progress)
+for suffix, eval_cfg in controllers.items():
+    if expert := expert_episodes(eval_cfg, meta, cfg.data.dir, out_dir, progress=cfg.progress):
+        results[f"expert{suffix}"] = expert
 
 # ---- report ------------------------------------------------------------------------------
 config = OmegaConf.to_container(cfg, resolve=True)

@@ -3,14 +3,16 @@
     python recipes/evaluate.py --config recipes/configs/metaworld_quick.yaml method=autospeed \
         [key=value ...]
 
-Reads ``<out_dir>/<method>/checkpoint.pt`` and writes ``<out_dir>/<method>/eval.json``.
+Reads ``<out_dir>/<method>/checkpoint.pt`` and writes ``<out_dir>/<method>/eval.json``; the
+episodes are kept beside the checkpoint (:mod:`autospeed_rl.kept_evaluation`), where
+``compare.py`` and ``frontier.py`` reuse them.
 """
 
 import json
 from pathlib import Path
 
 from autospeed_rl.config import load_config
-from autospeed_rl.eval import evaluate_checkpoint
+from autospeed_rl.kept_evaluation import checkpoint_episodes
 from autospeed_rl.makers import reward_levels
 from autospeed_rl.report import method_summary
 
@@ -21,7 +23,7 @@ run_dir = Path(cfg.out_dir) / method
 
 # ---- evaluate ----------------------------------------------------------------------------
 try:
-    results = evaluate_checkpoint(cfg, run_dir / "checkpoint.pt", progress=cfg.progress)
+    results = checkpoint_episodes(cfg, run_dir / "checkpoint.pt", progress=cfg.progress)
 except ValueError as error:  # an incomplete run, or another horizon
     raise SystemExit(str(error)) from None
 summary = method_summary(results, reward_levels=reward_levels(cfg))

@@ -15,10 +15,10 @@ points: vanilla; ``constant`` at each of ``frontier.constant_ratios``; DemoSpeed
 (``data.source=imported``) is the same for every seed, which then draws the weights only.
 
 Nothing is done twice: a finished run is left as it is (``train.py`` resumes it), and each
-run's evaluation is kept beside its checkpoint (``frontier_episodes[_high_gain].json``) and
-reused while the checkpoint's bytes and the evaluation's settings (``eval``, ``env``,
-``execution``) are the same. So a sweep can grow, or seeds be added, and only the new runs
-train.
+run's evaluation is kept beside its checkpoint (``eval_episodes[_high_gain].json``,
+:mod:`autospeed_rl.kept_evaluation`) and reused while the checkpoint's bytes and the
+evaluation's settings (``eval``, ``env``, ``execution``) are the same. So a sweep can
+grow, or seeds be added, and only the new runs train.
 
 Writes ``<out_dir>/frontier/``: ``seed<N>/`` (its ``data/``, one folder per point, and the
 seed's compare report: results.json, report.md, plots) and, over the seeds,
@@ -27,16 +27,14 @@ against vanilla, and whether any peer dominates AutoSpeed) and ``frontier.png`` 
 Len ratio). Prints frontier.md.
 """
 
-import hashlib
-import json
 import sys
 from pathlib import Path
 
 from omegaconf import OmegaConf
 
 from autospeed_rl.config import load_config
-from autospeed_rl.eval import EpisodeResult, evaluate_checkpoint, evaluate_expert
 from autospeed_rl.frontier import frontier_points, write_frontier
+from autospeed_rl.kept_evaluation import checkpoint_episodes, expert_episodes
 from autospeed_rl.launch import run_script
 from autospeed_rl.makers import env_class, episode_probes, make_demonstrations, reward_levels
 from autospeed_rl.report import demonstration_stage_speed, wrap_prose, write_report
@@ -57,32 +55,6 @@ def with_controller(cfg, suffix):
     return OmegaConf.merge(cfg, {"env": {"high_gain": True}}) if suffix else cfg
 
 
-def evaluated(cache, inputs, evaluate, *args):
-    """``evaluate(*args, progress=...)``'s ``{task: episodes}``, kept in ``cache`` under the
-    digest of ``inputs`` (the settings and files that decide the episodes) and reused while
-    it is the same."""
-    key = hashlib.sha256(json.dumps(inputs, sort_keys=True).encode()).hexdigest()
-    if cache.exists():
-        kept = json.loads(cache.read_text())
-        if kept["key"] == key:
-            return {t: [EpisodeResult(**r) for r in rs] for t, rs in kept["episodes"].items()}
-    episodes = evaluate(*args, progress=cfg.progress) or {}  # {}: no simulator, no expert
-    partial = cache.with_suffix(".partial")  # never a half-written cache
-    episodes_json = {t: [r.to_dict() for r in rs] for t, rs in episodes.items()}
-    partial.write_text(json.dumps({"key": key, "episodes": episodes_json}))
-    partial.replace(cache)
-    return episodes
-
-
-def evaluation_inputs(cfg):
-    """What decides the episodes: not how they are dealt out (the same episodes, tested),
-    nor whether a second controller is evaluated too."""
-    inputs = {k: OmegaConf.to_container(cfg[k], resolve=True) for k in ("eval", "env", "execution")}
-    for key in ("workers", "engine", "ray_address", "high_gain", "allow_incomplete"):
-        del inputs["eval"][key]  # the controller that plays is env.high_gain
-    return inputs
-
-
 # ---- each training seed: data, the runs, their evaluations, the seed's report --------------
 summaries = []
 for seed in cfg.frontier.seeds:
@@ -100,24 +72,16 @@ for seed in cfg.frontier.seeds:
                    f"data.dir={data_dir}", f"out_dir={run_dir}", f"method={point.method}",
                    *point.overrides, check=True)  # fmt: skip
         checkpoint = run_dir / point.method / "checkpoint.pt"
-        digest = hashlib.sha256(checkpoint.read_bytes()).hexdigest()
         for suffix in controllers:
             eval_cfg = with_controller(seed_cfg, suffix)
-            results[f"{point.name}{suffix}"] = evaluated(
-                checkpoint.with_name(f"frontier_episodes{suffix}.json"),
-                {"checkpoint": digest, **evaluation_inputs(eval_cfg)},
-                evaluate_checkpoint, eval_cfg, checkpoint,
-            )  # fmt: skip
+            results[f"{point.name}{suffix}"] = checkpoint_episodes(
+                eval_cfg, checkpoint, progress=cfg.progress
+            )
 
     # the limit: the scripted expert at full speed on the same episodes
-    data_digest = hashlib.sha256((data_dir / "meta.json").read_bytes()).hexdigest()
     for suffix in controllers:
         eval_cfg = with_controller(seed_cfg, suffix)
-        expert = evaluated(
-            seed_dir / f"expert_episodes{suffix}.json",
-            {"data": data_digest, **evaluation_inputs(eval_cfg)},
-            evaluate_expert, eval_cfg, meta,
-        )  # fmt: skip
+        expert = expert_episodes(eval_cfg, meta, data_dir, seed_dir, progress=cfg.progress)
         if expert:
             results[f"expert{suffix}"] = expert
 

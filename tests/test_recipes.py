@@ -387,7 +387,7 @@ def test_frontier_trains_each_point_once_and_reuses_runs_and_evaluations(tmp_pat
         name: root / "seed0" / name / method / "checkpoint.pt" for name, method in runs.items()
     }
     kept = [
-        root / "seed0" / "autospeed" / "autospeed" / "frontier_episodes.json",
+        root / "seed0" / "autospeed" / "autospeed" / "eval_episodes.json",
         *checkpoints.values(),
     ]
     stamps = [path.stat().st_mtime_ns for path in kept]
@@ -404,7 +404,7 @@ def test_frontier_trains_each_point_once_and_reuses_runs_and_evaluations(tmp_pat
     assert specs["constant_2"]["ratios"] == [2.0] and constant["ratio_head"] is None
     assert specs["autospeed_r1-2x2"]["ratios"] == [1.0, 2.0]
     assert specs["autospeed"]["ratios"] == list(make_config(CONFIG).autospeed.ratios)
-    assert (root / "seed0" / "autospeed_r1-2x2" / "autospeed" / "frontier_episodes.json").exists()
+    assert (root / "seed0" / "autospeed_r1-2x2" / "autospeed" / "eval_episodes.json").exists()
     frontier = json.loads((root / "frontier.json").read_text())["default"]
     assert set(frontier["rows"]) == {*runs, "expert"}
     seed_report = json.loads((root / "seed0" / "results.json").read_text())
