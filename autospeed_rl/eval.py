@@ -41,7 +41,9 @@ __all__ = [
     "evaluate",
     "evaluate_checkpoint",
     "evaluate_expert",
+    "episode_result",
     "evaluate_runner",
+    "play_episode",
     "playable",
     "run_episode",
     "summarize",
@@ -89,12 +91,47 @@ class EpisodeResult:
         return asdict(self)
 
 
+def play_episode(
+    env: EnvBase,
+    policy: Callable[[TensorDictBase], TensorDictBase],
+    seed: int,
+    *,
+    max_steps: int,
+) -> TensorDictBase:
+    """The rollout ``[T]`` of one episode of ``policy`` in ``env`` (unbatched) from ``seed``.
+
+    ``env.set_seed(seed)`` and ``torch.manual_seed(seed)`` come first, so that the initial
+    state and any sampling in the policy are reproducible. The episode runs until done or
+    ``max_steps``.
+    """
+    if env.batch_size:
+        raise ValueError(
+            f"an episode plays in an unbatched env, got batch_size={tuple(env.batch_size)}."
+        )
+    env.set_seed(int(seed))
+    torch.manual_seed(int(seed))
+    with torch.no_grad():
+        return env.rollout(max_steps, policy, break_when_any_done=True)
+
+
 def run_episode(
     env: EnvBase,
     policy: Callable[[TensorDictBase], TensorDictBase],
     seed: int,
     *,
     max_steps: int,
+    **traces,
+) -> EpisodeResult:
+    """One episode of ``policy`` in ``env`` from ``seed`` (:func:`play_episode`), as its
+    :func:`episode_result` with the ``traces`` options."""
+    rollout = play_episode(env, policy, seed, max_steps=max_steps)
+    return episode_result(rollout, seed, **traces)
+
+
+def episode_result(
+    rollout: TensorDictBase,
+    seed: int,
+    *,
     success_key: NestedKey = "success",
     reward_key: NestedKey | None = "reward",
     progress_key: NestedKey | None = PROGRESS_KEY,
@@ -103,12 +140,10 @@ def run_episode(
     hand_fn: Callable[[TensorDictBase], torch.Tensor] | None = None,
     tracking_fn: Callable[[TensorDictBase], torch.Tensor] | None = None,
 ) -> EpisodeResult:
-    """Runs one episode of ``policy`` in ``env`` (unbatched) from the given seed.
+    """The :class:`EpisodeResult` of an episode's rollout ``[T]`` played from ``seed``.
 
-    ``env.set_seed(seed)`` and ``torch.manual_seed(seed)`` come first, so that the initial
-    state and any sampling in the policy are reproducible. The episode runs until done or
-    ``max_steps``; it succeeds if ``("next", success_key)`` is ever True. ``stage_fn`` maps
-    the rollout ``[T]`` to the stage of each step; ``hand_fn`` maps a tensordict ``[T]`` of
+    The episode succeeds if ``("next", success_key)`` is ever True. ``stage_fn`` maps the
+    rollout ``[T]`` to the stage of each step; ``hand_fn`` maps a tensordict ``[T]`` of
     observations to the hand positions ``[T, 3]`` (or ``[T, k, 3]`` for ``k`` hands), and
     the speed of step ``t`` is the distance from its hand positions to those of
     ``("next", ...)`` (the mean over the hands); ``tracking_fn`` maps the tensordict ``[T]``
@@ -116,14 +151,6 @@ def run_episode(
     and ``ratio_key`` name the executed and the requested ratio (NTA's clock, the ratio
     head's output), traced where the rollout holds them, as is the reward ``reward_key``.
     """
-    if env.batch_size:
-        raise ValueError(
-            f"run_episode takes an unbatched env, got batch_size={tuple(env.batch_size)}."
-        )
-    env.set_seed(int(seed))
-    torch.manual_seed(int(seed))
-    with torch.no_grad():
-        rollout = env.rollout(max_steps, policy, break_when_any_done=True)
     success = rollout.get(("next", success_key), default=None)
     if success is None:
         raise KeyError(

@@ -107,6 +107,19 @@ def test_collect_train_evaluate_compare(tmp_path):
     assert "SR" in printed
     summary = json.loads((out / "autospeed" / "eval.json").read_text())
     assert summary["episodes"] == 4 and set(summary["per_task"]) == {"reach-v3", "drawer-close-v3"}
+    # the episodes are kept beside the checkpoint; the trace of one replays it step for step
+    kept = json.loads((out / "autospeed" / "eval_episodes.json").read_text())["episodes"]
+    (episode,) = [e for e in kept["drawer-close-v3"] if e["seed"] == 2001]
+    traced = run("trace_episode.py", out, "method=autospeed", "--task", "1", "--episode", "1",
+                 "--every", "7").splitlines()  # fmt: skip
+    rows = [line for line in traced if line.startswith("step")]
+    assert len(rows) == -(-episode["steps"] // 7) and "eval seed 2001" in traced[0]
+    for row in rows:
+        step = int(row.split()[1])
+        assert f"moved {episode['speed_trace'][step - 1]:.4f}" in row
+        assert f"stage {episode['stage_trace'][step - 1]}" in row
+        assert f"ratio {episode['head_ratio_trace'][step - 1]:.2f}" in row
+    assert traced[-1].endswith(f"({episode['steps']} steps)")
 
     # episodes dealt out to 2 worker processes are the serial episodes, traces and all
     from autospeed_rl.eval import evaluate_expert
