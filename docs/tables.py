@@ -63,7 +63,7 @@ HEADLINE = (
     Benchmark(
         "MT50 less 3 (47 tasks), MLP head",
         "docs/metaworld.md#mt50",
-        "mt50/seed0/results.json",
+        "mt50/seeds01/frontier.json",
     ),
     Benchmark(
         "door-lock (Meta-World, outside make demo's set)",
