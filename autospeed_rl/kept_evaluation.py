@@ -21,7 +21,13 @@ from omegaconf import DictConfig, OmegaConf
 
 from autospeed_rl.eval import EpisodeResult, evaluate_checkpoint, evaluate_expert
 
-__all__ = ["checkpoint_episodes", "evaluation_inputs", "expert_episodes", "kept_episodes"]
+__all__ = [
+    "checkpoint_episodes",
+    "controller_configs",
+    "evaluation_inputs",
+    "expert_episodes",
+    "kept_episodes",
+]
 
 #: ``eval`` settings that deal the episodes out, or choose what else runs, without changing
 #: them (the controller that plays is ``env.high_gain``).
@@ -63,6 +69,16 @@ def kept_episodes(
 
 def _controller_suffix(cfg: DictConfig) -> str:
     return "_high_gain" if cfg.env.high_gain else ""
+
+
+def controller_configs(cfg: DictConfig) -> dict[str, DictConfig]:
+    """``{suffix: config}`` of each controller a recipe evaluates: ``{"": cfg}``, and with
+    ``eval.high_gain`` (ALOHA) ``"_high_gain"``: ``cfg`` with ``env.high_gain`` set, the
+    stiffer controller. The suffix names the results (``autospeed_high_gain``)."""
+    configs = {"": cfg}
+    if cfg.eval.high_gain:
+        configs["_high_gain"] = OmegaConf.merge(cfg, {"env": {"high_gain": True}})
+    return configs
 
 
 def checkpoint_episodes(

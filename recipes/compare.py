@@ -25,7 +25,7 @@ from pathlib import Path
 from omegaconf import OmegaConf
 
 from autospeed_rl.config import load_config
-from autospeed_rl.kept_evaluation import checkpoint_episodes, expert_episodes
+from autospeed_rl.kept_evaluation import checkpoint_episodes, controller_configs, expert_episodes
 from autospeed_rl.launch import run_script
 from autospeed_rl.makers import env_class, episode_probes, make_demonstrations, reward_levels
 from autospeed_rl.report import demonstration_stage_speed, wrap_prose, write_report
@@ -42,9 +42,7 @@ demonstrations = demonstration_stage_speed(rows, meta["tasks"], hand_fn)
 # ---- train each method with train.py, then evaluate each on the same seeds ----------------
 train_py = Path(__file__).with_name("train.py")
 demospeedup_py = Path(__file__).with_name("demospeedup.py")
-controllers = {"": cfg}  # eval.high_gain (ALOHA): each once more, the stiffer controller
-if cfg.eval.high_gain:
-    controllers["_high_gain"] = OmegaConf.merge(cfg, {"env": {"high_gain": True}})
+controllers = controller_configs(cfg)  # eval.high_gain (ALOHA): the stiffer one too
 results = {}
 for method in cfg.methods:
     script = demospeedup_py if method == "demospeedup" else train_py  # it trains twice

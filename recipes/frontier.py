@@ -34,7 +34,7 @@ from omegaconf import OmegaConf
 
 from autospeed_rl.config import load_config
 from autospeed_rl.frontier import frontier_points, write_frontier
-from autospeed_rl.kept_evaluation import checkpoint_episodes, expert_episodes
+from autospeed_rl.kept_evaluation import checkpoint_episodes, controller_configs, expert_episodes
 from autospeed_rl.launch import run_script
 from autospeed_rl.makers import env_class, episode_probes, make_demonstrations, reward_levels
 from autospeed_rl.report import demonstration_stage_speed, wrap_prose, write_report
@@ -46,13 +46,8 @@ try:
     points = frontier_points(cfg)  # each AutoSpeed point checked before anything runs
 except ValueError as error:
     raise SystemExit(str(error)) from None
-controllers = ("", "_high_gain") if cfg.eval.high_gain else ("",)
 scripts = {"demospeedup": Path(__file__).with_name("demospeedup.py")}
 train_py = Path(__file__).with_name("train.py")
-
-
-def with_controller(cfg, suffix):
-    return OmegaConf.merge(cfg, {"env": {"high_gain": True}}) if suffix else cfg
 
 
 # ---- each training seed: data, the runs, their evaluations, the seed's report --------------
@@ -72,15 +67,13 @@ for seed in cfg.frontier.seeds:
                    f"data.dir={data_dir}", f"out_dir={run_dir}", f"method={point.method}",
                    *point.overrides, check=True)  # fmt: skip
         checkpoint = run_dir / point.method / "checkpoint.pt"
-        for suffix in controllers:
-            eval_cfg = with_controller(seed_cfg, suffix)
+        for suffix, eval_cfg in controller_configs(seed_cfg).items():
             results[f"{point.name}{suffix}"] = checkpoint_episodes(
                 eval_cfg, checkpoint, progress=cfg.progress
             )
 
     # the limit: the scripted expert at full speed on the same episodes
-    for suffix in controllers:
-        eval_cfg = with_controller(seed_cfg, suffix)
+    for suffix, eval_cfg in controller_configs(seed_cfg).items():
         expert = expert_episodes(eval_cfg, meta, data_dir, seed_dir, progress=cfg.progress)
         if expert:
             results[f"expert{suffix}"] = expert
@@ -95,5 +88,5 @@ for seed in cfg.frontier.seeds:
     )  # fmt: skip
 
 # ---- over the seeds: the frontier ----------------------------------------------------------
-write_frontier(frontier_dir, summaries, points, controllers=controllers)
+write_frontier(frontier_dir, summaries, points, controllers=tuple(controller_configs(cfg)))
 print(wrap_prose((frontier_dir / "frontier.md").read_text()))

@@ -6,7 +6,7 @@ import pytest
 
 from autospeed_rl.config import make_config
 from autospeed_rl.eval import EpisodeResult
-from autospeed_rl.kept_evaluation import evaluation_inputs, kept_episodes
+from autospeed_rl.kept_evaluation import controller_configs, evaluation_inputs, kept_episodes
 
 CONFIG = Path(__file__).parents[1] / "recipes" / "configs" / "metaworld_quick.yaml"
 
@@ -66,3 +66,10 @@ def test_how_the_episodes_are_dealt_out_does_not_decide_them():
         assert evaluation_inputs(make_config(CONFIG, [dealt])) == base, dealt
     for deciding in ("eval.seed=7", "eval.episodes=3", "env.high_gain=true"):
         assert evaluation_inputs(make_config(CONFIG, [deciding])) != base, deciding
+
+
+def test_the_second_controller_is_the_config_with_the_stiffer_gains():
+    assert list(controller_configs(make_config(CONFIG))) == [""]
+    configs = controller_configs(make_config(CONFIG, ["eval.high_gain=true"]))
+    assert list(configs) == ["", "_high_gain"]
+    assert [c.env.high_gain for c in configs.values()] == [False, True]
